@@ -1,0 +1,1 @@
+"""The ROS-free core: all math and state (no rclpy, no message types)."""

@@ -1,0 +1,1 @@
+"""The human body: skeleton model and forward kinematics, rotations, BVH playback."""
