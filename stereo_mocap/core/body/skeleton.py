@@ -141,8 +141,8 @@ class Skeleton:
 
     def rest_positions(self) -> np.ndarray:
         """(16, 3) T-pose joint positions, metres, body frame, pelvis at (0, 0, pelvis_height)."""
-        positions, _ = self.forward_kinematics(
-            np.array([0.0, 0.0, self.pelvis_height]), np.broadcast_to(np.eye(3), (NUM_JOINTS, 3, 3)))
+        identity = np.broadcast_to(np.eye(3), (NUM_JOINTS, 3, 3))
+        positions, _ = self.forward_kinematics(np.array([0.0, 0.0, self.pelvis_height]), identity)
         return positions
 
     def forward_kinematics(self, root_position: np.ndarray,

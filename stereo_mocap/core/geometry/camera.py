@@ -151,7 +151,7 @@ class PinholeCamera:
     def contains(self, pixels: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         """(N,) bool: pixel lies inside the image, at least ``margin_px`` from its border."""
         pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        low = -0.5 + margin_px
         with np.errstate(invalid='ignore'):
-            return ((pixels[:, 0] >= -0.5 + margin_px) & (pixels[:, 0] <= self.width - 0.5 - margin_px)
-                    & (pixels[:, 1] >= -0.5 + margin_px)
-                    & (pixels[:, 1] <= self.height - 0.5 - margin_px))
+            return ((pixels[:, 0] >= low) & (pixels[:, 0] <= self.width - 0.5 - margin_px)
+                    & (pixels[:, 1] >= low) & (pixels[:, 1] <= self.height - 0.5 - margin_px))
