@@ -130,7 +130,7 @@ class Skeleton:
         if rest.shape != (NUM_JOINTS, 3):
             raise StereoMocapError(f'rest positions must be ({NUM_JOINTS}, 3), got {rest.shape}')
         offsets = np.zeros_like(rest)
-        for child, parent in SEGMENTS:
+        for parent, child in SEGMENTS:
             offsets[child] = rest[child] - rest[parent]
         return cls(offsets=offsets, pelvis_height=float(rest[0, 2]))
 
@@ -169,7 +169,7 @@ class Skeleton:
         rotations = np.empty(batch + (NUM_JOINTS, 3, 3))
         positions[..., 0, :] = root_position
         rotations[..., 0, :, :] = local[..., 0, :, :]
-        for child, parent in SEGMENTS:
+        for parent, child in SEGMENTS:
             parent_rotation = rotations[..., parent, :, :]
             positions[..., child, :] = positions[..., parent, :] + np.einsum(
                 '...ij,j->...i', parent_rotation, self.offsets[child])

@@ -1,0 +1,1 @@
+"""Tools: the demo, later offline processing, calibration, evaluation and benchmarks."""

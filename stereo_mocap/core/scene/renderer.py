@@ -1,0 +1,238 @@
+"""Renders the marker-suit person into one camera: white marker blobs, darker body capsules.
+
+Each joint carries a white spherical marker (radius ``marker_radius_m``) whose blob size
+follows its distance; each body segment is a grey capsule. Visibility is decided per pixel
+by ray casting against the capsules and the other markers, so a marker hidden behind a
+limb in the image is hidden in the ground truth too. A marker sits inside its own limbs, so
+the capsules of the segments that meet at a joint never hide that joint's marker (markers
+are stuck on the skin, facing out).
+
+Frames: joint positions come in the camera's optical frame (metres); images are (H, W)
+uint8 mono8.
+"""
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import (
+    DEFAULT_BODY_HEIGHT_M,
+    JOINT_NAMES,
+    NUM_JOINTS,
+    SEGMENTS,
+    Skeleton,
+)
+from stereo_mocap.core.geometry.camera import PinholeCamera
+
+# Capsule radius (m, for a 1.75 m person) of the segment ending at each joint.
+_SEGMENT_RADIUS_M = {
+    'chest': 0.085, 'neck': 0.09, 'head': 0.085,
+    'r_shoulder': 0.05, 'r_elbow': 0.042, 'r_wrist': 0.035,
+    'l_shoulder': 0.05, 'l_elbow': 0.042, 'l_wrist': 0.035,
+    'r_hip': 0.07, 'r_knee': 0.065, 'r_ankle': 0.048,
+    'l_hip': 0.07, 'l_knee': 0.065, 'l_ankle': 0.048,
+}
+_NO_HIT = np.inf
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """How the scene looks.
+
+    Attributes:
+        marker_radius_m: marker ball radius, metres.
+        background: grey level of the empty scene (dark by default).
+        body_intensity: grey level of a capsule facing the camera.
+        marker_intensity: grey level of a marker.
+        noise_sigma: standard deviation of additive Gaussian pixel noise, grey levels.
+        blur_sigma_px: Gaussian blur (defocus) standard deviation, pixels; 0 for none.
+        body_scale: capsule radii are the defaults (for a 1.75 m person) times this.
+    """
+
+    marker_radius_m: float = 0.025
+    background: int = 16
+    body_intensity: int = 80
+    marker_intensity: int = 255
+    noise_sigma: float = 0.0
+    blur_sigma_px: float = 0.0
+    body_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class ViewRender:
+    """One rendered view.
+
+    Attributes:
+        image: (H, W) uint8.
+        pixels: (16, 2) projected marker centres (distorted pixels); NaN behind the camera.
+        visible_fraction: (16,) share of each marker's blob that is seen, in [0, 1].
+    """
+
+    image: np.ndarray
+    pixels: np.ndarray
+    visible_fraction: np.ndarray
+
+
+def segment_radii(skeleton: Skeleton, scale: float = 1.0) -> np.ndarray:
+    """(15,) capsule radii in metres, in ``SEGMENTS`` order, for this person's size.
+
+    The defaults are for a 1.75 m person; they scale with the skeleton's total bone length.
+    """
+    default = Skeleton.from_height(DEFAULT_BODY_HEIGHT_M)
+    size = skeleton.bone_lengths.sum() / default.bone_lengths.sum()
+    return np.array([_SEGMENT_RADIUS_M[JOINT_NAMES[child]] * scale * size
+                     for _, child in SEGMENTS])
+
+
+def _ray_sphere(rays: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Distance along unit rays from the origin to a sphere's near surface; inf for a miss."""
+    b = rays @ centre
+    h = b * b - (centre @ centre - radius * radius)
+    t = b - np.sqrt(np.maximum(h, 0.0))
+    return np.where((h >= 0.0) & (t > 0.0), t, _NO_HIT)
+
+
+def _ray_capsule(rays: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
+    """Distance along unit rays (N, 3) from the origin to a capsule a-b; inf for a miss."""
+    axis = b - a
+    axis_sq = axis @ axis
+    ray_dot_axis = rays @ axis
+    origin_a = -a
+    axis_dot_oa = axis @ origin_a
+    ray_dot_oa = rays @ origin_a
+    qa = axis_sq - ray_dot_axis ** 2
+    qb = axis_sq * ray_dot_oa - axis_dot_oa * ray_dot_axis
+    qc = axis_sq * (origin_a @ origin_a) - axis_dot_oa ** 2 - radius * radius * axis_sq
+    h = qb * qb - qa * qc
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t_body = (-qb - np.sqrt(np.maximum(h, 0.0))) / qa
+    along = axis_dot_oa + t_body * ray_dot_axis
+    body_hit = (h >= 0.0) & (qa > 1e-12) & (along > 0.0) & (along < axis_sq) & (t_body > 0.0)
+    t = np.where(body_hit, t_body, _NO_HIT)
+    t = np.minimum(t, _ray_sphere(rays, a, radius))
+    return np.minimum(t, _ray_sphere(rays, b, radius))
+
+
+class ViewRenderer:
+    """Renders one camera's image of the person; reusable across frames.
+
+    Args:
+        camera: the camera's intrinsics (distortion is rendered).
+        radii: (15,) capsule radii, metres, in ``SEGMENTS`` order.
+        options: appearance.
+    """
+
+    def __init__(self, camera: PinholeCamera, radii: np.ndarray, options: RenderOptions):
+        self.camera = camera
+        self.options = options
+        self.radii = np.asarray(radii, dtype=np.float64)
+        self._rays = camera.pixel_rays()
+        # Segments touching each joint: their capsules never hide that joint's marker.
+        self._adjacent = np.zeros((NUM_JOINTS, len(SEGMENTS)), dtype=bool)
+        for s, (parent, child) in enumerate(SEGMENTS):
+            self._adjacent[parent, s] = self._adjacent[child, s] = True
+
+    def _box(self, points: np.ndarray, radius_m: float, margin_px: float = 2.0):
+        """Pixel bounding box (x0, x1, y0, y1) of spheres around points, or None if unseen."""
+        depth = points[:, 2]
+        if np.any(depth <= 0.05):
+            if np.all(depth <= 0.05):
+                return None
+            return 0, self.camera.width, 0, self.camera.height
+        uv = self.camera.project(points)
+        f = max(self.camera.camera_matrix[0, 0], self.camera.camera_matrix[1, 1])
+        # Distortion can stretch a blob: pad the projected radius by 20 %.
+        pad = 1.2 * f * radius_m / depth.min() + margin_px
+        x0 = int(np.floor(uv[:, 0].min() - pad))
+        x1 = int(np.ceil(uv[:, 0].max() + pad)) + 1
+        y0 = int(np.floor(uv[:, 1].min() - pad))
+        y1 = int(np.ceil(uv[:, 1].max() + pad)) + 1
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, self.camera.width), min(y1, self.camera.height)
+        if x0 >= x1 or y0 >= y1:
+            return None
+        return x0, x1, y0, y1
+
+    def render(self, joints: np.ndarray, rng: np.random.Generator | None = None) -> ViewRender:
+        """Render one frame.
+
+        Args:
+            joints: (16, 3) joint (marker) centres in this camera's optical frame, metres.
+            rng: source of pixel noise (needed only when ``noise_sigma > 0``).
+
+        Returns:
+            The image, the projected marker centres and each marker's visible fraction.
+        """
+        opts = self.options
+        h, w = self.camera.height, self.camera.width
+        image = np.full((h, w), float(opts.background))
+        depth = np.full((h, w), _NO_HIT)
+        for s, (parent, child) in enumerate(SEGMENTS):
+            a, b, r = joints[parent], joints[child], self.radii[s]
+            box = self._box(np.stack([a, b]), r)
+            if box is None:
+                continue
+            x0, x1, y0, y1 = box
+            rays = self._rays[y0:y1, x0:x1].reshape(-1, 3)
+            t = _ray_capsule(rays, a, b, r)
+            patch_depth = depth[y0:y1, x0:x1].reshape(-1)
+            nearer = t < patch_depth
+            if not np.any(nearer):
+                continue
+            # Lambert-like shading from the surface normal, so limbs read as round in the image.
+            hits = rays[nearer] * t[nearer, None]
+            axis = b - a
+            along = np.clip((hits - a) @ axis / (axis @ axis), 0.0, 1.0)
+            normals = (hits - (a + along[:, None] * axis)) / r
+            facing = np.clip(-np.sum(normals * rays[nearer], axis=1), 0.0, 1.0)
+            patch_image = image[y0:y1, x0:x1].reshape(-1)
+            patch_image[nearer] = opts.body_intensity * (0.55 + 0.45 * facing)
+            patch_depth[nearer] = t[nearer]
+            image[y0:y1, x0:x1] = patch_image.reshape(y1 - y0, x1 - x0)
+            depth[y0:y1, x0:x1] = patch_depth.reshape(y1 - y0, x1 - x0)
+
+        pixels = self.camera.project(joints)
+        visible = np.zeros(NUM_JOINTS)
+        f = 0.5 * (self.camera.camera_matrix[0, 0] + self.camera.camera_matrix[1, 1])
+        for j in range(NUM_JOINTS):
+            centre = joints[j]
+            distance = np.linalg.norm(centre)
+            if centre[2] <= opts.marker_radius_m or not np.all(np.isfinite(pixels[j])):
+                continue
+            radius_px = f * opts.marker_radius_m / centre[2]
+            u, v = pixels[j]
+            reach = radius_px + 1.5
+            x0, x1 = int(np.floor(u - reach)), int(np.ceil(u + reach)) + 1
+            y0, y1 = int(np.floor(v - reach)), int(np.ceil(v + reach)) + 1
+            gx, gy = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1))
+            # Anti-aliased disc: coverage falls linearly over the one-pixel rim.
+            coverage = np.clip(radius_px + 0.5 - np.hypot(gx - u, gy - v), 0.0, 1.0)
+            total = coverage.sum()
+            inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h) & (coverage > 0.0)
+            if total <= 0.0 or not np.any(inside):
+                continue
+            px, py, cov = gx[inside], gy[inside], coverage[inside]
+            rays = self._rays[py, px]
+            # Occluders: capsules not attached to this joint, and the other markers.
+            occluder = np.full(px.size, _NO_HIT)
+            for s, (parent, child) in enumerate(SEGMENTS):
+                if not self._adjacent[j, s]:
+                    occluder = np.minimum(
+                        occluder, _ray_capsule(rays, joints[parent], joints[child], self.radii[s]))
+            for k in range(NUM_JOINTS):
+                if k != j:
+                    occluder = np.minimum(
+                        occluder, _ray_sphere(rays, joints[k], opts.marker_radius_m))
+            seen = cov * (occluder >= distance - opts.marker_radius_m)
+            visible[j] = seen.sum() / total
+            image[py, px] = image[py, px] * (1.0 - seen) + opts.marker_intensity * seen
+
+        if opts.blur_sigma_px > 0:
+            image = cv2.GaussianBlur(image, (0, 0), opts.blur_sigma_px)
+        if opts.noise_sigma > 0:
+            if rng is None:
+                rng = np.random.default_rng(0)
+            image = image + rng.normal(0.0, opts.noise_sigma, image.shape)
+        return ViewRender(np.clip(np.rint(image), 0, 255).astype(np.uint8), pixels, visible)
+

@@ -1,0 +1,23 @@
+"""Test-wide settings: keep ROS logs and DDS traffic local to each run."""
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+# rclpy writes logs under ~/.ros/log unless told otherwise; DDS stays on loopback.
+os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='stereo_mocap_ros_log_'))
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO_ROOT.parent / 'shared' / 'data' / 'real'
+
+
+@pytest.fixture(scope='session')
+def shared_data() -> Path:
+    """The shared real-data folder (../shared/data/real); a missing folder fails the test."""
+    if not SHARED_DATA.is_dir():
+        pytest.fail(f'shared data folder {SHARED_DATA} is missing: clone the project with '
+                    f'shared/ beside it (see README)')
+    return SHARED_DATA
