@@ -13,7 +13,24 @@ import numpy as np
 from stereo_mocap.core.errors import CalibrationError
 
 PLUMB_BOB = 'plumb_bob'
+# With K = I, OpenCV's EPS test is on the normalised reprojection error: 1e-12 is ~1e-9 px.
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
+
+def _undistort_normalized(distorted: np.ndarray, distortion: np.ndarray) -> np.ndarray:
+    """Invert plumb_bob distortion on (N, 2) distorted normalised coordinates (K = I).
+
+    OpenCV 4 (ROS's python3-opencv) iterates to convergence in ``undistortPointsIter``;
+    OpenCV 5 dropped that function and takes the criteria in ``undistortPoints`` instead.
+    """
+    src = np.ascontiguousarray(distorted, dtype=np.float64).reshape(-1, 1, 2)
+    identity = np.eye(3)
+    if hasattr(cv2, 'undistortPointsIter'):
+        result = cv2.undistortPointsIter(src, identity, distortion, None, None,
+                                         _UNDISTORT_CRITERIA)
+    else:
+        result = cv2.undistortPoints(src, identity, distortion, criteria=_UNDISTORT_CRITERIA)
+    return result.reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -123,16 +140,16 @@ class PinholeCamera:
         finite = np.all(np.isfinite(pixels), axis=1)
         if not np.any(finite):
             return out
+        # Invert K ourselves (skew included, as in distort_normalized): OpenCV's undistortion
+        # reads only fx, fy, cx, cy, so a skewed K would not round-trip through it.
+        k = self.camera_matrix
+        y = (pixels[finite, 1] - k[1, 2]) / k[1, 1]
+        x = (pixels[finite, 0] - k[0, 2] - k[0, 1] * y) / k[0, 0]
+        distorted = np.stack([x, y], axis=1)
         if not self.has_distortion:
-            k = self.camera_matrix
-            y = (pixels[finite, 1] - k[1, 2]) / k[1, 1]
-            x = (pixels[finite, 0] - k[0, 2] - k[0, 1] * y) / k[0, 0]
-            out[finite] = np.stack([x, y], axis=1)
+            out[finite] = distorted
             return out
-        undistorted = cv2.undistortPointsIter(
-            pixels[finite].reshape(-1, 1, 2), self.camera_matrix, self.distortion, None, None,
-            _UNDISTORT_CRITERIA)
-        out[finite] = undistorted.reshape(-1, 2)
+        out[finite] = _undistort_normalized(distorted, self.distortion)
         return out
 
     def pixel_rays(self) -> np.ndarray:
