@@ -1,0 +1,1 @@
+"""The ROS 2 nodes: thin adapters that declare parameters, subscribe, call core, publish."""
