@@ -85,33 +85,54 @@ def segment_radii(skeleton: Skeleton, scale: float = 1.0) -> np.ndarray:
                      for _, child in SEGMENTS])
 
 
-def _ray_sphere(rays: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
-    """Distance along unit rays from the origin to a sphere's near surface; inf for a miss."""
-    b = rays @ centre
-    h = b * b - (centre @ centre - radius * radius)
+def _ray_spheres(rays: np.ndarray, centres: np.ndarray, radii) -> np.ndarray:
+    """Distances along unit rays from the origin to spheres' near surfaces; inf for a miss.
+
+    Args:
+        rays: (N, 3) unit directions.
+        centres: (K, 3) sphere centres.
+        radii: (K,) or scalar radii.
+
+    Returns:
+        (N, K) distances.
+    """
+    b = rays @ centres.T
+    h = b * b - (np.sum(centres * centres, axis=1) - np.square(radii))
     t = b - np.sqrt(np.maximum(h, 0.0))
     return np.where((h >= 0.0) & (t > 0.0), t, _NO_HIT)
 
 
-def _ray_capsule(rays: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
-    """Distance along unit rays (N, 3) from the origin to a capsule a-b; inf for a miss."""
+def _ray_capsules(rays: np.ndarray, a: np.ndarray, b: np.ndarray, radii) -> np.ndarray:
+    """Distances along unit rays from the origin to capsules a-b; inf for a miss.
+
+    Args:
+        rays: (N, 3) unit directions.
+        a: (K, 3) one end of each capsule's axis.
+        b: (K, 3) the other end.
+        radii: (K,) capsule radii.
+
+    Returns:
+        (N, K) distances to the nearest surface point (cylinder body or end caps).
+    """
+    radii = np.broadcast_to(np.asarray(radii, dtype=np.float64), (a.shape[0],))
     axis = b - a
-    axis_sq = axis @ axis
-    ray_dot_axis = rays @ axis
+    axis_sq = np.sum(axis * axis, axis=1)
+    ray_dot_axis = rays @ axis.T
     origin_a = -a
-    axis_dot_oa = axis @ origin_a
-    ray_dot_oa = rays @ origin_a
+    axis_dot_oa = np.sum(axis * origin_a, axis=1)
+    ray_dot_oa = rays @ origin_a.T
+    # Ray against the infinite cylinder, then keep hits between the two end planes.
     qa = axis_sq - ray_dot_axis ** 2
     qb = axis_sq * ray_dot_oa - axis_dot_oa * ray_dot_axis
-    qc = axis_sq * (origin_a @ origin_a) - axis_dot_oa ** 2 - radius * radius * axis_sq
+    qc = axis_sq * np.sum(origin_a * origin_a, axis=1) - axis_dot_oa ** 2 - radii ** 2 * axis_sq
     h = qb * qb - qa * qc
     with np.errstate(divide='ignore', invalid='ignore'):
         t_body = (-qb - np.sqrt(np.maximum(h, 0.0))) / qa
     along = axis_dot_oa + t_body * ray_dot_axis
     body_hit = (h >= 0.0) & (qa > 1e-12) & (along > 0.0) & (along < axis_sq) & (t_body > 0.0)
     t = np.where(body_hit, t_body, _NO_HIT)
-    t = np.minimum(t, _ray_sphere(rays, a, radius))
-    return np.minimum(t, _ray_sphere(rays, b, radius))
+    t = np.minimum(t, _ray_spheres(rays, a, radii))
+    return np.minimum(t, _ray_spheres(rays, b, radii))
 
 
 class ViewRenderer:
@@ -129,9 +150,11 @@ class ViewRenderer:
         self.radii = np.asarray(radii, dtype=np.float64)
         self._rays = camera.pixel_rays()
         # Segments touching each joint: their capsules never hide that joint's marker.
-        self._adjacent = np.zeros((NUM_JOINTS, len(SEGMENTS)), dtype=bool)
-        for s, (parent, child) in enumerate(SEGMENTS):
-            self._adjacent[parent, s] = self._adjacent[child, s] = True
+        self._segment_parents = np.array([parent for parent, _ in SEGMENTS])
+        self._segment_children = np.array([child for _, child in SEGMENTS])
+        self._occluders = [
+            np.flatnonzero((self._segment_parents != j) & (self._segment_children != j))
+            for j in range(NUM_JOINTS)]
 
     def _box(self, points: np.ndarray, radius_m: float, margin_px: float = 2.0):
         """Pixel bounding box (x0, x1, y0, y1) of spheres around points, or None if unseen."""
@@ -175,7 +198,7 @@ class ViewRenderer:
                 continue
             x0, x1, y0, y1 = box
             rays = self._rays[y0:y1, x0:x1].reshape(-1, 3)
-            t = _ray_capsule(rays, a, b, r)
+            t = _ray_capsules(rays, a[None], b[None], r)[:, 0]
             patch_depth = depth[y0:y1, x0:x1].reshape(-1)
             nearer = t < patch_depth
             if not np.any(nearer):
@@ -193,6 +216,7 @@ class ViewRenderer:
             depth[y0:y1, x0:x1] = patch_depth.reshape(y1 - y0, x1 - x0)
 
         pixels = self.camera.project(joints)
+        starts, ends = joints[self._segment_parents], joints[self._segment_children]
         visible = np.zeros(NUM_JOINTS)
         f = 0.5 * (self.camera.camera_matrix[0, 0] + self.camera.camera_matrix[1, 1])
         for j in range(NUM_JOINTS):
@@ -215,15 +239,10 @@ class ViewRenderer:
             px, py, cov = gx[inside], gy[inside], coverage[inside]
             rays = self._rays[py, px]
             # Occluders: capsules not attached to this joint, and the other markers.
-            occluder = np.full(px.size, _NO_HIT)
-            for s, (parent, child) in enumerate(SEGMENTS):
-                if not self._adjacent[j, s]:
-                    occluder = np.minimum(
-                        occluder, _ray_capsule(rays, joints[parent], joints[child], self.radii[s]))
-            for k in range(NUM_JOINTS):
-                if k != j:
-                    occluder = np.minimum(
-                        occluder, _ray_sphere(rays, joints[k], opts.marker_radius_m))
+            others = self._occluders[j]
+            occluder = np.minimum(
+                _ray_capsules(rays, starts[others], ends[others], self.radii[others]).min(axis=1),
+                _ray_spheres(rays, np.delete(joints, j, axis=0), opts.marker_radius_m).min(axis=1))
             seen = cov * (occluder >= distance - opts.marker_radius_m)
             visible[j] = seen.sum() / total
             image[py, px] = image[py, px] * (1.0 - seen) + opts.marker_intensity * seen
