@@ -1,0 +1,1 @@
+"""Per-camera marker tracking: blob detection, pyramidal LK tracking, occlusion prediction."""
