@@ -50,7 +50,10 @@ def test_default_proportions_follow_the_anthropometric_table():
     assert rest[J['l_ankle'], 2] == pytest.approx(0.039 * H)
     # Left is +y, and the two sides mirror each other.
     assert rest[J['l_wrist'], 1] > 0 > rest[J['r_wrist'], 1]
-    assert np.allclose(Skeleton.from_height(2 * 0.9).offsets, Skeleton.from_height(0.9).offsets * 2)
+    assert np.allclose(rest[J['l_wrist']] * [1, -1, 1], rest[J['r_wrist']])
+    # Every length scales with body height.
+    doubled = Skeleton.from_height(1.8).offsets
+    assert np.allclose(doubled, Skeleton.from_height(0.9).offsets * 2)
 
 
 def test_fk_rest_pose_is_the_t_pose():
