@@ -1,0 +1,113 @@
+"""Accuracy metrics against ground truth.
+
+Joint position error, joint-angle error, tracking states, left/right swaps and
+re-acquisition latency.
+
+Arrays follow ``JOINT_NAMES`` order; F is the number of frames.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
+from stereo_mocap.core.states import TrackState
+
+# Joints whose rotation moves a child: the ones a joint angle is defined for.
+NON_LEAF_JOINTS = tuple(sorted({p for p in PARENTS if p >= 0}))
+# (left, right) index pairs of mirrored joints.
+MIRROR_PAIRS = tuple((JOINT_INDEX[name], JOINT_INDEX['r_' + name[2:]])
+                     for name in JOINT_NAMES if name.startswith('l_'))
+
+
+def position_errors_mm(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(F, 16) Euclidean joint position errors in millimetres (NaN where the estimate is NaN).
+
+    Args:
+        estimated: (F, 16, 3) metres.
+        truth: (F, 16, 3) metres, same frame as ``estimated``.
+    """
+    return 1000.0 * np.linalg.norm(np.asarray(estimated) - np.asarray(truth), axis=-1)
+
+
+def rotation_angle_errors_deg(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(F, 16) geodesic angle between estimated and true rotations, degrees.
+
+    Args:
+        estimated: (F, 16, 3, 3) rotation matrices.
+        truth: (F, 16, 3, 3) rotation matrices.
+    """
+    relative = np.swapaxes(np.asarray(truth), -1, -2) @ np.asarray(estimated)
+    cosine = (np.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+
+
+def count_swaps(estimated: np.ndarray, truth: np.ndarray) -> int:
+    """Number of left/right swap events.
+
+    A pair (l_x, r_x) is swapped in a frame when the estimates are nearer to each other's
+    true positions than to their own; each run of swapped frames counts once.
+
+    Args:
+        estimated: (F, 16, 3) metres (NaN rows are never swapped).
+        truth: (F, 16, 3) metres.
+    """
+    estimated, truth = np.asarray(estimated), np.asarray(truth)
+    events = 0
+    for left, right in MIRROR_PAIRS:
+        own = (np.linalg.norm(estimated[:, left] - truth[:, left], axis=-1)
+               + np.linalg.norm(estimated[:, right] - truth[:, right], axis=-1))
+        crossed = (np.linalg.norm(estimated[:, left] - truth[:, right], axis=-1)
+                   + np.linalg.norm(estimated[:, right] - truth[:, left], axis=-1))
+        with np.errstate(invalid='ignore'):
+            swapped = crossed < own
+        if swapped.size:
+            events += int(swapped[0]) + int(np.count_nonzero(swapped[1:] & ~swapped[:-1]))
+    return events
+
+
+def reacquisition_delays(visible: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """Frames from a marker's reappearance to its state being TRACKED again.
+
+    A reappearance is a frame where the marker is visible after at least one hidden frame.
+    The delay is counted from that frame (0 = TRACKED in the very frame it reappears); a
+    marker that hides again before being re-acquired counts its delay up to that point.
+
+    Args:
+        visible: (F, 16) bool ground-truth visibility (e.g. seen in both views).
+        states: (F, 16) ``TrackState`` values of the estimate.
+
+    Returns:
+        (K,) int delays, one per reappearance event.
+    """
+    visible = np.asarray(visible, dtype=bool)
+    tracked = np.asarray(states) == TrackState.TRACKED
+    delays = []
+    for j in range(visible.shape[1]):
+        for t in np.flatnonzero(visible[1:, j] & ~visible[:-1, j]) + 1:
+            delay = 0
+            while t + delay < visible.shape[0] and visible[t + delay, j] \
+                    and not tracked[t + delay, j]:
+                delay += 1
+            delays.append(delay)
+    return np.asarray(delays, dtype=int)
+
+
+@dataclass(frozen=True)
+class StateShares:
+    """Percent of joint-frames in each tracking state."""
+
+    tracked: float
+    predicted: float
+    lost: float
+
+
+def state_shares(states: np.ndarray) -> StateShares:
+    """Shares (percent) of TRACKED / PREDICTED / LOST over an (F, 16) array of states."""
+    states = np.asarray(states)
+    total = max(states.size, 1)
+    return StateShares(
+        tracked=100.0 * np.count_nonzero(states == TrackState.TRACKED) / total,
+        predicted=100.0 * np.count_nonzero(states == TrackState.PREDICTED) / total,
+        lost=100.0 * np.count_nonzero(states == TrackState.LOST) / total)
+
