@@ -358,6 +358,100 @@ def test_sources_facts_131_01_and_01_01_and_run():
     assert np.median(_horizontal_steps(run)) * 30.0 == pytest.approx(5.8, abs=0.5)
 
 
+# --- our canonical rest pose and the fitted rotations ----------------------------------------
+
+# Our limb segments (parent, child) and their direction in our T-pose (skeleton.py convention).
+LIMB_DIRECTIONS = {
+    ('l_shoulder', 'l_elbow'): (0.0, 1.0, 0.0), ('l_elbow', 'l_wrist'): (0.0, 1.0, 0.0),
+    ('r_shoulder', 'r_elbow'): (0.0, -1.0, 0.0), ('r_elbow', 'r_wrist'): (0.0, -1.0, 0.0),
+    ('l_hip', 'l_knee'): (0.0, 0.0, -1.0), ('l_knee', 'l_ankle'): (0.0, 0.0, -1.0),
+    ('r_hip', 'r_knee'): (0.0, 0.0, -1.0), ('r_knee', 'r_ankle'): (0.0, 0.0, -1.0),
+}
+# Single-child joints: their child and their child's direction in our T-pose.
+SINGLE_CHILD = {parent: (child, direction) for (parent, child), direction in
+                LIMB_DIRECTIONS.items()} | {'neck': ('head', (0.0, 0.0, 1.0))}
+LEAF_PARENT = {'head': 'neck', 'l_wrist': 'l_elbow', 'r_wrist': 'r_elbow',
+               'l_ankle': 'l_knee', 'r_ankle': 'r_knee'}
+LIMB_CHAINS = (('r_shoulder', 'r_elbow', 'r_wrist'), ('l_shoulder', 'l_elbow', 'l_wrist'),
+               ('r_hip', 'r_knee', 'r_ankle'), ('l_hip', 'l_knee', 'l_ankle'))
+
+
+def bvh_rest_vector(clip: BvhClip, motion: BvhMotion, parent: str, child: str) -> np.ndarray:
+    """Metres, our axes: mapped child minus mapped parent in the BVH's zero-rotation pose.
+
+    With every rotation at zero the vector is just the sum of the file's offsets on the path.
+    """
+    names = motion.joint_map
+    return to_metres_z_up(np.sum(_path_offsets(clip, names[parent], names[child]), axis=0))
+
+
+def minimal_rotation(source, target) -> np.ndarray:
+    """The smallest rotation turning direction ``source`` onto direction ``target``."""
+    source = np.asarray(source) / np.linalg.norm(source)
+    target = np.asarray(target) / np.linalg.norm(target)
+    axis = np.cross(source, target)
+    angle = math.atan2(np.linalg.norm(axis), float(source @ target))
+    if angle < 1e-12:
+        return np.eye(3)
+    # Axis-angle form: cos(a) I + sin(a) [k]x + (1 - cos(a)) k k^T about the unit axis k.
+    k = axis / np.linalg.norm(axis)
+    k_cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return (math.cos(angle) * np.eye(3) + math.sin(angle) * k_cross
+            + (1.0 - math.cos(angle)) * np.outer(k, k))
+
+
+def rest_correction(clip: BvhClip, motion: BvhMotion, joint: str) -> np.ndarray:
+    """``Q_j`` of a single-child or leaf joint: our rest child direction -> the BVH's."""
+    joint = LEAF_PARENT.get(joint, joint)
+    child, direction = SINGLE_CHILD[joint]
+    return minimal_rotation(direction, bvh_rest_vector(clip, motion, joint, child))
+
+
+def bvh_global_frames(clip: BvhClip, motion: BvhMotion, frames=None) -> np.ndarray:
+    """(F, 16, 3, 3) the mapped BVH joints' global frames in our axes, for motion frames."""
+    first = 1 if motion.skipped_first_frame else 0
+    frames = np.arange(motion.num_frames) if frames is None else np.asarray(frames)
+    _, bvh_frames = clip.forward_kinematics(frames + first)
+    indices = [clip.joint_names.index(name) for name in motion.bvh_joint_names]
+    # Rows/columns permuted as for points: world = (z, x, y) of the BVH axes.
+    perm = [2, 0, 1]
+    return bvh_frames[:, indices][..., perm, :][..., :, perm]
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle between vectors along the last axis, degrees."""
+    cosine = np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize('key', CLIPS)
+def test_rest_pose_is_our_t_pose_with_bvh_bone_lengths(key):
+    clip, motion = load_clip(key), load_motion(key)
+    rest = motion.skeleton.rest_positions()
+    lengths = motion.skeleton.bone_lengths
+    for (parent, child), direction in LIMB_DIRECTIONS.items():
+        length = np.linalg.norm(bvh_rest_vector(clip, motion, parent, child))
+        assert lengths[JOINT_INDEX[child]] == pytest.approx(length, abs=1e-9), child
+        np.testing.assert_allclose(rest[JOINT_INDEX[child]] - rest[JOINT_INDEX[parent]],
+                                   length * np.array(direction), rtol=0, atol=1e-9)
+    # The torso too is canonical, and keeps the BVH's lengths: chest, neck and head straight
+    # above the pelvis; hips and shoulders level and square (their line along y).
+    for parent, child in SEGMENTS:
+        expected = np.linalg.norm(bvh_rest_vector(clip, motion, JOINT_NAMES[parent],
+                                                  JOINT_NAMES[child]))
+        assert lengths[child] == pytest.approx(expected, abs=1e-9), JOINT_NAMES[child]
+    for name in ('chest', 'neck', 'head'):
+        np.testing.assert_allclose(rest[JOINT_INDEX[name], :2], 0.0, atol=1e-12)
+    for side in ('hip', 'shoulder'):
+        left, right = rest[JOINT_INDEX[f'l_{side}']], rest[JOINT_INDEX[f'r_{side}']]
+        np.testing.assert_allclose(left[[0, 2]], right[[0, 2]], atol=1e-12)
+        assert left[1] > 0.05 and right[1] < -0.05
+    # The pelvis stands above the lower ankle of the T-pose, which is on the floor.
+    assert min(rest[JOINT_INDEX['r_ankle'], 2], rest[JOINT_INDEX['l_ankle'], 2]) == \
+        pytest.approx(0.0, abs=1e-12)
+    assert motion.skeleton.pelvis_height == pytest.approx(0.9, abs=0.1)
+
+
 @pytest.mark.parametrize('key', CLIPS)
 def test_fitted_rotations(key):
     motion = load_motion(key)
@@ -369,43 +463,60 @@ def test_fitted_rotations(key):
     fitted = motion.fitted_positions()
     truth = motion.joint_positions
     np.testing.assert_allclose(fitted[:, 0], truth[:, 0], atol=1e-12)
-    # Limb chains: placed from where our FK puts the shoulder/hip, the elbows, wrists, knees
-    # and ankles land on the BVH's joints within 1 mm (the torso's rigid-body compromise moves
-    # whole limbs, see the module docstring, but not their shape).
-    for chain in (('r_shoulder', 'r_elbow', 'r_wrist'), ('l_shoulder', 'l_elbow', 'l_wrist'),
-                  ('r_hip', 'r_knee', 'r_ankle'), ('l_hip', 'l_knee', 'l_ankle')):
-        top = JOINT_INDEX[chain[0]]
-        for name in chain[1:]:
-            j = JOINT_INDEX[name]
-            error = (fitted[:, j] - fitted[:, top]) - (truth[:, j] - truth[:, top])
-            assert np.abs(error).max() < 1e-3, (name, np.abs(error).max())
-    # The connector compromise stays bounded (measured max 10.6 cm, on 131_01's lunge).
+    # Every limb segment vector (and neck-head) of our FK equals the BVH's within 1 mm in
+    # every frame: from our straight T-pose the fitted rotations reach the BVH's bent limbs
+    # (the torso's rigid-body compromise moves whole limbs, see the module docstring, but not
+    # their shape).
+    for parent, child in list(LIMB_DIRECTIONS) + [('neck', 'head')]:
+        p, c = JOINT_INDEX[parent], JOINT_INDEX[child]
+        error = (fitted[:, c] - fitted[:, p]) - (truth[:, c] - truth[:, p])
+        assert np.abs(error).max() < 1e-3, (child, np.abs(error).max())
+    # The connector compromise stays bounded (measured max 10.3 cm, on 131_01's lunge).
     assert np.linalg.norm(fitted - truth, axis=-1).max() < 0.12
-    # Rest pose of our skeleton is the BVH's rest pose: the pelvis above the lowest ankle.
-    rest = motion.skeleton.rest_positions()
-    assert min(rest[JOINT_INDEX['r_ankle'], 2], rest[JOINT_INDEX['l_ankle'], 2]) == \
-        pytest.approx(0.0, abs=1e-12)
-    assert motion.skeleton.pelvis_height == pytest.approx(0.85, abs=0.1)
 
 
 @pytest.mark.parametrize('key', CLIPS)
 def test_fitted_frames_follow_bvh_frames_off_the_torso(key):
     # Every joint but the pelvis and chest has one child reached through one BVH segment (or
-    # is a leaf), so its fitted global frame must be the mapped BVH joint's own frame, twist
-    # included: that is what the small-weight frame-axes term of the fit is for.
+    # is a leaf), so its fitted global frame must be the mapped BVH joint's own frame G_j,
+    # twist included, re-based on our rest pose by the constant correction Q_j (a leaf takes
+    # its parent's): G_j @ Q_j.
     clip, motion = load_clip(key), load_motion(key)
-    first = 1 if motion.skipped_first_frame else 0
     frames = check_frames(clip)
-    frames = frames[frames >= first]
-    _, bvh_frames = clip.forward_kinematics(frames)
-    indices = [clip.joint_names.index(name) for name in motion.bvh_joint_names]
-    # Rows/columns permuted as for points: world = (z, x, y) of the BVH axes.
-    perm = [2, 0, 1]
-    expected = bvh_frames[:, indices][..., perm, :][..., :, perm]
-    _, fitted = motion.skeleton.forward_kinematics(motion.root_positions[frames - first],
-                                                   motion.local_rotations[frames - first])
-    off_torso = [j for j in range(16) if JOINT_NAMES[j] not in ('pelvis', 'chest')]
-    np.testing.assert_allclose(fitted[:, off_torso], expected[:, off_torso], atol=1e-6)
+    frames = frames[frames < motion.num_frames]
+    bvh = bvh_global_frames(clip, motion, frames)
+    _, fitted = motion.skeleton.forward_kinematics(motion.root_positions[frames],
+                                                   motion.local_rotations[frames])
+    for name in list(SINGLE_CHILD) + list(LEAF_PARENT):
+        j = JOINT_INDEX[name]
+        expected = bvh[:, j] @ rest_correction(clip, motion, name)
+        np.testing.assert_allclose(fitted[:, j], expected, atol=1e-6, err_msg=name)
+
+
+@pytest.mark.parametrize('key', CLIPS)
+def test_twist_of_bent_limbs_follows_bvh(key):
+    # Where the elbow (knee) is bent, the limb's plane fixes the twist of the upper segment:
+    # its normal, read in the fitted shoulder (hip) frame, must be where the BVH's re-based
+    # frame has it. A twist error would turn it about the upper-arm (thigh) axis.
+    clip, motion = load_clip(key), load_motion(key)
+    bvh = bvh_global_frames(clip, motion)
+    _, fitted = motion.skeleton.forward_kinematics(motion.root_positions,
+                                                   motion.local_rotations)
+    truth = motion.joint_positions
+    bent_frames = {}
+    for top, middle, end in LIMB_CHAINS:
+        t, m, e = JOINT_INDEX[top], JOINT_INDEX[middle], JOINT_INDEX[end]
+        upper, lower = truth[:, m] - truth[:, t], truth[:, e] - truth[:, m]
+        bent = angle_deg(upper, lower) > 20.0
+        bent_frames[top] = int(bent.sum())
+        normal = np.cross(upper[bent], lower[bent])
+        ours = np.einsum('fji,fj->fi', fitted[bent, t], normal)
+        theirs = np.einsum('fji,fj->fi', bvh[bent, t] @ rest_correction(clip, motion, top),
+                           normal)
+        if bent.any():
+            assert angle_deg(ours, theirs).max() < 2.0, (top, angle_deg(ours, theirs).max())
+    # Not vacuous: elbows and knees bend in every clip.
+    assert min(bent_frames.values()) > 10, bent_frames
 
 
 def test_sample_and_resample():

@@ -23,22 +23,56 @@ det +1), and rotations become ``C @ R_bvh @ C.T``. Lengths are multiplied by ``u
 (``CMU_UNIT_M`` for CMU files). World z = 0 is the BVH's y = 0, the capture floor in CMU files
 (with a foot down, its ankle joint is 3-10 cm above it).
 
-Rest pose. ``BvhMotion.skeleton`` takes its segment geometry from the BVH's zero-rotation pose,
-so our "identity rotation" means the BVH's rest pose. For CMU files that is close to, but not
-exactly, our T-pose: the legs splay about 20 degrees outwards, and in the 3dsMax-friendly release
-(131_01) the arms hang straight down instead of pointing sideways.
+Rest pose. ``BvhMotion.skeleton`` follows our convention (``skeleton.py``): its rest pose is our
+T-pose, and an identity local rotation means that T-pose, not the BVH's zero-rotation pose (in
+CMU files the latter has the legs splayed about 20 degrees outwards, and in the 3dsMax-friendly
+release 131_01 the arms hang straight down). Bone lengths are the BVH's, measured between the
+mapped joints in its zero-rotation pose; directions are canonical:
+
+* limbs: shoulder -> elbow -> wrist straight along +y (left) / -y (right), hip -> knee -> ankle
+  straight down (-z);
+* torso: pelvis -> chest, chest -> neck and neck -> head straight up (+z); the two hips level
+  and square about the pelvis, and the two shoulders about the chest: both joints of a pair at
+  the mean forward and vertical offset of the BVH's two (so the hips keep the CMU forward
+  offset of 3.5-8.5 cm from the Hips joint), each at its own BVH length. The line between them
+  is exactly along y; the pair is mirror-symmetric up to the BVH's own left/right length
+  difference (the lateral offsets differ by up to 3.6 mm for the hips and 16 mm for the
+  shoulders, 131_01). Every rigid segment thus keeps the BVH's length exactly.
+
+The torso is made canonical too because it does not hurt the position fit: our two rigid torso
+bodies cannot follow the BVH's bending spine exactly anyway (see below), and the canonical
+shapes are as good a rigid template as the BVH's zero pose, or better. Measured on the four
+shared clips (01_01 / 02_01 / 131_01 / run), the whole-body mean FK error is 2.49 / 0.95 /
+1.54 / 1.75 cm against 3.22 / 1.48 / 1.57 / 1.79 cm with the BVH's rest torso (the earlier
+geometry; straightening the limbs alone moves no joint), and the worst joint error is 8.2 /
+2.7 / 10.3 / 4.4 cm against 9.6 / 3.5 / 10.6 / 4.4 cm. It also makes identity pelvis and chest
+rotations mean an upright, square torso, as for ``Skeleton.from_height``, so joint angles
+measured against either skeleton mean the same thing. The pelvis height puts the lower ankle
+of the T-pose on z = 0.
+
+Rotations. Each of our joints j has a constant correction ``Q_j``, computed once from the two
+rest poses: the rotation taking the rest directions of j's children in our skeleton onto their
+directions in the BVH's zero-rotation pose (the minimal rotation for one child, the best-fit
+rotation for the three children of the pelvis or of the chest). With ``G_j`` the mapped BVH
+joint's global frame, ``G_j @ Q_j`` is the BVH's frame re-based on our rest pose: it maps our
+rest child direction onto the current BVH segment, with the BVH's twist about it. The fitted
+global rotation of joint j is the best-fit (Wahba) rotation taking our rest child directions
+onto the current child directions (weight 1 each), plus the axes of ``G_j @ Q_j`` (weight 0.1),
+which fix the twist of single-child joints. Along the limbs and for the neck, where our segment
+is one BVH segment driven by the mapped joint's rotation, both terms agree and the fitted global
+rotation is exactly ``G_j @ Q_j``. A leaf (head, wrists, ankles) has no child of ours: it takes
+its parent's correction, global ``G_j @ Q_parent``, so its local rotation is the BVH's own local
+rotation of that joint relative to the mapped parent, conjugated into our parent's frame
+(``Q_p.T @ G_p.T @ G_j @ Q_p``): the identity when the hand (foot, head) sits on the forearm
+(shin, neck) as in the BVH's zero pose, and following the BVH's wrist (ankle, head) motion.
 
 Ground truth. ``BvhMotion.joint_positions`` are the BVH's own forward-kinematics positions of the
 mapped joints (converted): they are primary, and are what an evaluation should compare against.
-``BvhMotion.local_rotations`` are *fitted*: for each of our joints, the global rotation that best
-turns the skeleton's rest offsets of its children into the current child vectors, plus (with a
-small weight) the mapped BVH joint's own frame, which fixes the twist of single-child joints; a
-leaf (head, wrists, ankles) takes the mapped BVH joint's own global frame. Running our
-``Skeleton.forward_kinematics`` on them reproduces ``joint_positions`` exactly (to rounding) along
-the one-to-one limb chains (shoulder-elbow-wrist, hip-knee-ankle), because there each of our
-segments is one BVH segment driven by the mapped joint's rotation. It is only approximate
-across the connector joints, because our torso is two rigid bodies where CMU's is a longer chain
-of rotating joints.
+``BvhMotion.local_rotations`` are *fitted* (above). Running our ``Skeleton.forward_kinematics``
+on them reproduces the BVH's segment vectors exactly (to rounding) along the one-to-one limb
+chains (shoulder-elbow-wrist, hip-knee-ankle) and neck-head. Joint positions are only
+approximate across the connector joints, because our torso is two rigid bodies where CMU's is a
+longer chain of rotating joints.
 Our pelvis carries both hips and the chest, but in CMU files two rotating spine joints
 (LowerBack and Spine, or lowerback and Chest) lie between Hips and the chest joint, so the
 pelvis-chest vector changes length and direction as the back bends. Our chest carries the neck
@@ -48,7 +82,21 @@ connectors, LeftShoulder/LeftCollar and LHipJoint, have rotation channels too, a
 this, but they are zero in every frame of the shared CMU clips.) The fitted pelvis and chest are
 the best rigid compromise, and their error is inherited by everything below them in our tree:
 the arms hang from a slightly misplaced shoulder, the legs from a slightly misplaced hip, while
-the segment vectors along each limb chain stay exact.
+the segment vectors along each limb chain stay exact. Measured ``|FK - joint_positions|``, cm,
+max / mean over all frames (the head has the neck's error, the elbow and wrist their shoulder's,
+the knee and ankle their hip's; the last row is over all 16 joints, the pelvis being exact):
+
+==========  =============  =============  =============  =============
+joint       01_01          02_01          131_01         run
+==========  =============  =============  =============  =============
+chest       7.69 / 3.64    2.40 / 1.31    10.06 / 2.23   3.32 / 1.72
+neck        7.26 / 3.39    2.22 / 1.08    9.80 / 2.30    3.59 / 1.41
+r_shoulder  8.15 / 3.81    2.65 / 1.55    10.26 / 2.35   4.17 / 2.83
+l_shoulder  8.17 / 3.84    2.66 / 1.57    10.32 / 2.37   4.39 / 3.04
+r_hip       2.42 / 1.15    0.87 / 0.40    3.00 / 0.63    2.28 / 0.96
+l_hip       2.19 / 0.99    0.65 / 0.37    2.70 / 0.62    2.42 / 0.99
+all joints  8.17 / 2.49    2.66 / 0.95    10.32 / 1.54   4.39 / 1.75
+==========  =============  =============  =============  =============
 """
 
 import math
@@ -59,7 +107,13 @@ from pathlib import Path
 import numpy as np
 
 from stereo_mocap.core.body.rotations import best_fit_rotation, euler_to_matrix
-from stereo_mocap.core.body.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, Skeleton
+from stereo_mocap.core.body.skeleton import (
+    JOINT_INDEX,
+    JOINT_NAMES,
+    NUM_JOINTS,
+    PARENTS,
+    Skeleton,
+)
 from stereo_mocap.core.errors import BvhError
 
 # Metres per CMU length unit. Checked in shared/data/real/SOURCES.md section 2: the bvh11
@@ -113,9 +167,10 @@ _MAX_JOINT_SPEED_M_S = 18.0
 # Never call a jump below this "impossible", whatever the frame rate (high-rate files).
 _MIN_IMPOSSIBLE_JUMP_M = 0.15
 
-# Weight of the mapped BVH joint's own frame axes in the rotation fit, against 1 per child
-# direction: small, so the child directions (the positions) dominate, but non-zero so the twist
-# of single-child joints is defined and follows the BVH.
+# Weight of the reference frame axes (the mapped BVH joint's frame re-based on our rest pose,
+# ``G_j @ Q_j``) in the rotation fit, against 1 per child direction: small, so the child
+# directions (the positions) dominate, but non-zero so the twist of single-child joints is
+# defined and follows the BVH.
 _FRAME_AXES_WEIGHT = 0.1
 
 _TOKEN = re.compile(r'[{}]|[^\s{}]+')
@@ -576,13 +631,16 @@ class BvhMotion:
     (``local_rotations``).
 
     Attributes:
-        skeleton: our ``Skeleton`` with the BVH's segment geometry: the mapped joints' positions
-            in the BVH's zero-rotation rest pose, in metres and our axes, pelvis above the
-            origin at the height of the BVH root above the lowest ankle.
+        skeleton: our ``Skeleton`` in our canonical T-pose with the BVH's bone lengths (the
+            distances between the mapped joints in the BVH's zero-rotation pose, metres): arms
+            along +-y, legs along -z, torso upright with level, square hips and shoulders (see
+            the module docstring);
+            pelvis height such that the lower ankle of the T-pose is at z = 0.
         joint_positions: (F, 16, 3) metres, world frame (x forward, y left, z up at the BVH's
             start), the BVH's own FK positions of the mapped joints, in JOINT_NAMES order.
-        local_rotations: (F, 16, 3, 3) fitted local rotations of our model: entry 0 the
-            pelvis orientation in the world frame, entry j its rotation relative to its parent.
+        local_rotations: (F, 16, 3, 3) fitted local rotations of our model, relative to our
+            T-pose: entry 0 the pelvis orientation in the world frame, entry j its rotation
+            relative to its parent.
         frame_time_s: seconds per frame.
         bvh_joint_names: (16,) the BVH joint mapped to each of JOINT_NAMES.
         skipped_first_frame: whether the file's frame 0 (a synthetic T-pose) was dropped.
@@ -670,19 +728,21 @@ class BvhMotion:
         if positions.shape[0] == 0:
             raise BvhError(f'{clip.source}: the clip has no frames')
 
-        rest = unit_m * (clip.rest_positions()[indices] @ c.T)
-        lowest_ankle = min(rest[JOINT_NAMES.index('r_ankle'), 2],
-                           rest[JOINT_NAMES.index('l_ankle'), 2])
-        rest = rest - np.array([rest[0, 0], rest[0, 1], lowest_ankle])
+        bvh_rest = unit_m * (clip.rest_positions()[indices] @ c.T)
         for joint, parent in enumerate(PARENTS):
-            if parent >= 0 and np.linalg.norm(rest[joint] - rest[parent]) < 1e-6:
+            if parent >= 0 and np.linalg.norm(bvh_rest[joint] - bvh_rest[parent]) < 1e-6:
                 raise BvhError(
                     f'{clip.source}: mapped joints {JOINT_NAMES[parent]} -> {names[parent]} '
                     f'and {JOINT_NAMES[joint]} -> {names[joint]} are at the same place in the '
                     f'rest pose (a zero-length segment); map one of them to another joint '
                     f'with joint_map')
-        skeleton = Skeleton.from_rest_positions(rest)
-        local = _fit_local_rotations(skeleton, positions, frames_axes)
+        bvh_offsets = np.zeros_like(bvh_rest)
+        for joint, parent in enumerate(PARENTS):
+            if parent >= 0:
+                bvh_offsets[joint] = bvh_rest[joint] - bvh_rest[parent]
+        skeleton = _canonical_skeleton(bvh_offsets, clip.source)
+        corrections = _rest_corrections(skeleton.offsets, bvh_offsets)
+        local = _fit_local_rotations(skeleton, positions, frames_axes @ corrections)
         return cls(skeleton=skeleton, joint_positions=positions, local_rotations=local,
                    frame_time_s=clip.frame_time_s, bvh_joint_names=names,
                    skipped_first_frame=skip, source=clip.source)
@@ -753,12 +813,100 @@ class BvhMotion:
     def fitted_positions(self) -> np.ndarray:
         """(F, 16, 3) metres: our skeleton's FK with ``root_positions`` and the fitted rotations.
 
-        Equal to ``joint_positions`` along the limb chains, approximate across the connector
-        joints (see the module docstring).
+        The segment vectors along the limb chains equal those of ``joint_positions``; the
+        positions are approximate across the connector joints (see the module docstring).
         """
         positions, _ = self.skeleton.forward_kinematics(self.root_positions,
                                                         self.local_rotations)
         return positions
+
+
+# Our limb segments in the canonical T-pose: (child joint, unit direction of its rest offset).
+_LIMB_DIRECTIONS: dict[str, tuple[float, float, float]] = {
+    'l_elbow': (0.0, 1.0, 0.0), 'l_wrist': (0.0, 1.0, 0.0),
+    'r_elbow': (0.0, -1.0, 0.0), 'r_wrist': (0.0, -1.0, 0.0),
+    'l_knee': (0.0, 0.0, -1.0), 'l_ankle': (0.0, 0.0, -1.0),
+    'r_knee': (0.0, 0.0, -1.0), 'r_ankle': (0.0, 0.0, -1.0),
+}
+# Torso: the mirror pairs (right, left) made level and square (both at the mean forward and
+# vertical offset of the BVH's two, each at its own BVH length), and the segments made
+# vertical (their BVH length straight up).
+_TORSO_PAIRS: tuple[tuple[str, str], ...] = (('r_hip', 'l_hip'), ('r_shoulder', 'l_shoulder'))
+_TORSO_VERTICAL: tuple[str, ...] = ('chest', 'neck', 'head')
+
+
+def _canonical_skeleton(bvh_offsets: np.ndarray, source: str) -> Skeleton:
+    """Our skeleton with the BVH's bone lengths in the canonical T-pose (see module docstring).
+
+    Args:
+        bvh_offsets: (16, 3) metres, our axes: each mapped joint's rest-pose position relative
+            to its mapped parent in the BVH's zero-rotation pose (entry 0 unused).
+        source: the BVH file, for error messages.
+
+    Returns:
+        The skeleton; its pelvis height puts the lower ankle of the T-pose on z = 0.
+    """
+    offsets = np.array(bvh_offsets, dtype=np.float64)
+    offsets[0] = 0.0
+    lengths = np.linalg.norm(offsets, axis=1)
+    for name, direction in _LIMB_DIRECTIONS.items():
+        joint = JOINT_INDEX[name]
+        offsets[joint] = lengths[joint] * np.asarray(direction)
+    for right, left in _TORSO_PAIRS:
+        pair = [JOINT_INDEX[right], JOINT_INDEX[left]]
+        forward, up = offsets[pair][:, [0, 2]].mean(axis=0)
+        for joint, side in zip(pair, (-1.0, 1.0), strict=True):
+            lateral_squared = lengths[joint] ** 2 - forward ** 2 - up ** 2
+            if lateral_squared < 1e-6:
+                raise BvhError(
+                    f'{source}: cannot make the mapped {right} and {left} level and square '
+                    f'at their rest lengths (the pair is far from mirror-symmetric about '
+                    f'the sagittal plane); check the joint map')
+            offsets[joint] = (forward, side * math.sqrt(lateral_squared), up)
+    for name in _TORSO_VERTICAL:
+        joint = JOINT_INDEX[name]
+        offsets[joint] = (0.0, 0.0, lengths[joint])
+    rest = Skeleton(offsets=offsets, pelvis_height=0.0).rest_positions()
+    lowest_ankle = min(rest[JOINT_INDEX['r_ankle'], 2], rest[JOINT_INDEX['l_ankle'], 2])
+    return Skeleton(offsets=offsets, pelvis_height=float(-lowest_ankle))
+
+
+def _minimal_rotation(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``source`` onto unit vector ``target``."""
+    axis = np.cross(source, target)
+    cosine = float(np.dot(source, target))
+    if cosine < -1.0 + 1e-12:
+        # Opposite vectors: half a turn about any axis normal to them.
+        helper = np.eye(3)[int(np.argmin(np.abs(source)))]
+        axis = np.cross(source, helper)
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    cross = np.array([[0.0, -axis[2], axis[1]],
+                      [axis[2], 0.0, -axis[0]],
+                      [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + cross + cross @ cross / (1.0 + cosine)
+
+
+def _rest_corrections(offsets: np.ndarray, bvh_offsets: np.ndarray) -> np.ndarray:
+    """(16, 3, 3) per joint, the constant rotation ``Q_j`` from our rest frame to the BVH's.
+
+    ``Q_j`` takes the rest directions of joint j's children in our canonical skeleton onto
+    their directions in the BVH's rest pose: the minimal rotation for one child, the best-fit
+    (Wahba) rotation for several. A leaf takes its parent's correction.
+    """
+    corrections = np.empty((NUM_JOINTS, 3, 3))
+    for joint, parent in enumerate(PARENTS):
+        kids = [c for c, p in enumerate(PARENTS) if p == joint]
+        if not kids:
+            corrections[joint] = corrections[parent]
+            continue
+        ours = offsets[kids] / np.linalg.norm(offsets[kids], axis=1)[:, None]
+        theirs = bvh_offsets[kids] / np.linalg.norm(bvh_offsets[kids], axis=1)[:, None]
+        if len(kids) == 1:
+            corrections[joint] = _minimal_rotation(ours[0], theirs[0])
+        else:
+            corrections[joint] = best_fit_rotation(ours, theirs)
+    return corrections
 
 
 def _fit_local_rotations(skeleton: Skeleton, positions: np.ndarray,
@@ -768,7 +916,8 @@ def _fit_local_rotations(skeleton: Skeleton, positions: np.ndarray,
     Args:
         skeleton: our skeleton; its rest offsets are the source vectors.
         positions: (F, 16, 3) metres, world frame, the mapped joints' positions.
-        frames_axes: (F, 16, 3, 3) the mapped BVH joints' global frames in our world axes.
+        frames_axes: (F, 16, 3, 3) reference global frames in our world axes: the mapped BVH
+            joints' frames re-based on our rest pose, ``G_j @ Q_j``.
 
     Returns:
         (F, 16, 3, 3) local rotations (entry 0 global).
@@ -783,7 +932,7 @@ def _fit_local_rotations(skeleton: Skeleton, positions: np.ndarray,
         source = skeleton.offsets[kids] / np.linalg.norm(skeleton.offsets[kids], axis=1)[:, None]
         target = positions[:, kids] - positions[:, joint, None]
         target = target / np.linalg.norm(target, axis=-1, keepdims=True)
-        # The BVH frame axes: source the unit axes, target the columns of the BVH rotation.
+        # The reference frame axes: source the unit axes, target the columns of G_j @ Q_j.
         source = np.concatenate([source, np.eye(3)])
         target = np.concatenate([target, np.swapaxes(frames_axes[:, joint], -1, -2)], axis=1)
         weights = np.concatenate([np.ones(len(kids)), np.full(3, _FRAME_AXES_WEIGHT)])
