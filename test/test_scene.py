@@ -175,3 +175,30 @@ def test_bad_scene_configuration_is_rejected():
         SyntheticStereoScene(SceneConfig(bvh_path='/nonexistent/clip.bvh'))
     with pytest.raises(StereoMocapError, match='fps'):
         SyntheticStereoScene(SceneConfig(fps=0.0))
+
+
+@pytest.mark.parametrize('placement', ['in_place', 'across'])
+def test_bvh_clips_are_placed_in_front_of_the_rig(shared_data, placement):
+    from stereo_mocap.core.body.bvh import BvhMotion
+
+    path = shared_data / 'cmu_mocap_bvh' / '02_01_walk.bvh'
+    scene = SyntheticStereoScene(SceneConfig(bvh_path=str(path), duration_s=2.0,
+                                             bvh_placement=placement))
+    motion = BvhMotion.from_file(path)
+    pelvis = scene.clip.root_positions
+    first = scene.clip.joint_positions[0]
+    if placement == 'in_place':
+        assert np.allclose(pelvis[:, :2], 0.0, atol=1e-12)
+        left = first[J['l_hip']] - first[J['r_hip']]
+        assert left[1] > 0.9 * np.linalg.norm(left[:2])      # facing +x: left is +y
+    else:
+        assert np.ptp(pelvis[:, 1]) > 1.5 and np.ptp(pelvis[:, 0]) < 0.3
+    # Only a turn and a per-frame shift: the body's own geometry is the BVH's.
+    source = np.floor(np.arange(scene.num_frames) / 30.0 * motion.fps + 1e-9).astype(int)
+    for k in (0, scene.num_frames // 2, scene.num_frames - 1):
+        ours = scene.clip.joint_positions[k] - scene.clip.root_positions[k]
+        theirs = motion.joint_positions[source[k]] - motion.root_positions[source[k]]
+        assert np.allclose(np.linalg.norm(ours, axis=1), np.linalg.norm(theirs, axis=1),
+                           atol=1e-9)
+    depth = np.stack([scene.frame(k).truth.joints_left[:, 2] for k in (0, 30, 59)])
+    assert 2.0 < depth.min() and depth.max() < 4.0

@@ -36,6 +36,11 @@ class SceneConfig:
     Attributes:
         motion: procedural motion name (see ``MOTIONS``); ignored when ``bvh_path`` is set.
         bvh_path: a BVH file to play back instead (CMU MB or 3dsMax naming).
+        bvh_placement: how a BVH clip is put in front of the rig. ``'in_place'``: turned to
+            face the rig in its first frame, its horizontal travel removed (a treadmill), so
+            any clip stays 2.5-3.5 m away and starts in the pose automatic labelling expects.
+            ``'across'``: its travel turned to run across the view, centred on the origin
+            (a walk is then seen side-on).
         duration_s: clip length, s; None plays 10 s of a procedural motion or a whole BVH.
         fps: camera frame rate, frames per second.
         body_height_m: the person's height (procedural motions; a BVH brings its own).
@@ -52,6 +57,7 @@ class SceneConfig:
 
     motion: str = 'walk'
     bvh_path: str | None = None
+    bvh_placement: str = 'in_place'
     duration_s: float | None = None
     fps: float = 30.0
     body_height_m: float = 1.75
@@ -124,30 +130,37 @@ def rig_pose_in_world(distance_m: float, camera_height_m: float, baseline_m: flo
     return rotation, position
 
 
-def _place_bvh_clip(clip: MotionClip) -> MotionClip:
-    """Move a BVH clip into the scene: travel across the view, centred on the origin.
+BVH_PLACEMENTS = ('in_place', 'across')
 
-    A clip that travels more than 0.5 m is turned so its net travel runs along world y
-    (across the view, keeping the distance to the rig); one that stays put is turned to face
-    the rig in its first frame. Then its pelvis path is centred on the origin.
-    """
+
+def _initial_yaw_to_face_rig(clip: MotionClip) -> float:
+    """Yaw (rad) that turns the clip's first frame to face +x (the rig), from the hip line."""
+    first = clip.joint_positions[0]
+    left = first[JOINT_INDEX['l_hip']] - first[JOINT_INDEX['r_hip']]
+    forward = np.cross(left, [0.0, 0.0, 1.0])
+    return -float(np.arctan2(forward[1], forward[0]))
+
+
+def _place_bvh_clip(clip: MotionClip, placement: str) -> MotionClip:
+    """Move a BVH clip into the scene (see ``SceneConfig.bvh_placement``)."""
     root_xy = clip.root_positions[:, :2]
     travel = root_xy[-1] - root_xy[0]
-    if np.linalg.norm(travel) > 0.5:
+    if placement == 'across' and np.linalg.norm(travel) > 0.5:
         yaw = np.pi / 2.0 - np.arctan2(travel[1], travel[0])
     else:
-        first = clip.joint_positions[0]
-        left = first[JOINT_INDEX['l_hip']] - first[JOINT_INDEX['r_hip']]
-        forward = np.cross(left, [0.0, 0.0, 1.0])
-        yaw = -np.arctan2(forward[1], forward[0])
+        yaw = _initial_yaw_to_face_rig(clip)
     turn = axis_rotation('z', yaw)
     turned_xy = root_xy @ turn[:2, :2].T
-    shift = np.zeros(3)
-    shift[:2] = -0.5 * (turned_xy.min(axis=0) + turned_xy.max(axis=0))
+    shift = np.zeros((clip.num_frames, 3))
+    if placement == 'in_place':
+        # Every frame moved by the same horizontal offset as its pelvis: a treadmill.
+        shift[:, :2] = -turned_xy
+    else:
+        shift[:, :2] = -0.5 * (turned_xy.min(axis=0) + turned_xy.max(axis=0))
     rotations = clip.local_rotations.copy()
     rotations[:, 0] = turn @ rotations[:, 0]
     return MotionClip(clip.skeleton, clip.fps, clip.root_positions @ turn.T + shift, rotations,
-                      clip.joint_positions @ turn.T + shift)
+                      clip.joint_positions @ turn.T + shift[:, None, :])
 
 
 def _bvh_clip(path: str, fps: float, duration_s: float | None) -> MotionClip:
@@ -180,7 +193,11 @@ class SyntheticStereoScene:
         if config.bvh_path is not None:
             if not Path(config.bvh_path).is_file():
                 raise StereoMocapError(f'BVH file {config.bvh_path} does not exist')
-            self.clip = _place_bvh_clip(_bvh_clip(config.bvh_path, config.fps, config.duration_s))
+            if config.bvh_placement not in BVH_PLACEMENTS:
+                raise StereoMocapError(f'bvh_placement {config.bvh_placement!r} is not one of '
+                                       f'{", ".join(BVH_PLACEMENTS)}')
+            self.clip = _place_bvh_clip(
+                _bvh_clip(config.bvh_path, config.fps, config.duration_s), config.bvh_placement)
         else:
             if config.motion not in MOTIONS:
                 raise StereoMocapError(
