@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Keep DDS traffic on this machine unless the user already chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: demo test lint venv clean
+.PHONY: demo test lint venv clean bench-accuracy
 
 venv: $(STAMP)
 
@@ -27,3 +27,6 @@ test: $(STAMP) lint
 
 clean:
 	rm -rf $(VENV) build install log runs
+
+bench-accuracy: $(STAMP)
+	$(PY) -m stereo_mocap.cli.bench_accuracy $(ARGS)

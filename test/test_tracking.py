@@ -272,7 +272,9 @@ def test_hidden_markers_are_reacquired_from_predictions(turn):
             continue
         # While fully hidden it is not TRACKED (the hint keeps it PREDICTED).
         assert np.all(states[hidden[hidden > 0], joint] == PREDICTED)
-        back = np.flatnonzero((np.arange(len(turn)) > hidden[-1]) & (fraction[:, joint] > 0.5))
+        # Partly hidden blobs are refused on purpose (their centroids are biased), so a
+        # marker counts as back once it is fully in view.
+        back = np.flatnonzero((np.arange(len(turn)) > hidden[-1]) & (fraction[:, joint] > 0.95))
         if back.size == 0:
             continue
         events += 1

@@ -61,7 +61,12 @@ class DetectorConfig:
         max_area_px: most thresholded pixels of a marker (rejects lamps, reflections); a
             2.5 cm marker at 1 m covers about 490 px.
         min_roundness: smallest accepted ratio of the blob's minor to major second-moment
-            axis, 0-1 (1 for a disc, ~0.53 for a half disc, 0.2 for a 3 x 15 px bar).
+            axis, 0-1 (1 for a disc, ~0.53 for a half disc, 0.2 for a 3 x 15 px bar). The
+            default also refuses markers partly hidden by the body: their centroid is off by
+            1-3 px, which is 6-18 cm of depth at 3 m on a 0.3 m baseline, so such a view is
+            better treated as not seeing the marker. (Measured on the synthetic scene with
+            noise 5 and blur 1: fully visible markers have roundness >= 0.90 in 99 % of
+            cases; markers 70-90 % visible <= 0.88, with a median of 0.77.)
         pre_blur_sigma_px: Gaussian blur applied before thresholding only (not before the
             centroid), pixels; 0 for none. Helps segmentation at high noise.
         centroid_margin_px: the centroid window's radius beyond the blob's equivalent radius,
@@ -75,7 +80,7 @@ class DetectorConfig:
     local_window_px: int = 31
     min_area_px: float = 6.0
     max_area_px: float = 600.0
-    min_roundness: float = 0.5
+    min_roundness: float = 0.86
     pre_blur_sigma_px: float = 0.0
     centroid_margin_px: float = 2.5
 

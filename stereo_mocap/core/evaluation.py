@@ -1,0 +1,134 @@
+"""Run the in-process pipeline over a synthetic scene and score it against the ground truth.
+
+Shared by the accuracy benchmark and the tests, so both measure the same thing.
+"""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_mocap.core.metrics import (
+    NON_LEAF_JOINTS,
+    count_swaps,
+    position_errors_mm,
+    reacquisition_delays,
+    rotation_angle_errors_deg,
+    state_shares,
+)
+from stereo_mocap.core.pipeline import PipelineConfig, StereoPipeline
+from stereo_mocap.core.scene.synthetic import StereoFrame, SyntheticStereoScene
+from stereo_mocap.core.states import TrackState
+
+
+@dataclass(frozen=True)
+class SequenceRun:
+    """Estimates and ground truth of one run, frame by frame (F frames, world frame, metres).
+
+    Attributes:
+        truth_points: (F, 16, 3) true joint positions.
+        truth_rotations: (F, 16, 3, 3) true local rotations.
+        truth_visible: (F, 16) bool, marker visible in both views.
+        points: (F, 16, 3) estimated joint positions (NaN where LOST).
+        states: (F, 16) ``TrackState`` of the estimates.
+        rotations: (F, 16, 3, 3) estimated local rotations.
+        dof_positions: (F, D) estimated joint angles, radians.
+        seconds_per_frame: (F,) pipeline time per stereo pair (rendering excluded).
+        warnings: every warning the reconstruction raised, with its frame index.
+    """
+
+    truth_points: np.ndarray
+    truth_rotations: np.ndarray
+    truth_visible: np.ndarray
+    points: np.ndarray
+    states: np.ndarray
+    rotations: np.ndarray
+    dof_positions: np.ndarray
+    seconds_per_frame: np.ndarray
+    warnings: tuple[tuple[int, str], ...]
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Headline accuracy of one run.
+
+    Attributes:
+        mpjpe_mean_mm, mpjpe_p95_mm: joint position error over joint-frames with an estimate
+            (TRACKED or PREDICTED), millimetres.
+        angle_rmse_deg: RMS geodesic error of the local rotations of the non-leaf joints
+            (the pelvis orientation included), degrees, over frames where the joint and its
+            children have estimates.
+        tracked_pct, predicted_pct, lost_pct: shares of joint-frames per state.
+        swaps: left/right swap events.
+        reacquisition_mean_frames, reacquisition_max_frames: frames from a marker's
+            reappearance (in both views) to TRACKED; NaN when nothing reappeared.
+        reappearances: number of reappearance events.
+        ms_per_frame: mean pipeline time per stereo pair, milliseconds.
+    """
+
+    mpjpe_mean_mm: float
+    mpjpe_p95_mm: float
+    angle_rmse_deg: float
+    tracked_pct: float
+    predicted_pct: float
+    lost_pct: float
+    swaps: int
+    reacquisition_mean_frames: float
+    reacquisition_max_frames: float
+    reappearances: int
+    ms_per_frame: float
+
+
+def render_frames(scene: SyntheticStereoScene, frames=None) -> list[StereoFrame]:
+    """Render a scene's frames (all, or the given indices) once, to run several configs on."""
+    indices = range(scene.num_frames) if frames is None else frames
+    return [scene.frame(index) for index in indices]
+
+
+def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
+              frames: list[StereoFrame] | None = None) -> SequenceRun:
+    """Run a fresh pipeline over a scene (or over frames already rendered from it)."""
+    pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position), config,
+                              scene.skeleton)
+    truth_points, truth_rotations, truth_visible = [], [], []
+    points, states, rotations, dofs, seconds, warnings = [], [], [], [], [], []
+    for frame in (render_frames(scene) if frames is None else frames):
+        started = time.perf_counter()
+        result = pipeline.process(frame.truth.stamp_s, frame.left_image, frame.right_image)
+        seconds.append(time.perf_counter() - started)
+        truth_points.append(frame.truth.joints_world)
+        truth_rotations.append(frame.truth.local_rotations)
+        truth_visible.append(frame.truth.visible_left & frame.truth.visible_right)
+        points.append(result.reconstruction.points_world)
+        states.append(result.reconstruction.states)
+        rotations.append(result.pose.local_rotations)
+        dofs.append(result.pose.dof_positions)
+        warnings.extend((frame.truth.frame_index, text)
+                        for text in result.reconstruction.warnings)
+    return SequenceRun(np.stack(truth_points), np.stack(truth_rotations),
+                       np.stack(truth_visible), np.stack(points), np.stack(states),
+                       np.stack(rotations), np.stack(dofs), np.asarray(seconds),
+                       tuple(warnings))
+
+
+def score(run: SequenceRun) -> Scores:
+    """Score a run against its ground truth."""
+    errors = position_errors_mm(run.points, run.truth_points)
+    estimated = run.states != TrackState.LOST
+    joint_errors = errors[estimated & np.isfinite(errors)]
+    angle_errors = rotation_angle_errors_deg(run.rotations, run.truth_rotations)
+    non_leaf = list(NON_LEAF_JOINTS)
+    angles = angle_errors[:, non_leaf][estimated[:, non_leaf]]
+    shares = state_shares(run.states)
+    delays = reacquisition_delays(run.truth_visible, run.states)
+    nan = float('nan')
+    return Scores(
+        mpjpe_mean_mm=float(np.mean(joint_errors)) if joint_errors.size else nan,
+        mpjpe_p95_mm=float(np.percentile(joint_errors, 95)) if joint_errors.size else nan,
+        angle_rmse_deg=float(np.sqrt(np.mean(angles ** 2))) if angles.size else nan,
+        tracked_pct=shares.tracked, predicted_pct=shares.predicted, lost_pct=shares.lost,
+        swaps=count_swaps(np.where(estimated[..., None], run.points, np.nan), run.truth_points),
+        reacquisition_mean_frames=float(delays.mean()) if delays.size else nan,
+        reacquisition_max_frames=float(delays.max()) if delays.size else nan,
+        reappearances=int(delays.size),
+        ms_per_frame=1000.0 * float(np.mean(run.seconds_per_frame)))
