@@ -55,3 +55,24 @@ def test_reacquisition_delays_and_state_shares():
     shares = state_shares(states)
     assert shares.tracked == pytest.approx(100.0 * 124 / 128)
     assert shares.predicted == pytest.approx(100.0 * 4 / 128) and shares.lost == 0.0
+
+
+def test_observable_rotation_errors_ignore_unobservable_twist():
+    from stereo_mocap.core.body.skeleton import Skeleton
+    from stereo_mocap.core.metrics import observable_rotation_errors_deg
+
+    skeleton = Skeleton.from_height()
+    truth = np.broadcast_to(np.eye(3), (2, 16, 3, 3)).copy()
+    truth[1, J['l_elbow']] = axis_rotation('z', np.radians(-40.0))    # bent elbow in frame 1
+    estimated = truth.copy()
+    twist = axis_rotation('y', np.radians(25.0))                      # about the upper arm
+    estimated[:, J['l_shoulder']] = estimated[:, J['l_shoulder']] @ twist
+    estimated[:, J['neck']] = axis_rotation('z', np.radians(15.0))    # about the neck axis
+    errors = observable_rotation_errors_deg(estimated, truth, skeleton)
+    assert errors[0, J['l_shoulder']] == pytest.approx(0.0, abs=1e-6)   # straight: invisible
+    assert errors[1, J['l_shoulder']] == pytest.approx(25.0)            # bent: counts
+    assert errors[:, J['neck']] == pytest.approx([0.0, 0.0], abs=1e-6)
+    swing = estimated.copy()
+    swing[0, J['l_shoulder']] = axis_rotation('x', np.radians(30.0))    # raises the arm
+    assert observable_rotation_errors_deg(swing, truth, skeleton)[0, J['l_shoulder']] \
+        == pytest.approx(30.0)

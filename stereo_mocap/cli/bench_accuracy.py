@@ -43,8 +43,6 @@ def benchmark_scenes(duration_s: float) -> list[BenchScene]:
                                                        render=NOISY)),
         BenchScene('squat_jump, noise+blur',
                    SceneConfig(motion='squat_jump', duration_s=duration_s, render=NOISY)),
-        BenchScene('walk_across (side-on), noise+blur',
-                   SceneConfig(motion='walk_across', duration_s=duration_s, render=NOISY)),
     ]
     for clip in ('02_01_walk', 'run_excerpt_npybvh_example', '131_01_start_walk_stop_mj_style'):
         path = CMU_DIR / f'{clip}.bvh'

@@ -8,12 +8,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.metrics import (
     NON_LEAF_JOINTS,
     count_swaps,
+    observable_rotation_errors_deg,
     position_errors_mm,
     reacquisition_delays,
-    rotation_angle_errors_deg,
     state_shares,
 )
 from stereo_mocap.core.pipeline import PipelineConfig, StereoPipeline
@@ -35,6 +36,7 @@ class SequenceRun:
         dof_positions: (F, D) estimated joint angles, radians.
         seconds_per_frame: (F,) pipeline time per stereo pair (rendering excluded).
         warnings: every warning the reconstruction raised, with its frame index.
+        skeleton: the true skeleton (for the observable-rotation metric).
     """
 
     truth_points: np.ndarray
@@ -46,6 +48,7 @@ class SequenceRun:
     dof_positions: np.ndarray
     seconds_per_frame: np.ndarray
     warnings: tuple[tuple[int, str], ...]
+    skeleton: Skeleton
 
 
 @dataclass(frozen=True)
@@ -55,9 +58,10 @@ class Scores:
     Attributes:
         mpjpe_mean_mm, mpjpe_p95_mm: joint position error over joint-frames with an estimate
             (TRACKED or PREDICTED), millimetres.
-        angle_rmse_deg: RMS geodesic error of the local rotations of the non-leaf joints
-            (the pelvis orientation included), degrees, over frames where the joint and its
-            children have estimates.
+        angle_rmse_deg: RMS error of the local rotations of the non-leaf joints (the pelvis
+            orientation included), degrees, over joint-frames with an estimate; a twist that
+            point markers cannot observe (about a straight limb, or the neck) is left out
+            (``metrics.observable_rotation_errors_deg``).
         tracked_pct, predicted_pct, lost_pct: shares of joint-frames per state.
         swaps: left/right swap events.
         reacquisition_mean_frames, reacquisition_max_frames: frames from a marker's
@@ -108,7 +112,7 @@ def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
     return SequenceRun(np.stack(truth_points), np.stack(truth_rotations),
                        np.stack(truth_visible), np.stack(points), np.stack(states),
                        np.stack(rotations), np.stack(dofs), np.asarray(seconds),
-                       tuple(warnings))
+                       tuple(warnings), scene.skeleton)
 
 
 def score(run: SequenceRun) -> Scores:
@@ -116,7 +120,8 @@ def score(run: SequenceRun) -> Scores:
     errors = position_errors_mm(run.points, run.truth_points)
     estimated = run.states != TrackState.LOST
     joint_errors = errors[estimated & np.isfinite(errors)]
-    angle_errors = rotation_angle_errors_deg(run.rotations, run.truth_rotations)
+    angle_errors = observable_rotation_errors_deg(run.rotations, run.truth_rotations,
+                                                  run.skeleton)
     non_leaf = list(NON_LEAF_JOINTS)
     angles = angle_errors[:, non_leaf][estimated[:, non_leaf]]
     shares = state_shares(run.states)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stereo_mocap.core.body.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, SEGMENTS, Skeleton
 from stereo_mocap.core.states import TrackState
 
 # Joints whose rotation moves a child: the ones a joint angle is defined for.
@@ -40,6 +40,62 @@ def rotation_angle_errors_deg(estimated: np.ndarray, truth: np.ndarray) -> np.nd
     relative = np.swapaxes(np.asarray(truth), -1, -2) @ np.asarray(estimated)
     cosine = (np.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+
+
+def swing_angle_errors_deg(estimated: np.ndarray, truth: np.ndarray,
+                           directions: np.ndarray) -> np.ndarray:
+    """(F, 16) angle between where estimated and true rotations send a direction, degrees.
+
+    This is the error of a rotation without its twist about ``directions``: what markers can
+    observe of a joint whose only child lies on that axis (a straight limb, the neck).
+
+    Args:
+        estimated: (F, 16, 3, 3) rotation matrices.
+        truth: (F, 16, 3, 3) rotation matrices.
+        directions: (16, 3) unit vectors in each joint's own frame (e.g. its child's rest
+            direction).
+    """
+    a = np.einsum('fjik,jk->fji', np.asarray(estimated), directions)
+    b = np.einsum('fjik,jk->fji', np.asarray(truth), directions)
+    cosine = np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+
+
+def observable_rotation_errors_deg(estimated: np.ndarray, truth: np.ndarray,
+                                   skeleton: Skeleton,
+                                   min_bend_rad: float = np.radians(10.0)) -> np.ndarray:
+    """(F, 16) local rotation errors, degrees, counting only what the markers can observe.
+
+    A single-child joint's twist about its child segment is invisible to point markers
+    unless the next segment bends out of line: then the full (geodesic) error counts.
+    Otherwise, for the neck always (the head is one marker) and for a shoulder or hip whose
+    true elbow or knee bend is below ``min_bend_rad``, only the swing of the child segment
+    counts. Multi-child joints (pelvis, chest) and hinges count in full.
+
+    Args:
+        estimated: (F, 16, 3, 3) estimated local rotations.
+        truth: (F, 16, 3, 3) true local rotations.
+        skeleton: the true skeleton (its rest offsets give each joint's child direction).
+        min_bend_rad: the bend below which a limb counts as straight.
+    """
+    errors = rotation_angle_errors_deg(estimated, truth)
+    children = {parent: [c for p, c in SEGMENTS if p == parent] for parent, _ in SEGMENTS}
+    directions = np.zeros((len(JOINT_NAMES), 3))
+    for joint, kids in children.items():
+        if len(kids) == 1:
+            offset = skeleton.offsets[kids[0]]
+            directions[joint] = offset / np.linalg.norm(offset)
+    swing = swing_angle_errors_deg(estimated, truth, np.where(
+        np.linalg.norm(directions, axis=1, keepdims=True) > 0, directions, [[1.0, 0, 0]]))
+    neck = JOINT_INDEX['neck']
+    errors[:, neck] = swing[:, neck]
+    for limb_root, hinge in (('r_shoulder', 'r_elbow'), ('l_shoulder', 'l_elbow'),
+                             ('r_hip', 'r_knee'), ('l_hip', 'l_knee')):
+        root = JOINT_INDEX[limb_root]
+        hinge_trace = np.trace(truth[:, JOINT_INDEX[hinge]], axis1=-2, axis2=-1)
+        straight = np.arccos(np.clip((hinge_trace - 1.0) / 2.0, -1.0, 1.0)) < min_bend_rad
+        errors[straight, root] = swing[straight, root]
+    return errors
 
 
 def count_swaps(estimated: np.ndarray, truth: np.ndarray) -> int:

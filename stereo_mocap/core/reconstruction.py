@@ -70,8 +70,12 @@ class ReconstructionConfig:
         max_extrapolation_s: how long a hidden joint keeps moving with its last velocity
             relative to the pelvis before its predicted pose is held, seconds.
         predicted_timeout_s: a prediction older than this becomes LOST, seconds.
+        stale_after_s: the re-acquisition radius grows with the time a joint has been
+            unmeasured, doubling after this many seconds.
         search_radius_px: how far from its predicted position a joint's partner blob may be
             found along the epipolar line, pixels.
+        body_depth_m: how far in depth (along the left optical axis) a marker may lie from
+            the body's median depth, metres; wrong left/right pairings land farther.
         min_depth_m, max_depth_m: accepted depth range of triangulated points, metres.
         reinitialise_below: re-initialise when fewer joints than this are TRACKED ...
         reinitialise_after_frames: ... for this many consecutive frames.
@@ -89,9 +93,11 @@ class ReconstructionConfig:
     max_jump_m: float = 0.08
     reacquire_radius_m: float = 0.3
     predictor: str = 'kalman'
-    max_extrapolation_s: float = 0.1
+    max_extrapolation_s: float = 0.05
     predicted_timeout_s: float = 1.0
+    stale_after_s: float = 0.3
     search_radius_px: float = 20.0
+    body_depth_m: float = 0.6
     min_depth_m: float = 0.5
     max_depth_m: float = 15.0
     reinitialise_below: int = 6
@@ -104,7 +110,8 @@ class ReconstructionConfig:
         positive = ('epipolar_tolerance_px', 'max_reprojection_px', 'bone_tolerance',
                     'torso_bone_tolerance',
                     'max_jump_m', 'reacquire_radius_m', 'max_extrapolation_s',
-                    'predicted_timeout_s', 'search_radius_px', 'min_depth_m',
+                    'predicted_timeout_s', 'stale_after_s', 'search_radius_px', 'body_depth_m',
+                    'min_depth_m',
                     'calibration_warning_factor')
         for name in positive:
             value = getattr(self, name)
@@ -199,6 +206,7 @@ class StereoReconstructor:
         self._last_points = np.full((NUM_JOINTS, 3), np.nan)   # world, last measured
         self._previous_estimate = np.full((NUM_JOINTS, 3), np.nan)   # world, last frame
         self._residual_history: list[float] = []
+        self._tolerances = self._bone_tolerances
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -307,7 +315,7 @@ class StereoReconstructor:
 
     def _track(self, stamp_s, left, right, warnings) -> ReconstructionResult:
         config = self.config
-        lengths = self._bones.lengths
+        lengths, self._tolerances = self._lengths_and_tolerances()
         age = (self._predictor.time_since_measured(stamp_s) if self._predictor is not None
                else np.full(NUM_JOINTS, np.inf))
         interval = self._frame_interval or (1.0 / 30.0)
@@ -342,7 +350,7 @@ class StereoReconstructor:
         gate = np.where(age <= 2.5 * interval, config.max_jump_m, config.reacquire_radius_m)
         gate[~np.all(np.isfinite(expected), axis=1)] = np.inf
         expected_px = self.rig.project(expected)
-        reappearing = _ReappearingMarkers(self, left.blobs, right.blobs)
+        reappearing = _ReappearingMarkers(self, left.blobs, right.blobs, points)
 
         # Parents come before children in JOINT_NAMES, so one pass validates the tree.
         for j in range(NUM_JOINTS):
@@ -385,7 +393,7 @@ class StereoReconstructor:
                         else:
                             left_pixels[j], label_left[j] = other_px, True
                         continue
-            found = reappearing.claim(j, points, states, expected, lengths)
+            found = reappearing.claim(j, points, states, expected, lengths, age[j])
             if found is not None:
                 points[j], reprojection[j], residual[j], left_px, right_px = found
                 states[j] = TrackState.TRACKED
@@ -464,10 +472,15 @@ class StereoReconstructor:
         if len(candidates) == 0:
             return np.zeros((0, 2), dtype=int)
         median_depth = float(np.median(candidates.depth_m))
+        depth_offset = np.abs(candidates.depth_m - median_depth)
+        # A wrong pairing of two markers on one image row lands far in front of or behind
+        # the person: outside the body's depth it is no candidate at all.
+        near = depth_offset <= config.body_depth_m
         cost = np.full((left_blobs.shape[0], right_blobs.shape[0]), 1e6)
         pair_cost = (candidates.residual_px / config.epipolar_tolerance_px
-                     + np.abs(candidates.depth_m - median_depth) / 0.5)
-        np.minimum.at(cost, (candidates.left_index, candidates.right_index), pair_cost)
+                     + depth_offset / 0.5)
+        np.minimum.at(cost, (candidates.left_index[near], candidates.right_index[near]),
+                      pair_cost[near])
         rows, cols = linear_sum_assignment(cost)
         keep = cost[rows, cols] < 1e6
         return np.stack([rows[keep], cols[keep]], axis=1)
@@ -477,6 +490,23 @@ class StereoReconstructor:
             return np.full((NUM_JOINTS, 3), np.nan)
         return self._predictor.predict(stamp_s)
 
+    def _lengths_and_tolerances(self) -> tuple[np.ndarray, np.ndarray]:
+        """(16,) bone lengths (m) and relative tolerances to check this frame against.
+
+        Measured lengths where this person's are known; before that, the prior skeleton's,
+        with a tolerance three times as wide (capped at 35 %), so a joint that was missing
+        at initialisation can still be found at roughly the right distance from its parent.
+        """
+        measured = self._bones.lengths
+        known = np.isfinite(measured)
+        if np.all(known[1:]):
+            return measured, self._bone_tolerances
+        fallback = self._bones.skeleton(self._prior).bone_lengths
+        lengths = np.where(known, measured, fallback)
+        tolerances = np.where(known, self._bone_tolerances,
+                              np.minimum(3.0 * self._bone_tolerances, 0.35))
+        return lengths, tolerances
+
     def _reject_inconsistent_bones(self, points, states, lengths) -> None:
         """Reject measured joints whose bones to measured neighbours have the wrong length.
 
@@ -485,7 +515,7 @@ class StereoReconstructor:
         ones) is rejected until every bone between measured joints is right. Rejected joints
         are LOST here and may be measured again later in the frame.
         """
-        tolerances = self._bone_tolerances
+        tolerances = self._tolerances
         while True:
             tracked = states == TrackState.TRACKED
             score = np.zeros(NUM_JOINTS)
@@ -518,7 +548,7 @@ class StereoReconstructor:
         """
         parent = PARENTS[j]
         if parent >= 0 and np.isfinite(lengths[j]) and np.all(np.isfinite(points[parent])):
-            tolerance = self._bone_tolerances[j]
+            tolerance = self._tolerances[j]
             if states[parent] != TrackState.TRACKED:
                 tolerance *= 2.0
             length = np.linalg.norm(points[j] - points[parent])
@@ -559,10 +589,12 @@ class StereoReconstructor:
 
     def _complete_from_parent(self, j, seen_left, seen_right, left, right, points, states,
                               expected, lengths):
-        """Place a joint seen in one view on its ray at its bone length from the parent."""
+        """Place a joint seen in one view on its ray at its bone length from its parent."""
         parent = PARENTS[j]
-        if (parent < 0 or seen_left == seen_right or states[parent] != TrackState.TRACKED
-                or not np.isfinite(lengths[j])):
+        # A predicted parent will do too: the joint stays exact in the view that sees it,
+        # and only its depth inherits the parent's error.
+        if (parent < 0 or seen_left == seen_right or states[parent] == TrackState.LOST
+                or not np.all(np.isfinite(points[parent])) or not np.isfinite(lengths[j])):
             return None
         view, observation = ('left', left) if seen_left else ('right', right)
         prefer = expected[j] if np.all(np.isfinite(expected[j])) else None
@@ -647,11 +679,13 @@ class _ReappearingMarkers:
     at its bone length from its parent and nearest where it is expected.
     """
 
-    def __init__(self, reconstructor: 'StereoReconstructor', left_blobs, right_blobs):
+    def __init__(self, reconstructor: 'StereoReconstructor', left_blobs, right_blobs,
+                 body_points):
         self._used_left: set[int] = set()
         self._used_right: set[int] = set()
         self._points = np.zeros((0, 3))
         self._config = reconstructor.config
+        self._tolerances = reconstructor._tolerances
         if left_blobs.shape[0] == 0 or right_blobs.shape[0] == 0:
             return
         config = reconstructor.config
@@ -663,6 +697,11 @@ class _ReappearingMarkers:
         tri = triangulate(reconstructor.rig, left_blobs[pairs.left_index],
                           right_blobs[pairs.right_index])
         good = tri.valid & (tri.reprojection_error_px <= config.max_reprojection_px)
+        body = body_points[np.all(np.isfinite(body_points), axis=1)]
+        if body.shape[0]:
+            # Wrong pairings of two blobs on one image row land far off the body's depth.
+            with np.errstate(invalid='ignore'):
+                good &= np.abs(tri.points[:, 2] - np.median(body[:, 2])) <= config.body_depth_m
         self._points = tri.points[good]
         self._errors = tri.reprojection_error_px[good]
         self._residuals = tri.epipolar_residual_px[good]
@@ -671,7 +710,7 @@ class _ReappearingMarkers:
         self._left_px = left_blobs[self._left_index]
         self._right_px = right_blobs[self._right_index]
 
-    def claim(self, j, points, states, expected, lengths):
+    def claim(self, j, points, states, expected, lengths, age_s: float):
         """The best candidate for joint j, or None; a claimed blob pair is not offered again.
 
         Returns:
@@ -692,14 +731,25 @@ class _ReappearingMarkers:
         if has_bone:
             bone = np.linalg.norm(self._points - points[parent], axis=1)
             deviation = np.abs(bone - lengths[j]) / lengths[j]
-            ok &= deviation <= self._config.bone_tolerance
+            ok &= deviation <= self._tolerances[j]
             cost += deviation
+        on_bone = ok.copy()
         if has_prediction:
-            radius = self._config.reacquire_radius_m
+            # The longer a joint is unseen, the farther it may have gone from its
+            # expectation (a limb swings on while the prediction holds it).
+            radius = self._config.reacquire_radius_m * min(
+                1.0 + age_s / self._config.stale_after_s, 2.0)
             distance = np.linalg.norm(self._points - expected[j], axis=1)
             ok &= distance <= radius
             cost += distance / radius
-        elif np.count_nonzero(ok) != 1:
+        lost = age_s > self._config.predicted_timeout_s
+        if not np.any(ok) and lost and has_bone and np.count_nonzero(on_bone) == 1:
+            # A LOST joint's expectation may be far off (a fast limb lost for a while): a
+            # single candidate at the right distance from the measured parent is taken all
+            # the same. (Not for a joint hidden briefly: there a lone candidate is more
+            # likely a wrong left/right pairing of two other blobs on one image row.)
+            ok = on_bone
+        elif not has_prediction and np.count_nonzero(ok) != 1:
             return None   # on the bone sphere alone, only an unambiguous candidate will do
         if not np.any(ok):
             return None
