@@ -53,7 +53,9 @@ def benchmark_scenes(duration_s: float) -> list[BenchScene]:
 
 VARIANTS = {
     'method': lambda c: c,
-    'maxLevel=0': lambda c: replace(c, tracker=replace(c.tracker, pyramid_levels=1)),
+    # Plain single-level LK: no pyramid, and no constant-velocity start guess either.
+    'maxLevel=0': lambda c: replace(c, tracker=replace(c.tracker, pyramid_levels=1,
+                                                       predict_motion=False)),
     'no prediction': lambda c: replace(
         c, reconstruction=replace(c.reconstruction, predictor='none')),
 }
@@ -120,8 +122,9 @@ def main(argv=None) -> int:
         'Noise+blur: Gaussian pixel noise sigma 5 grey levels and blur sigma 1 px. MPJPE is '
         'over joint-frames with an estimate (TRACKED or PREDICTED); angle RMSE is the '
         'geodesic error of the local rotations of the non-leaf joints (pelvis orientation '
-        'included). Re-acquisition: frames from a marker reappearing in both views to '
-        'TRACKED. Baselines: single-level LK (`maxLevel=0`) and no occlusion prediction.',
+        'included). Re-acquisition: frames from a marker being fully visible in both '
+        'views again to TRACKED. Baselines: plain single-level LK (`maxLevel=0`, no '
+        'constant-velocity start guess) and no occlusion prediction.',
         '',
         *rows,
         '',

@@ -21,6 +21,10 @@ from stereo_mocap.core.pipeline import PipelineConfig, StereoPipeline
 from stereo_mocap.core.scene.synthetic import StereoFrame, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
 
+# A marker counts as (re)appeared once this share of its blob is seen in both views: the
+# detector refuses partly hidden blobs on purpose (their centroids are biased).
+FULLY_VISIBLE = 0.95
+
 
 @dataclass(frozen=True)
 class SequenceRun:
@@ -29,7 +33,7 @@ class SequenceRun:
     Attributes:
         truth_points: (F, 16, 3) true joint positions.
         truth_rotations: (F, 16, 3, 3) true local rotations.
-        truth_visible: (F, 16) bool, marker visible in both views.
+        truth_visible: (F, 16) bool, marker fully visible in both views (``FULLY_VISIBLE``).
         points: (F, 16, 3) estimated joint positions (NaN where LOST).
         states: (F, 16) ``TrackState`` of the estimates.
         rotations: (F, 16, 3, 3) estimated local rotations.
@@ -65,7 +69,8 @@ class Scores:
         tracked_pct, predicted_pct, lost_pct: shares of joint-frames per state.
         swaps: left/right swap events.
         reacquisition_mean_frames, reacquisition_max_frames: frames from a marker's
-            reappearance (in both views) to TRACKED; NaN when nothing reappeared.
+            reappearance (fully visible in both views again) to TRACKED; NaN when nothing
+            reappeared.
         reappearances: number of reappearance events.
         ms_per_frame: mean pipeline time per stereo pair, milliseconds.
     """
@@ -102,7 +107,8 @@ def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
         seconds.append(time.perf_counter() - started)
         truth_points.append(frame.truth.joints_world)
         truth_rotations.append(frame.truth.local_rotations)
-        truth_visible.append(frame.truth.visible_left & frame.truth.visible_right)
+        truth_visible.append((frame.truth.visible_fraction_left >= FULLY_VISIBLE)
+                             & (frame.truth.visible_fraction_right >= FULLY_VISIBLE))
         points.append(result.reconstruction.points_world)
         states.append(result.reconstruction.states)
         rotations.append(result.pose.local_rotations)
