@@ -38,6 +38,7 @@ setup(
     entry_points={
         'console_scripts': [
             'demo = stereo_mocap.cli.demo:main',
+            'generate_urdf = stereo_mocap.core.body.urdf:main',
         ],
     },
 )

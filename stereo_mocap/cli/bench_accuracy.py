@@ -58,6 +58,10 @@ VARIANTS = {
                                                        predict_motion=False)),
     'no prediction': lambda c: replace(
         c, reconstruction=replace(c.reconstruction, predictor='none')),
+    # Both: the 2D tracker has neither the pyramid nor motion-compensated hints to lean on.
+    'maxLevel=0, no prediction': lambda c: replace(
+        c, tracker=replace(c.tracker, pyramid_levels=1, predict_motion=False),
+        reconstruction=replace(c.reconstruction, predictor='none')),
 }
 
 
@@ -124,7 +128,7 @@ def main(argv=None) -> int:
         'geodesic error of the local rotations of the non-leaf joints (pelvis orientation '
         'included). Re-acquisition: frames from a marker being fully visible in both '
         'views again to TRACKED. Baselines: plain single-level LK (`maxLevel=0`, no '
-        'constant-velocity start guess) and no occlusion prediction.',
+        'constant-velocity start guess), no occlusion prediction, and both together.',
         '',
         *rows,
         '',
