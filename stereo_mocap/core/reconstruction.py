@@ -42,6 +42,10 @@ from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 from stereo_mocap.core.tracking.prediction import make_predictor
 
 PREDICTOR_CHOICES = ('kalman', 'weighted', 'none')
+# Within this many seconds of losing track, a re-initialisation may not turn the person by
+# more than this from the last tracked heading (after that, they may really have turned).
+_MAX_RELABEL_TURN_DEG = 60.0
+_RELABEL_MEMORY_S = 1.5
 # A view whose marker is this far (pixels) from where the joint is expected is wrong.
 _VIEW_DISAGREEMENT_PX = 8.0
 # The nearly rigid core of the body, onto which predictions are aligned every frame.
@@ -61,8 +65,7 @@ class ReconstructionConfig:
         torso_bone_tolerance: the same for the torso segments (pelvis-chest-neck-head,
             pelvis-hips, chest-shoulders), which a real spine bends and stretches.
         max_jump_m: largest accepted distance between a measurement and where the joint is
-            expected, for a joint measured in the last two frames, metres (rejects swaps and
-            wrong pairings).
+            expected, metres (rejects swaps and wrong pairings).
         reacquire_radius_m: how far from where it is expected a joint that was hidden for
             longer may be measured again, metres.
         predictor: 'kalman', 'weighted' (the paper's) or 'none' (no prediction: a joint
@@ -90,7 +93,7 @@ class ReconstructionConfig:
     max_reprojection_px: float = 2.0
     bone_tolerance: float = 0.08
     torso_bone_tolerance: float = 0.2
-    max_jump_m: float = 0.08
+    max_jump_m: float = 0.3
     reacquire_radius_m: float = 0.3
     predictor: str = 'kalman'
     max_extrapolation_s: float = 0.05
@@ -207,6 +210,7 @@ class StereoReconstructor:
         self._previous_estimate = np.full((NUM_JOINTS, 3), np.nan)   # world, last frame
         self._residual_history: list[float] = []
         self._tolerances = self._bone_tolerances
+        self._last_tracked_stamp = None
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -292,7 +296,17 @@ class StereoReconstructor:
             candidates = self.to_world(tri.points[good])
             labelling = label_candidates(candidates, self._facing_direction(),
                                          skeleton=self._prior)
-            if not labelling.ok:
+            turned = self._heading_change_deg(labelling.heading_rad)
+            recently = (self._last_tracked_stamp is not None
+                        and stamp_s - self._last_tracked_stamp <= _RELABEL_MEMORY_S)
+            if labelling.ok and recently and turned > _MAX_RELABEL_TURN_DEG:
+                # A person seen from behind looks like one facing the rig, mirrored: after
+                # tracking is lost, a labelling that turns the body around is a mirror image.
+                warnings.append(
+                    f're-initialisation refused: it would turn the person by {turned:.0f} deg '
+                    f'from the last tracked heading (a mirrored labelling); waiting for the '
+                    f'person to face the cameras again')
+            elif not labelling.ok:
                 warnings.append('cannot initialise: ' + '; '.join(labelling.problems))
             else:
                 assigned = labelling.candidate_index >= 0
@@ -318,7 +332,6 @@ class StereoReconstructor:
         lengths, self._tolerances = self._lengths_and_tolerances()
         age = (self._predictor.time_since_measured(stamp_s) if self._predictor is not None
                else np.full(NUM_JOINTS, np.inf))
-        interval = self._frame_interval or (1.0 / 30.0)
 
         points = np.full((NUM_JOINTS, 3), np.nan)
         states = np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8)
@@ -343,11 +356,10 @@ class StereoReconstructor:
             reprojection[rows[ok]] = tri.reprojection_error_px[ok]
             states[rows[ok]] = TrackState.TRACKED
 
-        self._reject_inconsistent_bones(points, states, lengths)
-        expected = self._expected_positions(stamp_s, points, states, age)
-        # A joint measured a frame ago is expected within a few centimetres; an older
-        # expectation only within the re-acquisition radius.
-        gate = np.where(age <= 2.5 * interval, config.max_jump_m, config.reacquire_radius_m)
+        reference = self._reference_positions()
+        self._reject_inconsistent_bones(points, states, lengths, reference)
+        expected = self._expected_positions(reference, points, states)
+        gate = np.full(NUM_JOINTS, config.max_jump_m)
         gate[~np.all(np.isfinite(expected), axis=1)] = np.inf
         expected_px = self.rig.project(expected)
         reappearing = _ReappearingMarkers(self, left.blobs, right.blobs, points)
@@ -412,6 +424,8 @@ class StereoReconstructor:
         tracked_count = int(np.count_nonzero(states == TrackState.TRACKED))
         self._weak_frames = (self._weak_frames + 1
                              if tracked_count < config.reinitialise_below else 0)
+        if tracked_count >= config.reinitialise_below:
+            self._last_tracked_stamp = stamp_s
         if self._weak_frames >= config.reinitialise_after_frames:
             warnings.append(f'only {tracked_count} joints tracked for {self._weak_frames} '
                             f'frames: re-initialising from the blobs')
@@ -424,25 +438,24 @@ class StereoReconstructor:
         return self._result(stamp_s, points, states, reprojection, residual, hints_left,
                             hints_right, warnings)
 
-    def _expected_positions(self, stamp_s, points, states, age) -> np.ndarray:
+    def _reference_positions(self) -> np.ndarray:
+        """(16, 3) every joint's last estimate (measured or predicted), left frame; NaN if never.
+
+        This, moved rigidly onto the torso measured in the new frame, is where a joint is
+        expected. (Extrapolating each joint's own velocity instead was measured to do worse:
+        on the 10 s turn it lost track of twice as many joint-frames, because a limb that
+        passes behind the body does not keep its velocity, while it does turn with the body.)
+        """
+        return self.to_left(self._previous_estimate)
+
+    def _expected_positions(self, reference, points, states) -> np.ndarray:
         """(16, 3) where each joint should be now, left optical frame (NaN if never seen).
 
-        A joint measured in the last frames is expected where the predictor extrapolates it;
-        one hidden for longer, where it was last estimated, carried along with the torso
-        (a hidden arm turns with a turning body). Both references are moved rigidly onto the
-        torso joints measured in this frame, so expectations follow the body even when an
-        extrapolation drifted.
+        The reference pose (``_reference_positions``) moved rigidly onto the torso joints
+        measured in this frame, so expectations follow the body even when an extrapolation
+        drifted, and a hidden arm turns with a turning body.
         """
-        interval = self._frame_interval or (1.0 / 30.0)
-        carried = self.to_left(self._previous_estimate)
-        if self._predictor is not None:
-            predicted = self.to_left(self._predictor.predict(stamp_s))
-        else:
-            predicted = carried
-        recent = (age <= 2.5 * interval) & np.all(np.isfinite(predicted), axis=1)
-        expected = np.where(recent[:, None], _aligned_to_torso(predicted, points, states),
-                            _aligned_to_torso(carried, points, states))
-        return expected
+        return _aligned_to_torso(reference, points, states)
 
     # -- pieces -------------------------------------------------------------------------------
 
@@ -455,6 +468,16 @@ class StereoReconstructor:
             raise StereoMocapError('the left camera looks straight up or down: set '
                                    'world_from_left so the rig looks across the room')
         return forward / norm
+
+    def _heading_change_deg(self, heading_rad: float) -> float:
+        """Angle (deg) between a heading and the last tracked one (0 before any tracking)."""
+        hips = self._last_points[[JOINT_INDEX['l_hip'], JOINT_INDEX['r_hip']]]
+        if not np.all(np.isfinite(hips)) or not np.isfinite(heading_rad):
+            return 0.0
+        left = hips[0] - hips[1]
+        forward = np.cross(left, [0.0, 0.0, 1.0])
+        last = np.arctan2(forward[1], forward[0])
+        return float(np.degrees(abs(np.angle(np.exp(1j * (heading_rad - last))))))
 
     def _one_to_one_pairs(self, left_blobs: np.ndarray, right_blobs: np.ndarray) -> np.ndarray:
         """(K, 2) left/right blob indices paired one-to-one under the epipolar constraint.
@@ -507,14 +530,18 @@ class StereoReconstructor:
                               np.minimum(3.0 * self._bone_tolerances, 0.35))
         return lengths, tolerances
 
-    def _reject_inconsistent_bones(self, points, states, lengths) -> None:
+    def _reject_inconsistent_bones(self, points, states, lengths, reference) -> None:
         """Reject measured joints whose bones to measured neighbours have the wrong length.
 
         A wrong measurement spoils every bone it ends; a right one only the bone shared with a
         wrong neighbour. So, repeatedly, the joint with the most wrong bones (net of right
-        ones) is rejected until every bone between measured joints is right. Rejected joints
-        are LOST here and may be measured again later in the frame.
+        ones) is rejected until every bone between measured joints is right; between equals,
+        the one farther from where it was expected (a wrong limb chain agrees with itself, not
+        with its history). Rejected joints are LOST here and may be measured again later in
+        the frame.
         """
+        surprise = np.linalg.norm(points - reference, axis=1)
+        surprise[~np.isfinite(surprise)] = 0.0
         tolerances = self._tolerances
         while True:
             tracked = states == TrackState.TRACKED
@@ -533,9 +560,8 @@ class StereoReconstructor:
             candidates = np.flatnonzero(tracked & (worst_deviation > 1.0))
             if candidates.size == 0:
                 return
-            # Most wrong bones first; a leaf (one bone, no right one to outvote it) before the
-            # joint that has another, right bone.
-            worst = candidates[np.lexsort((-worst_deviation[candidates], -score[candidates]))[0]]
+            # Most wrong bones first (net of right ones), then the more surprising joint.
+            worst = candidates[np.lexsort((-surprise[candidates], -score[candidates]))[0]]
             states[worst] = TrackState.LOST
             points[worst] = np.nan
 
@@ -774,8 +800,9 @@ def _aligned_to_torso(reference: np.ndarray, points: np.ndarray,
         ones (a fit is retried without anchors that disagree by more than 5 cm); translated
         only with fewer than three anchors; unchanged with none.
     """
-    anchors = np.array([j for j in _TORSO if states[j] == TrackState.TRACKED
-                        and np.all(np.isfinite(reference[j]))], dtype=int)
+    usable = (states == TrackState.TRACKED) & np.all(np.isfinite(reference), axis=1)
+    anchors = np.array([j for j in _TORSO if usable[j]], dtype=int)
+
     for _ in range(2):
         if anchors.size >= 3:
             source, target = reference[anchors], points[anchors]
