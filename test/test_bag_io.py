@@ -8,6 +8,7 @@ import yaml
 from builtin_interfaces.msg import Time
 from rclpy.duration import Duration
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -418,3 +419,30 @@ def test_reader_reports_undecodable_message(tmp_path, storage):
     with BagReader(path) as reader, pytest.raises(
             StereoMocapError, match=r"on '/stereo/left/image_raw' at 9 ns.*does not deserialise"):
         list(reader.messages())
+
+
+# ------------------------------------------------------------------------- serialised writes
+
+
+def test_write_serialized_round_trip(tmp_path, storage):
+    joints = [_joints(i, T0 + i) for i in range(3)]
+    path = tmp_path / 'raw'
+    with BagWriter(path, storage=storage) as writer:
+        writer.add_topic(JOINTS, JointState)
+        writer.write_serialized(JOINTS, serialize_message(joints[0]), T0)
+        writer.write_serialized(JOINTS, bytearray(serialize_message(joints[1])), T0 + 1)
+        writer.write_serialized(JOINTS, memoryview(serialize_message(joints[2])), T0 + 2)
+        with pytest.raises(StereoMocapError, match=r"'/nope' is not registered"):
+            writer.write_serialized('/nope', serialize_message(joints[0]), T0)
+        with pytest.raises(StereoMocapError, match=r'must be bytes, got JointState.*write\(\)'):
+            writer.write_serialized(JOINTS, joints[0], T0)
+        with pytest.raises(StereoMocapError, match=r'2 bytes, too short for CDR'):
+            writer.write_serialized(JOINTS, b'\x00\x01', T0)
+        with pytest.raises(StereoMocapError, match=r'non-negative integer'):
+            writer.write_serialized(JOINTS, serialize_message(joints[0]), -5)
+    with pytest.raises(StereoMocapError, match=r'is closed'):
+        writer.write_serialized(JOINTS, serialize_message(joints[0]), T0)
+    with BagReader(path) as reader:
+        read = list(reader.messages())
+    assert [s for _, s, _ in read] == [T0, T0 + 1, T0 + 2]
+    assert [_plain(m) for _, _, m in read] == [_plain(m) for m in joints]

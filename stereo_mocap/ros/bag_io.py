@@ -391,23 +391,52 @@ class BagWriter:
                 timestamp.
         """
         writer = self._require_open()
+        connection, cls = self._registered(topic)
+        if type(message) is not cls:
+            raise StereoMocapError(
+                f'topic {topic!r} holds {connection.msgtype}, got a '
+                f'{type(message).__module__}.{type(message).__name__}; write a {cls.__name__}')
+        _check_timestamp(topic, timestamp_ns)
+        writer.write(connection, int(timestamp_ns), serialize_message(message))
+
+    def write_serialized(self, topic: str, data: bytes, timestamp_ns: int) -> None:
+        """Append one already serialised (CDR) message to a registered topic, as is.
+
+        This is how a recorder stores what a ``raw=True`` rclpy subscription receives without
+        deserialising it. The bytes are not decoded here, so they must be the CDR of the
+        topic's type (what DDS delivered for it); use :meth:`write` for message instances.
+
+        Args:
+            topic: A topic registered with :meth:`add_topic`.
+            data: The serialised message (``bytes``, ``bytearray`` or ``memoryview``).
+            timestamp_ns: Receive/log time in integer nanoseconds since the epoch (>= 0).
+
+        Raises:
+            StereoMocapError: Bag not open, topic not registered, ``data`` is not bytes or is
+                too short to be CDR, or a bad timestamp.
+        """
+        writer = self._require_open()
+        connection, _ = self._registered(topic)
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise StereoMocapError(
+                f'serialised message for {topic!r} must be bytes, got {type(data).__name__}; '
+                f'use write() for message instances')
+        raw = bytes(data)
+        if len(raw) < 4:  # every CDR payload starts with a 4-byte encapsulation header
+            raise StereoMocapError(
+                f'serialised message for {topic!r} is {len(raw)} bytes, too short for CDR '
+                f'(a 4-byte encapsulation header comes first)')
+        _check_timestamp(topic, timestamp_ns)
+        writer.write(connection, int(timestamp_ns), raw)
+
+    def _registered(self, topic: str) -> tuple[Connection, type]:
         entry = self._connections.get(topic)
         if entry is None:
             raise StereoMocapError(
                 f'topic {topic!r} is not registered in bag {self.path}; call '
                 f'add_topic({topic!r}, <msgtype>) before writing to it '
                 f'(registered: {sorted(self._connections) or "none"})')
-        connection, cls = entry
-        if type(message) is not cls:
-            raise StereoMocapError(
-                f'topic {topic!r} holds {connection.msgtype}, got a '
-                f'{type(message).__module__}.{type(message).__name__}; write a {cls.__name__}')
-        if isinstance(timestamp_ns, bool) or not isinstance(timestamp_ns, Integral) \
-                or timestamp_ns < 0:
-            raise StereoMocapError(
-                f'bag timestamp {timestamp_ns!r} for {topic!r} must be a non-negative integer '
-                f'count of nanoseconds (e.g. Time.from_msg(msg.header.stamp).nanoseconds)')
-        writer.write(connection, int(timestamp_ns), serialize_message(message))
+        return entry
 
     def _require_open(self) -> Writer:
         if self._writer is None:
@@ -415,6 +444,14 @@ class BagWriter:
             raise StereoMocapError(
                 f'bag {self.path} is {state}; write inside "with BagWriter(...) as bag:"')
         return self._writer
+
+
+def _check_timestamp(topic: str, timestamp_ns: Any) -> None:
+    if isinstance(timestamp_ns, bool) or not isinstance(timestamp_ns, Integral) \
+            or timestamp_ns < 0:
+        raise StereoMocapError(
+            f'bag timestamp {timestamp_ns!r} for {topic!r} must be a non-negative integer '
+            f'count of nanoseconds (e.g. Time.from_msg(msg.header.stamp).nanoseconds)')
 
 
 # ----------------------------------------------------------------------------------------------
