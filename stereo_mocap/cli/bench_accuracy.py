@@ -126,7 +126,8 @@ def main(argv=None) -> int:
         'Noise+blur: Gaussian pixel noise sigma 5 grey levels and blur sigma 1 px. MPJPE is '
         'over joint-frames with an estimate (TRACKED or PREDICTED); angle RMSE is the '
         'geodesic error of the local rotations of the non-leaf joints (pelvis orientation '
-        'included). Re-acquisition: frames from a marker being fully visible in both '
+        'included), leaving out the twist point markers cannot observe (about a straight '
+        'limb, or the neck). Re-acquisition: frames from a marker being fully visible in both '
         'views again to TRACKED. Baselines: plain single-level LK (`maxLevel=0`, no '
         'constant-velocity start guess), no occlusion prediction, and both together.',
         '',
