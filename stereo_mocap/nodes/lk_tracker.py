@@ -1,0 +1,208 @@
+"""lk_tracker: one camera's marker tracker (pyramidal LK snapped to blobs) as a ROS 2 node.
+
+One executable, started once per camera in that camera's namespace, e.g.
+``--ros-args -r __ns:=/stereo/left``. It wraps a core ``MarkerTracker``; the hints the
+triangulator computes from frame t are used with frame t + 1 (as in ``core.pipeline``).
+
+Topics (relative, so the namespace and remaps place them):
+
+- ``image_raw`` (sub, ``sensor_msgs/Image``, sensor-data QoS: best effort, keep last 5; a
+  reliable publisher is received too): mono8, bgr8 or rgb8 (colour is converted to grey).
+- ``camera_info`` (sub, ``sensor_msgs/CameraInfo``, sensor-data QoS): only its image size is
+  used, to check the images against it.
+- ``joints_2d_hint`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): labels and
+  predictions from the triangulator (the joints_2d layout of ``ros.conversions``).
+- ``joints_2d`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): the 16 joints
+  and the unclaimed blobs, with the image's stamp and frame_id.
+
+A bad image (unsupported or unexpected encoding, a size differing from camera_info or from the
+stream, truncated data) is dropped with one throttled error naming the topic and the mismatch;
+the node stays alive. Every dropped frame is counted in that error.
+
+Parameters (read once at start-up; ranges checked by ROS, combinations by ``TrackerConfig``):
+``window_px`` (5-101, odd), ``pyramid_levels`` (1-8), ``fb_max_error_px``,
+``snap_radius_px``, ``search_radius_px`` (px, > 0), ``predicted_timeout_frames`` (>= 0),
+``lk_floor`` (0-254), ``predict_motion`` (bool), ``lk_max_iterations`` (1-1000),
+``lk_epsilon_px`` (> 0), ``log_throttle_s`` (s). Meanings: ``core.tracking.lk_tracker``.
+
+Single-threaded: one callback runs at a time, so the tracker state needs no lock.
+"""
+
+import sys
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
+from stereo_mocap.core.tracking.observation import MarkerHints
+from stereo_mocap.ros import conversions
+
+_ENCODINGS = ('mono8', 'bgr8', 'rgb8')
+
+
+def _descriptor(description: str, low=None, high=None, step=None) -> ParameterDescriptor:
+    """A read-only descriptor, with an integer or floating-point range when bounded."""
+    descriptor = ParameterDescriptor(description=description, read_only=True)
+    if isinstance(low, int) and isinstance(high, int):
+        descriptor.integer_range = [IntegerRange(from_value=low, to_value=high,
+                                                 step=step or 1)]
+    elif low is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(low), to_value=float(high), step=0.0)]
+    return descriptor
+
+
+class LkTracker(Node):
+    """Tracks the 16 joint markers through one camera's images.
+
+    Args:
+        node_name: the node's name.
+        **kwargs: forwarded to ``rclpy.node.Node`` (namespace, parameter_overrides, context).
+
+    Raises:
+        rclpy.exceptions.ParameterException: a parameter is out of range or of the wrong type.
+        StereoMocapError: the parameters do not make a valid ``TrackerConfig``.
+    """
+
+    def __init__(self, node_name: str = 'lk_tracker', **kwargs):
+        super().__init__(node_name, **kwargs)
+        defaults = TrackerConfig()
+        params = {
+            'window_px': (defaults.window_px, _descriptor(
+                'LK window side at every pyramid level, pixels (odd)', 5, 101, 2)),
+            'pyramid_levels': (defaults.pyramid_levels, _descriptor(
+                'pyramid levels (1 = single-level LK)', 1, 8)),
+            'fb_max_error_px': (defaults.fb_max_error_px, _descriptor(
+                'largest accepted forward-backward LK error, pixels', 1e-6, 1000.0)),
+            'snap_radius_px': (defaults.snap_radius_px, _descriptor(
+                'a tracked joint snaps to the nearest blob within this distance, pixels',
+                1e-6, 1000.0)),
+            'search_radius_px': (defaults.search_radius_px, _descriptor(
+                'radius searched around a hint for a blob, pixels', 1e-6, 1000.0)),
+            'predicted_timeout_frames': (defaults.predicted_timeout_frames, _descriptor(
+                'frames a joint without marker stays PREDICTED before it is LOST',
+                0, 1_000_000)),
+            'lk_floor': (defaults.lk_floor, _descriptor(
+                'grey level subtracted before LK so it follows the markers', 0.0, 254.0)),
+            'predict_motion': (defaults.predict_motion, _descriptor(
+                'start LK at the constant-velocity prediction')),
+            'lk_max_iterations': (defaults.lk_max_iterations, _descriptor(
+                'LK iterations per pyramid level', 1, 1000)),
+            'lk_epsilon_px': (defaults.lk_epsilon_px, _descriptor(
+                'LK convergence threshold, pixels', 1e-9, 10.0)),
+            'log_throttle_s': (2.0, _descriptor(
+                'at most one log line per condition per this many seconds', 0.0, 3600.0)),
+        }
+        for name, (value, descriptor) in params.items():
+            self.declare_parameter(name, value, descriptor)
+        value = {name: self.get_parameter(name).value for name in params}
+        self._throttle_s = float(value.pop('log_throttle_s'))
+        self._tracker = MarkerTracker(TrackerConfig(**value))
+
+        self._camera_size: tuple[int, int] | None = None
+        self._hint: tuple[int, MarkerHints] | None = None   # (stamp ns, hints)
+        self._last_stamp_ns: int | None = None
+        self._dropped = 0
+        self._stale_hints = 0
+        self._processed = 0
+
+        reliable = QoSProfile(depth=10)
+        self._pub = self.create_publisher(PointCloud2, 'joints_2d', reliable)
+        # REP 2003: consumers of sensor data use sensor-data QoS.
+        self._image_sub = self.create_subscription(
+            Image, 'image_raw', self._on_image, qos_profile_sensor_data,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies())
+        self._info_sub = self.create_subscription(
+            CameraInfo, 'camera_info', self._on_camera_info, qos_profile_sensor_data)
+        self._hint_sub = self.create_subscription(
+            PointCloud2, 'joints_2d_hint', self._on_hint, reliable)
+        self.get_logger().info(
+            f'tracking markers in {self._image_sub.topic_name}, publishing '
+            f'{self._pub.topic_name}')
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        self._camera_size = (int(msg.width), int(msg.height))
+
+    def _on_hint(self, msg: PointCloud2) -> None:
+        try:
+            hints = conversions.cloud_to_hints(msg)
+        except StereoMocapError as error:
+            self.get_logger().error(f'{self._hint_sub.topic_name}: hint dropped: {error}',
+                                    throttle_duration_sec=self._throttle_s)
+            return
+        self._hint = (conversions.stamp_to_ns(msg.header.stamp), hints)
+
+    def _hints_for_next_frame(self) -> MarkerHints | None:
+        """The hints computed from the previous frame, if they arrived in time (used once)."""
+        if self._hint is None:
+            return None
+        stamp_ns, hints = self._hint
+        self._hint = None
+        if stamp_ns != self._last_stamp_ns:
+            self._stale_hints += 1
+            self.get_logger().warn(
+                f'{self._hint_sub.topic_name}: {self._stale_hints} hints not for the previous '
+                'frame ignored (the triangulator is late)',
+                throttle_duration_sec=self._throttle_s)
+            return None
+        return hints
+
+    def _on_image(self, msg: Image) -> None:
+        stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
+        try:
+            image = conversions.image_to_array(msg, _ENCODINGS, to_mono=True,
+                                               expected_size=self._camera_size)
+            if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+                # A new sequence (a bag or scene restarting): start tracking afresh.
+                self.get_logger().warn(
+                    f'{self._image_sub.topic_name}: stamp went back; tracker reset',
+                    throttle_duration_sec=self._throttle_s)
+                self._tracker.reset()
+                self._hint = None
+                self._last_stamp_ns = None
+            hints = self._hints_for_next_frame()
+            observation = self._tracker.update(image, hints)
+        except StereoMocapError as error:
+            self._dropped += 1
+            self.get_logger().error(
+                f'{self._image_sub.topic_name}: bad image dropped ({self._dropped} so far): '
+                f'{error}', throttle_duration_sec=self._throttle_s)
+            return
+        self._last_stamp_ns = stamp_ns
+        self._processed += 1
+        self._pub.publish(conversions.observation_to_cloud(
+            observation, msg.header.stamp, msg.header.frame_id))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node until shut down (Ctrl-C or an external shutdown).
+
+    Returns:
+        0 on a normal shutdown, 1 when the parameters are invalid.
+    """
+    rclpy.init(args=args)
+    try:
+        node = LkTracker()
+    except (ParameterException, StereoMocapError) as error:
+        rclpy.logging.get_logger('lk_tracker').fatal(f'invalid parameters: {error}')
+        rclpy.try_shutdown()
+        return 1
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""skeleton_solver: joint angles, root pose and RViz markers from the triangulated joints.
+
+It wraps a core ``JointAngleSolver`` (the skeleton from ``body_height_m`` until this person's
+bone lengths are measured from the TRACKED joints of ``bone_length_frames`` frames with a
+``BoneLengthEstimator``, then that person's skeleton, as ``core.pipeline`` does).
+
+Topics (relative; in the default namespace they are the architecture's names):
+
+- ``skeleton/points`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): the 16
+  joints in the world frame (the layout of ``ros.conversions``).
+- ``skeleton/joint_states`` (pub, ``sensor_msgs/JointState``, reliable, keep last 10): the 21
+  DOF, names ``DOF_NAMES`` (equal to the URDF's joints), radians, the capture stamp.
+- ``skeleton/root_pose`` (pub, ``geometry_msgs/PoseStamped``, reliable, keep last 10): the
+  pelvis in the points' frame.
+- ``skeleton/markers`` (pub, ``visualization_msgs/MarkerArray``, reliable, keep last 10).
+- ``skeleton/robot_description`` (pub, ``std_msgs/String``, reliable, transient local, depth
+  1): the URDF (``core.body.urdf.skeleton_urdf``), sent at start-up and again once the
+  person's bone lengths are measured.
+
+Parameters (read once at start-up): ``body_height_m`` (0.3-3.0 m), ``bone_length_frames``
+(1-100000), ``twist_min_bend_deg`` (0-89.9), ``robot_name`` (the URDF's robot name),
+``publish_markers`` (bool), ``log_throttle_s`` (s).
+
+A cloud that cannot be read is dropped with a throttled error; a stamp that goes back (a loop)
+resets the solver and the bone lengths. Single-threaded: no lock needed.
+"""
+
+import math
+import sys
+
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
+
+from stereo_mocap.core.body.bone_lengths import BoneLengthEstimator
+from stereo_mocap.core.body.joint_angles import DEFAULT_TWIST_MIN_BEND_RAD, JointAngleSolver
+from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
+from stereo_mocap.core.body.urdf import skeleton_urdf
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.ros import conversions
+
+
+def _descriptor(description: str, low=None, high=None) -> ParameterDescriptor:
+    """A read-only descriptor, with an integer or floating-point range when bounded."""
+    descriptor = ParameterDescriptor(description=description, read_only=True)
+    if isinstance(low, int) and isinstance(high, int):
+        descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
+    elif low is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(low), to_value=float(high), step=0.0)]
+    return descriptor
+
+
+class SkeletonSolver(Node):
+    """Joint-angle node: /skeleton/points in, joint states, root pose, markers, URDF out.
+
+    Args:
+        node_name: the node's name.
+        **kwargs: forwarded to ``rclpy.node.Node`` (namespace, parameter_overrides, context).
+
+    Raises:
+        rclpy.exceptions.ParameterException: a parameter is out of range or of the wrong type.
+        StereoMocapError: the parameters do not make a valid solver.
+    """
+
+    def __init__(self, node_name: str = 'skeleton_solver', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.declare_parameter('body_height_m', DEFAULT_BODY_HEIGHT_M, _descriptor(
+            'body height of the skeleton used until bone lengths are measured, m', 0.3, 3.0))
+        self.declare_parameter('bone_length_frames', 30, _descriptor(
+            'frames of measured bones whose median fixes the person\'s bone lengths',
+            1, 100_000))
+        self.declare_parameter('twist_min_bend_deg', math.degrees(DEFAULT_TWIST_MIN_BEND_RAD),
+                               _descriptor('a limb bent less than this keeps its last twist, '
+                                           'degrees', 0.0, 89.9))
+        self.declare_parameter('robot_name', 'human', _descriptor(
+            'robot name in the published URDF'))
+        self.declare_parameter('publish_markers', True, _descriptor(
+            'publish skeleton/markers for RViz'))
+        self.declare_parameter('log_throttle_s', 2.0, _descriptor(
+            'at most one log line per condition per this many seconds', 0.0, 3600.0))
+        self._default_skeleton = Skeleton.from_height(
+            float(self.get_parameter('body_height_m').value))
+        self._twist_rad = math.radians(float(self.get_parameter('twist_min_bend_deg').value))
+        self._bone_frames = int(self.get_parameter('bone_length_frames').value)
+        self._robot_name = self.get_parameter('robot_name').value
+        self._publish_markers = bool(self.get_parameter('publish_markers').value)
+        self._throttle_s = float(self.get_parameter('log_throttle_s').value)
+        self._reset()
+
+        reliable = QoSProfile(depth=10)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._joint_pub = self.create_publisher(JointState, 'skeleton/joint_states', reliable)
+        self._root_pub = self.create_publisher(PoseStamped, 'skeleton/root_pose', reliable)
+        self._marker_pub = self.create_publisher(MarkerArray, 'skeleton/markers', reliable)
+        self._urdf_pub = self.create_publisher(String, 'skeleton/robot_description', latched)
+        self._sub = self.create_subscription(PointCloud2, 'skeleton/points', self._on_points,
+                                             reliable)
+        self._publish_urdf()
+
+    def _reset(self) -> None:
+        self._solver = JointAngleSolver(self._default_skeleton, self._twist_rad)
+        self._bones = BoneLengthEstimator(num_frames=self._bone_frames)
+        self._person_skeleton_set = False
+        self._last_stamp_ns: int | None = None
+
+    def _publish_urdf(self) -> None:
+        self._urdf_pub.publish(String(data=skeleton_urdf(self._solver.skeleton,
+                                                         self._robot_name)))
+
+    def _on_points(self, msg: PointCloud2) -> None:
+        stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
+        try:
+            joints = conversions.cloud_to_joints(msg)
+            if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+                self.get_logger().warn(
+                    f'{self._sub.topic_name}: stamp went back; solver and bone lengths reset',
+                    throttle_duration_sec=self._throttle_s)
+                self._reset()
+                self._publish_urdf()
+            self._bones.update(joints.points, joints.states)
+            if not self._person_skeleton_set and self._bones.is_ready:
+                # Once this person's bones are measured, the solver uses them (held from then).
+                self._solver.skeleton = self._bones.skeleton(self._default_skeleton)
+                self._person_skeleton_set = True
+                self._publish_urdf()
+                self.get_logger().info('bone lengths measured: robot_description updated')
+            pose = self._solver.solve(joints.points, joints.states)
+            joint_state = conversions.pose_to_joint_state(pose, msg.header.stamp)
+            root = conversions.pose_to_root_pose(pose, msg.header.stamp,
+                                                 msg.header.frame_id)
+            markers = (conversions.skeleton_markers(joints.points, joints.states,
+                                                    msg.header.stamp, msg.header.frame_id)
+                       if self._publish_markers else None)
+        except StereoMocapError as error:
+            self.get_logger().error(f'{self._sub.topic_name}: frame dropped: {error}',
+                                    throttle_duration_sec=self._throttle_s)
+            return
+        self._last_stamp_ns = stamp_ns
+        self._joint_pub.publish(joint_state)
+        self._root_pub.publish(root)
+        if markers is not None:
+            self._marker_pub.publish(markers)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node until shut down (Ctrl-C or an external shutdown).
+
+    Returns:
+        0 on a normal shutdown, 1 when the parameters are invalid.
+    """
+    rclpy.init(args=args)
+    try:
+        node = SkeletonSolver()
+    except (ParameterException, StereoMocapError) as error:
+        rclpy.logging.get_logger('skeleton_solver').fatal(f'invalid parameters: {error}')
+        rclpy.try_shutdown()
+        return 1
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
