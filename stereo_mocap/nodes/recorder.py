@@ -1,0 +1,384 @@
+r"""recorder: record topics into a rosbag2 bag (MCAP or sqlite3), like ``ros2 bag record``.
+
+The ``ros2 bag`` CLI and ``rosbag2_py`` have no wheels on this platform, so this node records
+what a run of the graph publishes (stereo images and camera_info for later replay through
+``stereo_source``, or the skeleton outputs for evaluation). The bag is written with
+:class:`stereo_mocap.ros.bag_io.BagWriter` (rosbag2 metadata version 9, as Jazzy writes), so it
+opens in ``ros2 bag``, Foxglove and PlotJuggler.
+
+Messages are stored exactly as they arrive: the subscriptions are ``raw=True``, so the CDR bytes
+DDS delivered go into the bag without being deserialised and serialised again.
+
+Topics
+------
+Subscribes to every topic in the ``topics`` parameter (names are resolved against the node's
+namespace and remappings; the bag stores the resolved, fully qualified names), with the message
+type the ROS graph reports for it. Publishes nothing.
+
+Type discovery: a topic is subscribed once ``get_topic_names_and_types()`` reports its type
+(polled every 0.1 s; the still unknown topics are logged every 2 s). A topic reporting more
+than one type is an error. If some topic is still unknown after ``discovery_timeout_s``, the
+recorder logs which ones (and the topics it can see), closes the bag with what it recorded so
+far and exits with status 1.
+
+Timestamps: each message is stored with its **receive time**, the node clock's ``now()`` in
+nanoseconds when the subscription callback runs (system time, or ``/clock`` time with
+``use_sim_time``), as ``ros2 bag record`` stores it. The capture time stays in the messages'
+headers.
+
+QoS
+---
+Each subscription is keep-last 100. Reliability is reliable unless a publisher of the topic
+offers best-effort (found with ``get_publishers_info_by_topic`` when the topic is subscribed),
+in which case the subscription is best-effort, which matches reliable and best-effort
+publishers alike. Durability is transient-local when every publisher offers it (so latched
+data is recorded), volatile otherwise. The publishers' offered profiles are written into the
+bag, so ``ros2 bag play`` republishes with them; DDS discovery does not announce a publisher's
+history and depth, so those are recorded as keep-last 10 (the rclpy default). A publisher that
+appears after its topic was subscribed does not change the subscription's QoS.
+
+Parameters (all read-only, validated at start-up; a bad value stops the node with an error)
+--------------------------------------------------------------------------------------------
+- ``topics`` (string array, required, non-empty): topics to record, e.g. ``[/a, /b]``.
+- ``output`` (string, default ``''``): the bag folder to create; ``''`` means
+  ``runs/<YYYYmmdd>-<HHMMSS>-bag`` under the working directory. An existing path is refused.
+- ``storage`` (string, default ``mcap``): ``mcap`` or ``sqlite3``.
+- ``discovery_timeout_s`` (double, default 10.0, 0 to 3600): how long to wait for every topic's
+  type to be known; 0 waits forever.
+- ``max_duration_s`` (double, default 0.0, 0 to 1e6): stop recording this many seconds (steady
+  clock) after start-up; 0 records until shut down.
+
+Shutdown: on SIGINT/SIGTERM, an external rclpy shutdown, ``max_duration_s`` or a discovery
+failure the bag is closed in a ``finally`` block (summary and metadata.yaml written; a second
+Ctrl-C during closing is ignored), and the node logs the bag path and per-topic message counts.
+
+Run::
+
+    python -m stereo_mocap.nodes.recorder --ros-args -p 'topics:=[/stereo/left/image_raw]' \
+        -p output:=runs/my_bag
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from datetime import datetime
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.exceptions import InvalidTopicNameException, ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    QoSDurabilityPolicy,
+    QoSHistoryPolicy,
+    QoSProfile,
+    QoSReliabilityPolicy,
+)
+from rclpy.task import Future
+
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.ros.bag_io import DEFAULT_QOS, STORAGES, BagWriter, message_class
+
+#: History depth of every recording subscription.
+QUEUE_DEPTH = 100
+#: How often the graph is polled for the types of topics not yet subscribed (s).
+DISCOVERY_PERIOD_S = 0.1
+#: How often the still unknown topics are logged while waiting (s).
+WAITING_LOG_PERIOD_S = 2.0
+
+
+def subscription_qos(offered: Sequence[QoSProfile]) -> QoSProfile:
+    """The QoS a recorder subscribes with, given the profiles a topic's publishers offer.
+
+    Args:
+        offered: The publishers' QoS profiles (may be empty: no publisher known yet).
+
+    Returns:
+        Keep-last :data:`QUEUE_DEPTH`; best-effort if any publisher offers best-effort, else
+        reliable; transient-local if every publisher (at least one) offers it, else volatile.
+    """
+    best_effort = any(p.reliability == QoSReliabilityPolicy.BEST_EFFORT for p in offered)
+    latched = bool(offered) and all(
+        p.durability == QoSDurabilityPolicy.TRANSIENT_LOCAL for p in offered)
+    return QoSProfile(
+        history=QoSHistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+        reliability=(QoSReliabilityPolicy.BEST_EFFORT if best_effort
+                     else QoSReliabilityPolicy.RELIABLE),
+        durability=(QoSDurabilityPolicy.TRANSIENT_LOCAL if latched
+                    else QoSDurabilityPolicy.VOLATILE))
+
+
+def recordable_qos(offered: QoSProfile) -> QoSProfile:
+    """A publisher's discovered QoS profile in a form the bag's metadata can hold.
+
+    DDS discovery reports history UNKNOWN and depth 0 (the history is local to the publisher);
+    those become keep-last with :data:`~stereo_mocap.ros.bag_io.DEFAULT_QOS`'s depth. The other
+    policies are kept.
+
+    Args:
+        offered: ``TopicEndpointInfo.qos_profile`` of a publisher.
+
+    Returns:
+        A new profile (``offered`` is not modified).
+    """
+    history, depth = offered.history, offered.depth
+    if history not in (QoSHistoryPolicy.KEEP_LAST, QoSHistoryPolicy.KEEP_ALL):
+        history, depth = QoSHistoryPolicy.KEEP_LAST, DEFAULT_QOS.depth
+    return QoSProfile(
+        history=history, depth=depth, reliability=offered.reliability,
+        durability=offered.durability, deadline=offered.deadline, lifespan=offered.lifespan,
+        liveliness=offered.liveliness,
+        liveliness_lease_duration=offered.liveliness_lease_duration,
+        avoid_ros_namespace_conventions=offered.avoid_ros_namespace_conventions)
+
+
+def default_output(now: datetime | None = None) -> Path:
+    """The default bag folder, ``runs/<YYYYmmdd>-<HHMMSS>-bag`` (local time)."""
+    return Path('runs') / f'{(now or datetime.now()):%Y%m%d-%H%M%S}-bag'
+
+
+class Recorder(Node):
+    """Record the ``topics`` parameter's topics into a new rosbag2 bag.
+
+    Args:
+        node_name: The node's name.
+        **kwargs: Forwarded to :class:`rclpy.node.Node` (``parameter_overrides``, ``context``,
+            ``namespace``, ...).
+
+    Raises:
+        StereoMocapError: A parameter is missing or invalid, or the bag cannot be created.
+    """
+
+    def __init__(self, node_name: str = 'recorder', **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        try:
+            self._declare_parameters()
+        except ParameterException as exc:
+            raise StereoMocapError(f'recorder: invalid parameter: {exc}') from None
+        self.topics = self._requested_topics()
+        storage = self.get_parameter('storage').value
+        if storage not in STORAGES:
+            raise StereoMocapError(
+                f'recorder: storage {storage!r} is not one of {list(STORAGES)}')
+        output = self.get_parameter('output').value or str(default_output())
+        self.output = Path(output).absolute()
+        if self.output.exists():
+            raise StereoMocapError(
+                f'recorder: output {self.output} exists already; bags are never overwritten '
+                f'or appended to: pass a new path with -p output:=<path> or remove the old one')
+        self.discovery_timeout_s = float(self.get_parameter('discovery_timeout_s').value)
+        self.max_duration_s = float(self.get_parameter('max_duration_s').value)
+
+        #: Resolves to the exit status (0 done, 1 failed) when the recorder stops by itself.
+        self.finished = Future()
+        #: Messages written per topic (only subscribed topics appear).
+        self.counts: dict[str, int] = {}
+        self._dropped = 0
+        self._subscriptions_by_topic: dict[str, Any] = {}
+        self._started = time.monotonic()
+        self._bag = BagWriter(self.output, storage=storage)
+        self._bag.open()
+        self._closed = False
+        self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+        if self.max_duration_s > 0:
+            self._stop_timer = self.create_timer(self.max_duration_s, self._max_duration_reached)
+        self.get_logger().info(
+            f'recording {self.topics} to {self.output} ({storage})')
+
+    # -- start-up --
+
+    def _declare_parameters(self) -> None:
+        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+            description='Topics to record (required, non-empty), e.g. [/a, /b]; resolved '
+                        'against the namespace and remappings',
+            read_only=True))
+        self.declare_parameter('output', '', ParameterDescriptor(
+            description='Bag folder to create (must not exist); empty: '
+                        'runs/<YYYYmmdd>-<HHMMSS>-bag in the working directory',
+            read_only=True))
+        self.declare_parameter('storage', 'mcap', ParameterDescriptor(
+            description='rosbag2 storage plugin',
+            additional_constraints=f'Must be one of: {", ".join(STORAGES)}',
+            read_only=True))
+        self.declare_parameter('discovery_timeout_s', 10.0, ParameterDescriptor(
+            description='Seconds to wait until every topic type is known on the graph, then '
+                        'fail naming the unknown topics; 0 waits forever',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)],
+            read_only=True))
+        self.declare_parameter('max_duration_s', 0.0, ParameterDescriptor(
+            description='Stop recording this many seconds after start-up; 0: until shutdown',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6)],
+            read_only=True))
+
+    def _requested_topics(self) -> list[str]:
+        try:
+            requested = self.get_parameter('topics').value
+        except ParameterException:
+            requested = None
+        if not requested:
+            raise StereoMocapError(
+                "recorder: parameter 'topics' is required and must list at least one topic, "
+                "e.g. --ros-args -p 'topics:=[/stereo/left/image_raw, /stereo/right/image_raw]'")
+        topics: list[str] = []
+        for name in requested:
+            try:
+                resolved = self.resolve_topic_name(name)
+            except (InvalidTopicNameException, RuntimeError) as exc:
+                reason = str(exc).splitlines()[0]
+                raise StereoMocapError(
+                    f'recorder: topic {name!r} is not a valid topic name ({reason})') from None
+            if resolved in topics:
+                self.get_logger().warn(f'topic {resolved} is listed twice; recording it once')
+            else:
+                topics.append(resolved)
+        return topics
+
+    # -- discovery --
+
+    def _discover(self) -> None:
+        pending = [t for t in self.topics if t not in self._subscriptions_by_topic]
+        known = dict(self.get_topic_names_and_types())
+        for topic in pending:
+            if topic in known:
+                try:
+                    self._subscribe(topic, known[topic])
+                except StereoMocapError as exc:
+                    self._fail(str(exc))
+                    return
+        pending = [t for t in self.topics if t not in self._subscriptions_by_topic]
+        if not pending:
+            self._discovery_timer.cancel()
+            self.get_logger().info(f'recording all {len(self.topics)} topics')
+            return
+        waited = time.monotonic() - self._started
+        if 0 < self.discovery_timeout_s <= waited:
+            visible = sorted(t for t in known if t not in self.topics)
+            self._fail(f'no publisher or subscriber of {pending} appeared within '
+                       f'discovery_timeout_s={self.discovery_timeout_s:g} s, so their types are '
+                       f'unknown; check the names and ROS_DOMAIN_ID (topics on the graph: '
+                       f'{visible or "none"})')
+            return
+        self.get_logger().info(f'waiting for the types of {pending} ({waited:.1f} s)',
+                               throttle_duration_sec=WAITING_LOG_PERIOD_S)
+
+    def _subscribe(self, topic: str, types: list[str]) -> None:
+        if len(types) != 1:
+            raise StereoMocapError(
+                f'topic {topic} is published with several types {types}; a bag topic has one '
+                f'type, so fix the publishers')
+        msgtype = types[0]
+        cls = message_class(msgtype)
+        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
+        try:
+            self._bag.add_topic(topic, msgtype, qos=[recordable_qos(p) for p in offered])
+        except StereoMocapError as exc:
+            if topic in self._bag.topics:
+                raise
+            # A profile rosbag2 cannot express (e.g. an UNKNOWN reliability) is not worth losing
+            # the topic over: record it without offered QoS; ros2 bag play uses its default.
+            self.get_logger().warn(f'{topic}: offered QoS not recorded ({exc})')
+            self._bag.add_topic(topic, msgtype, qos=[])
+        qos = subscription_qos(offered)
+        self.counts[topic] = 0
+        self._subscriptions_by_topic[topic] = self.create_subscription(
+            cls, topic, partial(self._on_message, topic), qos, raw=True)
+        self.get_logger().info(
+            f'subscribed {topic} ({msgtype}, {qos.reliability.name.lower()}, '
+            f'{qos.durability.name.lower()}, {len(offered)} publisher(s))')
+
+    # -- recording --
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        stamp_ns = self.get_clock().now().nanoseconds
+        try:
+            self._bag.write_serialized(topic, data, stamp_ns)
+        except StereoMocapError as exc:
+            self._dropped += 1
+            self.get_logger().error(f'message dropped: {exc}', throttle_duration_sec=1.0)
+            return
+        self.counts[topic] += 1
+
+    def _max_duration_reached(self) -> None:
+        self._stop_timer.cancel()
+        self.get_logger().info(f'max_duration_s={self.max_duration_s:g} s reached')
+        if not self.finished.done():
+            self.finished.set_result(0)
+
+    def _fail(self, reason: str) -> None:
+        self._discovery_timer.cancel()
+        self.get_logger().error(reason)
+        if not self.finished.done():
+            self.finished.set_result(1)
+
+    # -- shutdown --
+
+    def close(self) -> None:
+        """Close the bag (summary and metadata.yaml) and log its path and counts; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for subscription in self._subscriptions_by_topic.values():
+            self.destroy_subscription(subscription)
+        self._subscriptions_by_topic.clear()
+        self._bag.close()
+        total = sum(self.counts.values())
+        per_topic = ', '.join(f'{t}: {n}' for t, n in self.counts.items()) or 'no topic'
+        dropped = f', {self._dropped} dropped' if self._dropped else ''
+        # After Ctrl-C the context is shut down and the node logger cannot reach /rosout.
+        logger = (self.get_logger() if self.context.ok()
+                  else rclpy.logging.get_logger(f'{self.get_name()}_shutdown'))
+        logger.info(
+            f'bag {self.output} closed: {total} messages ({per_topic}){dropped}')
+
+    def destroy_node(self) -> None:
+        """Close the bag, then destroy the node."""
+        try:
+            self.close()
+        finally:
+            super().destroy_node()
+
+
+def _ignore_sigint() -> None:
+    """Let a second Ctrl-C not interrupt closing the bag (main thread only)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the recorder until Ctrl-C, shutdown, ``max_duration_s`` or a discovery failure.
+
+    Returns:
+        The exit status: 0 when recording ended normally, 1 on a configuration or discovery
+        error.
+    """
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = Recorder()
+        rclpy.spin_until_future_complete(node, node.finished)
+        if node.finished.done():
+            status = node.finished.result()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except StereoMocapError as exc:
+        rclpy.logging.get_logger('recorder').error(str(exc))
+        status = 1
+    finally:
+        _ignore_sigint()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,351 @@
+"""recorder node: topics recorded over real DDS into MCAP and sqlite3 bags, and its errors."""
+
+import array
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from builtin_interfaces.msg import Time
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    QoSDurabilityPolicy,
+    QoSHistoryPolicy,
+    QoSProfile,
+    QoSReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Header
+
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.nodes.recorder import (
+    QUEUE_DEPTH,
+    Recorder,
+    default_output,
+    recordable_qos,
+    subscription_qos,
+)
+from stereo_mocap.ros.bag_io import BagReader
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+N_MESSAGES = 6
+T0 = 1_700_000_000_000_000_000
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _plain(value):
+    if hasattr(type(value), 'get_fields_and_field_types'):
+        return {name: _plain(getattr(value, name))
+                for name in type(value).get_fields_and_field_types()}
+    if isinstance(value, (array.array, np.ndarray)):
+        return value.tolist()
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _header(i: int, frame_id: str) -> Header:
+    stamp = T0 + i * 33_333_333
+    return Header(stamp=Time(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id=frame_id)
+
+
+def _image(i: int) -> Image:
+    pixels = np.random.default_rng(i).integers(0, 256, (48, 64), dtype=np.uint8)
+    return Image(header=_header(i, 'left_optical'), height=48, width=64, encoding='mono8',
+                 is_bigendian=0, step=64, data=pixels.tobytes())
+
+
+def _joints(i: int) -> JointState:
+    return JointState(header=_header(i, 'world'), name=['l_knee', 'r_elbow'],
+                      position=[0.1 * i, -0.2 * i], velocity=[], effort=[])
+
+
+def _wait_for(condition, timeout_s: float, what: str, spin=None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f'timed out after {timeout_s} s waiting for {what}')
+        if spin is not None:
+            spin()
+        else:
+            time.sleep(0.05)
+
+
+@pytest.fixture
+def domain_id():
+    return random.SystemRandom().randint(20, 200)
+
+
+@pytest.fixture
+def recorder_env(tmp_path, domain_id):
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_LOG_DIR=str(tmp_path / 'ros_log'), PYTHONUNBUFFERED='1')
+    env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get('PYTHONPATH')]))
+    return env
+
+
+class Recorders:
+    """Recorder subprocesses, every one terminated at the end of the test."""
+
+    def __init__(self, tmp_path: Path, env: dict[str, str]) -> None:
+        self.tmp_path, self.env, self.procs = tmp_path, env, []
+
+    def start(self, name: str, *params: str) -> subprocess.Popen:
+        args = [sys.executable, '-m', 'stereo_mocap.nodes.recorder', '--ros-args',
+                '-r', f'__node:=recorder_{name}']
+        for param in params:
+            args += ['-p', param]
+        log = open(self.tmp_path / f'{name}.log', 'wb')  # closed in terminate_all
+        proc = subprocess.Popen(args, env=self.env, cwd=self.tmp_path, stdout=log,
+                                stderr=subprocess.STDOUT)
+        proc.log_file = log
+        self.procs.append(proc)
+        return proc
+
+    def finish(self, proc: subprocess.Popen, timeout_s: float = 15.0,
+               interrupt: bool = False) -> tuple[int, str]:
+        if interrupt:
+            proc.send_signal(signal.SIGINT)
+        try:
+            status = proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+            pytest.fail(f'recorder did not exit within {timeout_s} s:\n{self.output(proc)}')
+        return status, self.output(proc)
+
+    @staticmethod
+    def output(proc: subprocess.Popen) -> str:
+        proc.log_file.flush()
+        return Path(proc.log_file.name).read_text(errors='replace')
+
+    def terminate_all(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+            proc.log_file.close()
+
+
+@pytest.fixture
+def recorders(tmp_path, recorder_env):
+    procs = Recorders(tmp_path, recorder_env)
+    try:
+        yield procs
+    finally:
+        procs.terminate_all()
+
+
+@pytest.fixture
+def ros(domain_id):
+    """A private rclpy context on the test's domain, with a node and an executor."""
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    node = rclpy.create_node('recorder_test_publisher', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+# ------------------------------------------------------------------------------ over DDS
+
+
+def test_records_images_and_joint_states_in_both_storages(tmp_path, recorders, ros):
+    node, executor = ros
+    images = node.create_publisher(Image, '/a', 10)                     # reliable
+    joints = node.create_publisher(JointState, '/b', qos_profile_sensor_data)  # best effort
+    bags = {storage: tmp_path / f'bag_{storage}' for storage in ('mcap', 'sqlite3')}
+    procs = {storage: recorders.start(storage, 'topics:=[/a,/b]', f'output:={bag}',
+                                      f'storage:={storage}', 'discovery_timeout_s:=20.0')
+             for storage, bag in bags.items()}
+
+    _wait_for(lambda: images.get_subscription_count() >= 2
+              and joints.get_subscription_count() >= 2, 20.0,
+              'both recorders to subscribe /a and /b', lambda: executor.spin_once(0.05))
+    time.sleep(0.5)  # let the recorders' readers finish matching our writers too
+    sent_from = time.time_ns()
+    for i in range(N_MESSAGES):
+        images.publish(_image(i))
+        joints.publish(_joints(i))
+        executor.spin_once(0.02)
+    time.sleep(0.5)
+    sent_to = time.time_ns()
+    results = {storage: recorders.finish(proc, interrupt=True)
+               for storage, proc in procs.items()}
+
+    for storage, bag in bags.items():
+        status, log = results[storage]
+        assert status == 0, log
+        assert f'bag {bag} closed: {2 * N_MESSAGES} messages' in log, log
+        assert (bag / 'metadata.yaml').is_file()
+        with BagReader(bag) as reader:
+            assert reader.topics() == {'/a': 'sensor_msgs/msg/Image',
+                                       '/b': 'sensor_msgs/msg/JointState'}
+            assert reader.message_counts() == {'/a': N_MESSAGES, '/b': N_MESSAGES}
+            read = list(reader.messages())
+            (qos_a,) = reader.offered_qos('/a')
+            (qos_b,) = reader.offered_qos('/b')
+        got_images = [m for t, _, m in read if t == '/a']
+        got_joints = [m for t, _, m in read if t == '/b']
+        assert [_plain(m) for m in got_images] == [_plain(_image(i)) for i in range(N_MESSAGES)]
+        assert [_plain(m) for m in got_joints] == [_plain(_joints(i)) for i in range(N_MESSAGES)]
+        # bag timestamps are receive times (system clock), not the header stamps
+        stamps = [s for _, s, _ in read]
+        assert all(sent_from <= s <= sent_to for s in stamps), (sent_from, stamps, sent_to)
+        assert qos_a.reliability == QoSReliabilityPolicy.RELIABLE
+        assert qos_b.reliability == QoSReliabilityPolicy.BEST_EFFORT
+        assert 'subscribed /b (sensor_msgs/msg/JointState, best_effort' in log, log
+        assert 'subscribed /a (sensor_msgs/msg/Image, reliable' in log, log
+        meta = yaml.safe_load((bag / 'metadata.yaml').read_text())
+        assert meta['rosbag2_bagfile_information']['storage_identifier'] == storage
+
+
+def test_discovery_timeout_names_unknown_topic_and_leaves_a_readable_bag(
+        tmp_path, recorders, ros):
+    node, executor = ros
+    node.create_publisher(JointState, '/known', 10)
+    bag = tmp_path / 'partial'
+    proc = recorders.start('timeout', 'topics:=[/known,/nobody_publishes]', f'output:={bag}',
+                           'discovery_timeout_s:=2.0')
+    deadline = time.monotonic() + 15.0
+    while proc.poll() is None and time.monotonic() < deadline:
+        executor.spin_once(0.05)
+    status, log = recorders.finish(proc)
+    assert status == 1, log
+    assert "no publisher or subscriber of ['/nobody_publishes'] appeared within " \
+           'discovery_timeout_s=2 s' in log, log
+    assert re.search(r"waiting for the types of \[.*'/nobody_publishes'\]", log), log
+    assert 'subscribed /known' in log
+    with BagReader(bag) as reader:
+        assert reader.topics() == {'/known': 'sensor_msgs/msg/JointState'}
+        assert reader.message_count == 0
+
+
+def test_max_duration_stops_and_closes(tmp_path, recorders):
+    bag = tmp_path / 'short'
+    started = time.monotonic()
+    proc = recorders.start('short', 'topics:=[/x]', f'output:={bag}',
+                           'discovery_timeout_s:=0.0', 'max_duration_s:=1.5')
+    status, log = recorders.finish(proc)
+    assert status == 0, log
+    assert time.monotonic() - started >= 1.5
+    assert 'max_duration_s=1.5 s reached' in log
+    assert f'bag {bag} closed: 0 messages (no topic)' in log, log
+    with BagReader(bag) as reader:
+        assert reader.message_count == 0
+
+
+def test_start_up_errors_exit_with_status_1(tmp_path, recorders):
+    (tmp_path / 'taken').mkdir()
+    cases = {
+        'exists': (['topics:=[/a]', f'output:={tmp_path / "taken"}'],
+                   r'exists already; bags are never overwritten'),
+        'no_topics': ([f'output:={tmp_path / "n"}'], "parameter 'topics' is required"),
+        'storage': (['topics:=[/a]', f'output:={tmp_path / "s"}', 'storage:=rosbag1'],
+                    "storage 'rosbag1' is not one of ['mcap', 'sqlite3']"),
+    }
+    procs = {name: recorders.start(name, *params) for name, (params, _) in cases.items()}
+    for name, (_, message) in cases.items():
+        status, log = recorders.finish(procs[name])
+        assert status == 1, log
+        assert message in log, log
+        assert 'Traceback' not in log, log
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ['ros_log', 'taken']
+
+
+# ------------------------------------------------------------------------------ in process
+
+
+@pytest.fixture
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=random.SystemRandom().randint(20, 200))
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def _params(**values):
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+def test_node_parameters_and_topic_resolution(tmp_path, context):
+    node = Recorder(context=context, namespace='/stereo',
+                    parameter_overrides=_params(topics=['left/image_raw', '/abs', '/abs'],
+                                                output=str(tmp_path / 'b'), storage='sqlite3'))
+    try:
+        assert node.topics == ['/stereo/left/image_raw', '/abs']
+        assert node.output == tmp_path / 'b' and (tmp_path / 'b').is_dir()
+        assert node.discovery_timeout_s == 10.0 and node.max_duration_s == 0.0
+        descriptor = node.describe_parameter('discovery_timeout_s')
+        assert descriptor.read_only and descriptor.floating_point_range[0].to_value == 3600.0
+    finally:
+        node.destroy_node()
+    assert (tmp_path / 'b' / 'metadata.yaml').is_file()
+    node.close()  # idempotent
+
+
+@pytest.mark.parametrize(('values', 'message'), [
+    ({'topics': ['/a'], 'discovery_timeout_s': -1.0}, r'invalid parameter'),
+    ({'topics': ['/a'], 'max_duration_s': 'soon'}, r'invalid parameter'),
+    ({'topics': ['bad name!']}, r"topic 'bad name!' is not a valid topic name"),
+    ({'topics': ['']}, r'not a valid topic name'),
+])
+def test_node_rejects_bad_parameters(tmp_path, context, values, message):
+    with pytest.raises(StereoMocapError, match=message):
+        Recorder(context=context, parameter_overrides=_params(output=str(tmp_path / 'b'),
+                                                              **values))
+    assert not (tmp_path / 'b').exists()
+
+
+def test_subscription_qos_matches_publishers():
+    reliable = QoSProfile(depth=10)
+    best_effort = QoSProfile(depth=5, reliability=QoSReliabilityPolicy.BEST_EFFORT)
+    latched = QoSProfile(depth=1, durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+    for offered, want in [
+        ([], (QoSReliabilityPolicy.RELIABLE, QoSDurabilityPolicy.VOLATILE)),
+        ([reliable], (QoSReliabilityPolicy.RELIABLE, QoSDurabilityPolicy.VOLATILE)),
+        ([best_effort], (QoSReliabilityPolicy.BEST_EFFORT, QoSDurabilityPolicy.VOLATILE)),
+        ([reliable, best_effort], (QoSReliabilityPolicy.BEST_EFFORT,
+                                   QoSDurabilityPolicy.VOLATILE)),
+        ([latched], (QoSReliabilityPolicy.RELIABLE, QoSDurabilityPolicy.TRANSIENT_LOCAL)),
+        ([latched, reliable], (QoSReliabilityPolicy.RELIABLE, QoSDurabilityPolicy.VOLATILE)),
+    ]:
+        qos = subscription_qos(offered)
+        assert (qos.reliability, qos.durability) == want, offered
+        assert (qos.history, qos.depth) == (QoSHistoryPolicy.KEEP_LAST, QUEUE_DEPTH)
+
+
+def test_recordable_qos_fills_in_the_unannounced_history():
+    discovered = QoSProfile(history=QoSHistoryPolicy.UNKNOWN, depth=0,
+                            reliability=QoSReliabilityPolicy.BEST_EFFORT)
+    fixed = recordable_qos(discovered)
+    assert (fixed.history, fixed.depth, fixed.reliability) == (
+        QoSHistoryPolicy.KEEP_LAST, 10, QoSReliabilityPolicy.BEST_EFFORT)
+    assert discovered.history == QoSHistoryPolicy.UNKNOWN
+    kept = recordable_qos(QoSProfile(depth=3))
+    assert (kept.history, kept.depth) == (QoSHistoryPolicy.KEEP_LAST, 3)
+
+
+def test_default_output_is_a_dated_runs_folder():
+    assert default_output(datetime(2026, 12, 13, 9, 5, 7)) == Path('runs/20261213-090507-bag')
