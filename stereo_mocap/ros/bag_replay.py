@@ -1,0 +1,287 @@
+"""Stereo pairs replayed from a rosbag2 bag, with their wall-clock schedule and bag time.
+
+``stereo_source``'s bag mode uses :class:`StereoBagReplay` to turn a bag (recorded by the
+``recorder`` node, by ``ros2 bag record``, or written with :class:`~.bag_io.BagWriter`) back
+into the stream the trackers expect. There is no Node here: the class reads, pairs and
+schedules; the node publishes.
+
+Pairing. Messages are read in bag order (receive time). A left and a right image form a pair
+when their ``header.stamp`` is exactly equal (a stereo driver stamps both images of a pair with
+one capture time). Pairs come out in the order they complete. An image that never finds its
+partner is counted in :attr:`StereoBagReplay.unmatched`; an image older than a pair that
+completed later is given up on then (images are not held for ever), and so is an image replaced
+by another one with the same stamp on the same side.
+
+Calibration. Each pair carries the most recent ``CameraInfo`` of each side in bag order. A
+driver publishes an image and then its camera_info, so a pair still lacking a camera_info waits
+for it until the next pair completes; if it is still missing then (or at the end of the bag),
+:class:`StereoMocapError` names the camera_info topic that has no message yet.
+
+Timing. The original header stamps are kept in the messages. ``StereoPair.due_s`` is when the
+pair should be published, in wall-clock seconds after the replay started, spaced like the
+capture stamps and divided by ``rate`` (2.0 plays twice as fast); it never decreases. With
+``loop`` the bag restarts at the beginning after one frame period (the median spacing of the
+pairs, 1 s for a single pair); ``StereoPair.loop`` counts the restarts.
+
+Bag time and ``/clock``. ``StereoPair.clock_ns`` is the pair's time on a continuous replay
+clock: its stamp on the first pass, its stamp plus ``loop * loop_period_ns`` later, so it keeps
+increasing across loops. :meth:`StereoBagReplay.clock_at` gives that clock at any wall time, so a
+source node can publish ``rosgraph_msgs/Clock`` for nodes running with ``use_sim_time``::
+
+    replay = StereoBagReplay(path, '/stereo/left/image_raw', '/stereo/right/image_raw',
+                             '/stereo/left/camera_info', '/stereo/right/camera_info')
+    start = time.monotonic()
+    # a timer at e.g. 100 Hz:
+    now_ns = replay.clock_at(time.monotonic() - start)
+    if now_ns is not None:
+        clock_pub.publish(clock_message(now_ns))
+    # and for each pair, once time.monotonic() - start >= pair.due_s: publish pair.left, ...
+
+A node that wants stamps that keep increasing across loops restamps the headers with
+``pair.clock_ns``; by default the recorded stamps are published as they are.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Iterator
+from dataclasses import dataclass
+from numbers import Real
+from pathlib import Path
+
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image
+
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.ros.bag_io import BagReader
+from stereo_mocap.ros.conversions import ns_to_stamp, stamp_to_ns
+
+__all__ = ['StereoBagReplay', 'StereoPair', 'clock_message']
+
+_IMAGE = 'sensor_msgs/msg/Image'
+_CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
+_NS_PER_S = 1_000_000_000
+#: Loop period added after the last pair when the bag holds a single pair (ns).
+SINGLE_PAIR_PERIOD_NS = _NS_PER_S
+
+
+@dataclass(frozen=True, slots=True)
+class StereoPair:
+    """One stereo frame from the bag.
+
+    Attributes:
+        stamp_ns: The capture stamp both images share (ns since the epoch), as recorded.
+        left: Left image, as recorded.
+        right: Right image, as recorded.
+        left_info: The most recent left camera_info (bag order) when the pair completed.
+        right_info: The most recent right camera_info.
+        due_s: When to publish it: wall-clock seconds after the replay started (>= 0).
+        loop: 0 on the first pass through the bag, then 1, 2, ... after each restart.
+        clock_ns: Its time on the replay clock (``stamp_ns`` plus the loop offset), the value
+            to publish on ``/clock`` at ``due_s``.
+    """
+
+    stamp_ns: int
+    left: Image
+    right: Image
+    left_info: CameraInfo
+    right_info: CameraInfo
+    due_s: float
+    loop: int
+    clock_ns: int
+
+
+def clock_message(time_ns: int) -> Clock:
+    """A ``rosgraph_msgs/Clock`` holding ``time_ns`` (ns since the epoch)."""
+    return Clock(clock=ns_to_stamp(time_ns))
+
+
+class StereoBagReplay:
+    """Iterate over the stereo pairs of a bag in bag order, with their replay schedule.
+
+    Iterating starts a replay (the schedule's zero is the first pair; counters restart); each
+    pass reads the bag again, so it holds one pass's pending images only.
+
+    Args:
+        path: Bag folder (or ``.mcap`` / ``.db3`` file).
+        left_image_topic: ``sensor_msgs/Image`` topic of the left camera.
+        right_image_topic: ``sensor_msgs/Image`` topic of the right camera.
+        left_info_topic: ``sensor_msgs/CameraInfo`` topic of the left camera.
+        right_info_topic: ``sensor_msgs/CameraInfo`` topic of the right camera.
+        rate: Playback speed factor (> 0): 1.0 real time, 2.0 twice as fast.
+        loop: Restart at the beginning after the last pair, for ever.
+
+    Raises:
+        StereoMocapError: The bag cannot be read, a topic is missing (the message lists the
+            bag's topics) or holds another message type, two topics are the same, or ``rate``
+            is not a positive finite number.
+    """
+
+    def __init__(self, path: str | Path, left_image_topic: str, right_image_topic: str,
+                 left_info_topic: str, right_info_topic: str, rate: float = 1.0,
+                 loop: bool = False) -> None:
+        if isinstance(rate, bool) or not isinstance(rate, Real) or not math.isfinite(rate) \
+                or rate <= 0:
+            raise StereoMocapError(
+                f'replay rate {rate!r} must be a positive finite number (1.0 is real time)')
+        self.path = Path(path)
+        self.rate = float(rate)
+        self.loop = bool(loop)
+        self.images = (left_image_topic, right_image_topic)
+        self.infos = (left_info_topic, right_info_topic)
+        wanted = {left_image_topic: _IMAGE, right_image_topic: _IMAGE,
+                  left_info_topic: _CAMERA_INFO, right_info_topic: _CAMERA_INFO}
+        if len(wanted) != 4:
+            raise StereoMocapError(
+                f'stereo replay needs four different topics, got left/right image '
+                f'{left_image_topic!r}/{right_image_topic!r} and camera_info '
+                f'{left_info_topic!r}/{right_info_topic!r}')
+        with BagReader(self.path) as reader:
+            in_bag = reader.topics()
+            counts = reader.message_counts()
+        missing = [topic for topic in wanted if topic not in in_bag]
+        if missing:
+            listing = ', '.join(f'{t} ({in_bag[t]}, {counts.get(t, 0)} msgs)' for t in in_bag)
+            raise StereoMocapError(
+                f'bag {self.path} has no topic {missing}; it has: {listing or "no topics"} '
+                f'(set the stereo source topic parameters to names from this list)')
+        wrong = [f'{t} holds {in_bag[t]}, expected {want}' for t, want in wanted.items()
+                 if in_bag[t] != want]
+        if wrong:
+            raise StereoMocapError(f'bag {self.path}: {"; ".join(wrong)}')
+        self._reset()
+
+    def _reset(self) -> None:
+        #: Images that never found a partner, per image topic (all passes so far).
+        self.unmatched: dict[str, int] = dict.fromkeys(self.images, 0)
+        #: Pairs yielded so far (all passes).
+        self.pair_count = 0
+        #: Restarts so far (the loop number of the pass being read).
+        self.loop_count = 0
+        #: Length of one pass on the replay clock (ns); known after the first pass.
+        self.loop_period_ns: int | None = None
+        self._first_ns: int | None = None
+        self._last_clock_ns: int | None = None
+        self._finished = False
+
+    # -- schedule and clock --
+
+    def clock_at(self, elapsed_s: float) -> int | None:
+        """The replay clock (ns) ``elapsed_s`` wall seconds after the replay started.
+
+        It runs at ``rate`` from the first pair's stamp, continues across loops, and stops at
+        the last pair's clock once a non-looping replay is exhausted.
+
+        Returns:
+            Nanoseconds since the epoch, or None before the first pair was read.
+        """
+        if self._first_ns is None:
+            return None
+        now_ns = self._first_ns + round(max(0.0, elapsed_s) * self.rate * _NS_PER_S)
+        if self._finished and self._last_clock_ns is not None:
+            now_ns = min(now_ns, self._last_clock_ns)
+        return now_ns
+
+    def summary(self) -> str:
+        """A one-line report: pairs, loops and unmatched images per topic."""
+        unmatched = ', '.join(f'{t}: {n}' for t, n in self.unmatched.items())
+        return (f'{self.pair_count} stereo pairs from {self.path} ({self.loop_count} restarts); '
+                f'unmatched images: {unmatched}')
+
+    # -- iteration --
+
+    def __iter__(self) -> Iterator[StereoPair]:
+        """Yield the pairs (all passes when looping), scheduled from the first pair.
+
+        Raises:
+            StereoMocapError: A pair has no camera_info of a side yet, or a looping replay
+                found no pair in a whole pass.
+        """
+        self._reset()
+        due_s = 0.0
+        stamps: list[int] = []
+        while True:
+            offset_ns = 0 if self.loop_count == 0 else self.loop_count * self.loop_period_ns
+            found = 0
+            for stamp_ns, left, right, left_info, right_info in self._pass():
+                found += 1
+                if self._first_ns is None:
+                    self._first_ns = stamp_ns
+                if self.loop_count == 0:
+                    stamps.append(stamp_ns)
+                clock_ns = stamp_ns + offset_ns
+                due_s = max(due_s, (clock_ns - self._first_ns) / (self.rate * _NS_PER_S))
+                self._last_clock_ns = clock_ns
+                self.pair_count += 1
+                yield StereoPair(stamp_ns, left, right, left_info, right_info, due_s,
+                                 self.loop_count, clock_ns)
+            if not self.loop:
+                self._finished = True
+                return
+            if not found:
+                raise StereoMocapError(
+                    f'bag {self.path} has no stereo pair (left and right images with equal '
+                    f'stamps on {list(self.images)}), so it cannot be looped; '
+                    f'{self.summary()}')
+            if self.loop_period_ns is None:
+                self.loop_period_ns = _loop_period_ns(stamps)
+            self.loop_count += 1
+
+    def _pass(self) -> Iterator[tuple[int, Image, Image, CameraInfo, CameraInfo]]:
+        """One pass over the bag: complete pairs in completion order."""
+        left_topic, right_topic = self.images
+        side_of = {left_topic: 0, right_topic: 1, self.infos[0]: 0, self.infos[1]: 1}
+        pending: tuple[dict[int, Image], dict[int, Image]] = ({}, {})
+        infos: list[CameraInfo | None] = [None, None]
+        waiting: tuple[int, Image, Image] | None = None  # a pair lacking a camera_info
+
+        with BagReader(self.path) as reader:
+            for topic, _, msg in reader.messages([*self.images, *self.infos]):
+                side = side_of[topic]
+                if topic in self.infos:
+                    infos[side] = msg
+                    if waiting is not None and None not in infos:
+                        yield (*waiting, infos[0], infos[1])
+                        waiting = None
+                    continue
+                stamp_ns = stamp_to_ns(msg.header.stamp)
+                other = pending[1 - side]
+                if stamp_ns not in other:
+                    if stamp_ns in pending[side]:
+                        self.unmatched[topic] += 1  # replaced by a second image of that stamp
+                    pending[side][stamp_ns] = msg
+                    continue
+                partner = other.pop(stamp_ns)
+                left, right = (msg, partner) if side == 0 else (partner, msg)
+                for images, name in zip(pending, self.images, strict=True):
+                    stale = [s for s in images if s < stamp_ns]
+                    for s in stale:
+                        del images[s]
+                    self.unmatched[name] += len(stale)
+                if waiting is not None:
+                    self._missing_info(infos, waiting[0])
+                if None in infos:
+                    waiting = (stamp_ns, left, right)
+                else:
+                    yield stamp_ns, left, right, infos[0], infos[1]
+        if waiting is not None:
+            self._missing_info(infos, waiting[0])
+        for images, name in zip(pending, self.images, strict=True):
+            self.unmatched[name] += len(images)
+
+    def _missing_info(self, infos: list[CameraInfo | None], stamp_ns: int) -> None:
+        missing = [topic for topic, info in zip(self.infos, infos, strict=True) if info is None]
+        raise StereoMocapError(
+            f'bag {self.path}: the stereo pair stamped {stamp_ns} ns has no camera_info on '
+            f'{missing} (none recorded before it or right after it); record the camera_info '
+            f'topics together with the images')
+
+
+def _loop_period_ns(stamps: list[int]) -> int:
+    """One pass's length on the replay clock: first to last stamp plus one frame period."""
+    if len(stamps) < 2:
+        return SINGLE_PAIR_PERIOD_NS
+    steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False) if b > a]
+    frame_ns = int(statistics.median(steps)) if steps else SINGLE_PAIR_PERIOD_NS
+    return max(stamps) - stamps[0] + frame_ns
