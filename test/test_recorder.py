@@ -254,6 +254,19 @@ def test_max_duration_stops_and_closes(tmp_path, recorders):
         assert reader.message_count == 0
 
 
+def test_sigterm_closes_the_bag(tmp_path, recorders):
+    bag = tmp_path / 'terminated'
+    proc = recorders.start('term', 'topics:=[/x]', f'output:={bag}', 'discovery_timeout_s:=0.0')
+    _wait_for(lambda: 'recording' in recorders.output(proc) or proc.poll() is not None, 15.0,
+              'the recorder to start')
+    proc.send_signal(signal.SIGTERM)
+    status, log = recorders.finish(proc)
+    assert status == 0, log
+    assert f'bag {bag} closed: 0 messages' in log, log
+    with BagReader(bag) as reader:
+        assert reader.message_count == 0
+
+
 def test_start_up_errors_exit_with_status_1(tmp_path, recorders):
     (tmp_path / 'taken').mkdir()
     cases = {

@@ -187,11 +187,15 @@ class Recorder(Node):
         self._bag = BagWriter(self.output, storage=storage)
         self._bag.open()
         self._closed = False
-        self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover)
-        if self.max_duration_s > 0:
-            self._stop_timer = self.create_timer(self.max_duration_s, self._max_duration_reached)
-        self.get_logger().info(
-            f'recording {self.topics} to {self.output} ({storage})')
+        try:
+            self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+            if self.max_duration_s > 0:
+                self._stop_timer = self.create_timer(self.max_duration_s,
+                                                     self._max_duration_reached)
+            self.get_logger().info(f'recording {self.topics} to {self.output} ({storage})')
+        except BaseException:  # e.g. Ctrl-C right now: main() has no node to close yet
+            self.close()
+            raise
 
     # -- start-up --
 
