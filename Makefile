@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Keep DDS traffic on this machine unless the user already chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: demo test lint venv clean bench-accuracy
+.PHONY: demo preview test lint venv clean bench-accuracy
 
 venv: $(STAMP)
 
@@ -18,6 +18,9 @@ $(STAMP): requirements.txt
 
 demo: $(STAMP)
 	$(PY) -m stereo_mocap.cli.demo $(ARGS)
+
+preview: $(STAMP)
+	$(PY) -m stereo_mocap.cli.preview $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

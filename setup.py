@@ -38,11 +38,13 @@ setup(
     entry_points={
         'console_scripts': [
             'demo = stereo_mocap.cli.demo:main',
+            'preview = stereo_mocap.cli.preview:main',
             'generate_urdf = stereo_mocap.core.body.urdf:main',
             'stereo_source = stereo_mocap.nodes.stereo_source:main',
             'lk_tracker = stereo_mocap.nodes.lk_tracker:main',
             'triangulator = stereo_mocap.nodes.triangulator:main',
             'skeleton_solver = stereo_mocap.nodes.skeleton_solver:main',
+            'recorder = stereo_mocap.nodes.recorder:main',
         ],
     },
 )

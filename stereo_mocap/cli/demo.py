@@ -1,122 +1,182 @@
-"""`make demo`: render the built-in synthetic stereo scene and write a preview to a run folder.
+"""`make demo`: the live node graph on the built-in synthetic stereo scene.
 
-The run folder holds ``preview.mp4`` (left | right, ground-truth markers drawn: green where
-the marker is visible in that view, red where it is hidden), one PNG a second, the rig's
-camera_info YAMLs and ``ground_truth.npz``. The live ROS graph replaces this in a later
-stage (see docs/architecture.md).
+Starts ``stereo_source`` (synthetic), two ``lk_tracker`` processes, the ``triangulator``, the
+``skeleton_solver`` and a ``recorder`` as separate processes over DDS (``ros/graph.py``
+describes the graph), watches ``/skeleton/joint_states`` and ``/skeleton/points`` against
+``/ground_truth/points``, and prints a live one-line status: frame rate, latency from capture
+stamp to reception, joints tracked / predicted / lost, and the position error against the
+ground truth. It stops at the scene's end or on Ctrl-C (every process ended, the bag closed),
+then prints a summary and where the bag and the logs are.
 """
 
 import argparse
+import os
+import random
 import sys
 import time
 from datetime import datetime
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from stereo_mocap.core.body.skeleton import SEGMENTS
-from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.geometry.camera_info_yaml import write_stereo_calibration
-from stereo_mocap.core.scene.motions import MOTIONS
-from stereo_mocap.core.scene.renderer import RenderOptions
-from stereo_mocap.core.scene.synthetic import SceneConfig, StereoFrame, SyntheticStereoScene
+from stereo_mocap.core.states import TrackState
+from stereo_mocap.ros.graph import GraphProcesses, local_ros_environment, stereo_graph
 
-_VISIBLE = (80, 220, 80)   # BGR
-_HIDDEN = (60, 60, 230)
-
-
-def _annotate(image: np.ndarray, pixels: np.ndarray, visible: np.ndarray) -> np.ndarray:
-    """BGR copy of a mono8 view with the ground-truth skeleton drawn over it."""
-    out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    finite = np.all(np.isfinite(pixels), axis=1)
-    for parent, child in SEGMENTS:
-        if finite[parent] and finite[child]:
-            a = tuple(int(round(c)) for c in pixels[parent])
-            b = tuple(int(round(c)) for c in pixels[child])
-            cv2.line(out, a, b, (150, 110, 40), 1, cv2.LINE_AA)
-    for j in np.flatnonzero(finite):
-        centre = tuple(int(round(c)) for c in pixels[j])
-        cv2.circle(out, centre, 7, _VISIBLE if visible[j] else _HIDDEN, 1, cv2.LINE_AA)
-    return out
+RECORDED_TOPICS = ('/stereo/left/camera_info', '/stereo/right/camera_info',
+                   '/skeleton/joint_states', '/skeleton/root_pose', '/skeleton/points',
+                   '/ground_truth/points', '/ground_truth/joint_states')
+IMAGE_TOPICS = ('/stereo/left/image_raw', '/stereo/right/image_raw')
+STARTUP_TIMEOUT_S = 60.0
+IDLE_END_S = 3.0
 
 
-def preview_image(frame: StereoFrame) -> np.ndarray:
-    """(H, 2W, 3) BGR side-by-side preview of one stereo frame with its ground truth."""
-    t = frame.truth
-    left = _annotate(frame.left_image, t.pixels_left, t.visible_left)
-    right = _annotate(frame.right_image, t.pixels_right, t.visible_right)
-    pair = np.hstack([left, right])
-    label = (f'frame {t.frame_index}  t={t.stamp_s:.2f}s  visible L {int(t.visible_left.sum())}'
-             f'/16  R {int(t.visible_right.sum())}/16')
-    cv2.putText(pair, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (200, 200, 200), 1,
-                cv2.LINE_AA)
-    return pair
+class _Watcher:
+    """A node in this process that measures what the graph delivers."""
+
+    def __init__(self, context):
+        from rclpy.node import Node
+        from sensor_msgs.msg import JointState, PointCloud2
+
+        self.node = Node('stereo_mocap_demo_watcher', context=context)
+        self.joint_states = 0
+        self.latencies_ms: list[float] = []
+        self.truth: dict[int, np.ndarray] = {}
+        self.errors_mm: list[float] = []
+        self.states = np.zeros(3)
+        self.last_receive = None
+        self.first_receive = None
+        self.node.create_subscription(JointState, '/skeleton/joint_states', self._on_joints, 50)
+        self.node.create_subscription(PointCloud2, '/skeleton/points', self._on_points, 50)
+        self.node.create_subscription(PointCloud2, '/ground_truth/points', self._on_truth, 50)
+
+    def _on_joints(self, msg) -> None:
+        from stereo_mocap.ros.conversions import stamp_to_ns
+
+        now = time.time_ns()
+        self.joint_states += 1
+        self.latencies_ms.append((now - stamp_to_ns(msg.header.stamp)) / 1e6)
+        self.first_receive = self.first_receive or time.monotonic()
+        self.last_receive = time.monotonic()
+
+    def _on_truth(self, msg) -> None:
+        from stereo_mocap.ros.conversions import cloud_to_joints, stamp_to_ns
+
+        self.truth[stamp_to_ns(msg.header.stamp)] = cloud_to_joints(msg).points
+        if len(self.truth) > 300:
+            self.truth.pop(next(iter(self.truth)))
+
+    def _on_points(self, msg) -> None:
+        from stereo_mocap.ros.conversions import cloud_to_joints, stamp_to_ns
+
+        joints = cloud_to_joints(msg)
+        for k, state in enumerate((TrackState.TRACKED, TrackState.PREDICTED, TrackState.LOST)):
+            self.states[k] += np.count_nonzero(joints.states == state)
+        truth = self.truth.get(stamp_to_ns(msg.header.stamp))
+        if truth is not None:
+            error = np.linalg.norm(joints.points - truth, axis=1)
+            self.errors_mm.extend((1000.0 * error[np.isfinite(error)]).tolist())
+
+    def status(self) -> str:
+        rate = 0.0
+        if self.first_receive and self.last_receive and self.joint_states > 1:
+            rate = (self.joint_states - 1) / max(self.last_receive - self.first_receive, 1e-9)
+        recent = self.latencies_ms[-30:]
+        shares = 100.0 * self.states / max(self.states.sum(), 1.0)
+        error = np.mean(self.errors_mm[-480:]) if self.errors_mm else float('nan')
+        return (f'{self.joint_states:5d} joint states  {rate:5.1f} fps  latency '
+                f'{np.median(recent) if recent else float("nan"):6.1f} ms  tracked '
+                f'{shares[0]:5.1f}% predicted {shares[1]:4.1f}% lost {shares[2]:4.1f}%  '
+                f'error {error:6.1f} mm')
 
 
 def _parse_args(argv):
     parser = argparse.ArgumentParser(
         prog='stereo_mocap demo',
-        description='Render the built-in synthetic stereo scene and write a preview.')
-    parser.add_argument('--motion', default='walk', choices=sorted(MOTIONS))
-    parser.add_argument('--bvh', default=None, help='play back this BVH file instead')
-    parser.add_argument('--duration', type=float, default=None,
-                        help='seconds (default: 10 s, or the whole BVH)')
+        description='Run the live node graph on the built-in synthetic stereo scene.')
+    parser.add_argument('--motion', default='walk',
+                        help='walk, walk_across, arm_wave, turn, squat_jump (default walk)')
+    parser.add_argument('--duration', type=float, default=10.0, help='seconds (default 10)')
     parser.add_argument('--fps', type=float, default=30.0)
+    parser.add_argument('--noise', type=float, default=0.0, help='pixel noise sigma')
+    parser.add_argument('--blur', type=float, default=0.0, help='Gaussian blur sigma, px')
     parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--body-height', type=float, default=1.75, help='metres')
-    parser.add_argument('--noise', type=float, default=0.0, help='pixel noise sigma, grey levels')
-    parser.add_argument('--blur', type=float, default=0.0, help='Gaussian blur sigma, pixels')
+    parser.add_argument('--record-images', action='store_true',
+                        help='also record the image topics (about 18 MB a second)')
     parser.add_argument('--out', type=Path, default=Path('runs'),
-                        help='parent folder of the run folder (default: runs/)')
+                        help='parent folder of the run folder (default runs/)')
     return parser.parse_args(argv)
 
 
 def main(argv=None) -> int:
     """Entry point (also the ``demo`` console script)."""
     args = _parse_args(sys.argv[1:] if argv is None else argv)
-    config = SceneConfig(
-        motion=args.motion, bvh_path=args.bvh, duration_s=args.duration, fps=args.fps,
-        seed=args.seed, body_height_m=args.body_height,
-        render=RenderOptions(noise_sigma=args.noise, blur_sigma_px=args.blur))
-    try:
-        scene = SyntheticStereoScene(config)
-    except StereoMocapError as error:
-        print(f'demo: {error}', file=sys.stderr)
-        return 2
-    name = Path(args.bvh).stem if args.bvh else args.motion
-    run_dir = args.out / f'{datetime.now():%Y%m%d-%H%M%S}-{name}'
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_stereo_calibration(scene.rig, run_dir / 'left.yaml', run_dir / 'right.yaml')
+    import rclpy
+    import rclpy.executors
 
-    width, height = scene.rig.left.size
-    video = cv2.VideoWriter(str(run_dir / 'preview.mp4'), cv2.VideoWriter_fourcc(*'mp4v'),
-                            scene.fps, (2 * width, height))
-    truth = {key: [] for key in ('joints_world', 'pixels_left', 'pixels_right', 'visible_left',
-                                 'visible_right', 'local_rotations', 'root_position')}
-    png_every = max(1, int(round(scene.fps)))
-    started = time.perf_counter()
-    render_s = 0.0
-    for index in range(scene.num_frames):
-        t0 = time.perf_counter()
-        frame = scene.frame(index)
-        render_s += time.perf_counter() - t0
-        preview = preview_image(frame)
-        video.write(preview)
-        if index % png_every == 0:
-            cv2.imwrite(str(run_dir / f'frame_{index:05d}.png'), preview)
-        for key, values in truth.items():
-            values.append(getattr(frame.truth, key))
-    video.release()
-    np.savez_compressed(run_dir / 'ground_truth.npz', fps=scene.fps,
-                        **{key: np.stack(values) for key, values in truth.items()})
-    elapsed = time.perf_counter() - started
-    print(f'Rendered {scene.num_frames} stereo frames of "{name}" '
-          f'({width}x{height}, {scene.fps:g} fps) in {elapsed:.1f} s; '
-          f'render {1000.0 * render_s / scene.num_frames:.1f} ms per stereo frame.')
-    print(f'Preview written to {run_dir.resolve()}/ (preview.mp4, frame_*.png, left.yaml, '
-          f'right.yaml, ground_truth.npz)')
-    return 0
+    run_dir = (args.out / f'{datetime.now():%Y%m%d-%H%M%S}-live-{args.motion}').resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    topics = RECORDED_TOPICS + (IMAGE_TOPICS if args.record_images else ())
+    specs = stereo_graph(
+        source_parameters={'motion': args.motion, 'duration_s': args.duration,
+                           'fps': args.fps, 'noise_sigma': args.noise,
+                           'blur_sigma_px': args.blur, 'seed': args.seed},
+        record_topics=topics, record_output=str(run_dir / 'bag'))
+    # A domain of its own unless the user chose one, so two demos never cross-talk.
+    domain = None if 'ROS_DOMAIN_ID' in os.environ else random.randrange(100, 200)
+    env = local_ros_environment(run_dir / 'logs', domain)
+    expected_frames = int(np.ceil(args.duration * args.fps - 1e-9))
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(env.get('ROS_DOMAIN_ID', 0)))
+    watcher = _Watcher(context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(watcher.node)
+    print(f'Starting {len(specs)} nodes (domain {env.get("ROS_DOMAIN_ID", 0)}); logs in '
+          f'{run_dir / "logs"}', flush=True)
+    interrupted = False
+    graph = GraphProcesses(specs, run_dir / 'logs', env)
+    try:
+        with graph:
+            started = time.monotonic()
+            next_print = 0.0
+            while True:
+                executor.spin_once(timeout_sec=0.05)
+                now = time.monotonic()
+                if graph.exited():
+                    print(f'\nA node stopped early: {graph.exited()} (see its log in '
+                          f'{run_dir / "logs"})')
+                    break
+                if watcher.joint_states == 0 and now - started > STARTUP_TIMEOUT_S:
+                    print(f'\nNo joint states after {STARTUP_TIMEOUT_S:.0f} s; see the logs in '
+                          f'{run_dir / "logs"}')
+                    break
+                if watcher.joint_states >= expected_frames or (
+                        watcher.last_receive and now - watcher.last_receive > IDLE_END_S):
+                    break
+                if now >= next_print:
+                    print('\r' + watcher.status(), end='', flush=True)
+                    next_print = now + 0.5
+            labels = [spec.label for spec in specs if spec.label != 'recorder']
+            # Stop the graph first and the recorder last, so the bag holds the whole run.
+            codes = graph.stop(first=tuple(labels))
+    except KeyboardInterrupt:
+        interrupted = True
+        codes = graph.stop(first=tuple(spec.label for spec in specs if spec.label != 'recorder'))
+    finally:
+        executor.shutdown()
+        watcher.node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    print('\r' + watcher.status())
+    delivered = 100.0 * watcher.joint_states / max(expected_frames, 1)
+    latency = np.percentile(watcher.latencies_ms, [50, 95]) if watcher.latencies_ms else [
+        float('nan')] * 2
+    print(f'{"Interrupted" if interrupted else "Finished"}: {watcher.joint_states} of '
+          f'{expected_frames} frames delivered ({delivered:.0f} %), latency p50 '
+          f'{latency[0]:.1f} ms p95 {latency[1]:.1f} ms, mean joint error '
+          f'{np.mean(watcher.errors_mm) if watcher.errors_mm else float("nan"):.1f} mm.')
+    print(f'Node exit codes: {codes}')
+    print(f'Bag: {run_dir / "bag"} (opens in ros2 bag, Foxglove, PlotJuggler); logs: '
+          f'{run_dir / "logs"}')
+    return 0 if delivered >= 90.0 and not interrupted else 1
 
 
 if __name__ == '__main__':

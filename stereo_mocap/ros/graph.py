@@ -1,0 +1,165 @@
+"""The node graph, described once: which executables, namespaces and parameters make it up.
+
+``make demo`` starts it from this description (and so can tests and benchmarks), and
+``launch/stereo_mocap.launch.py`` builds a ROS launch description from the same list for
+users with a full ROS install. ``GraphProcesses`` runs the nodes as separate processes over
+DDS here, where no ``ros2 launch`` exists.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_PARAMS_FILE = REPO_ROOT / 'config' / 'stereo_mocap.yaml'
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node process of the graph.
+
+    Attributes:
+        label: a short unique name for logs (``tracker_left``).
+        executable: the node's executable and module name under ``stereo_mocap.nodes``.
+        namespace: the node's namespace ('' for the root).
+        parameters: parameter overrides on top of the parameters file.
+    """
+
+    label: str
+    executable: str
+    namespace: str = ''
+    parameters: dict = field(default_factory=dict)
+
+
+def stereo_graph(source_parameters: dict | None = None,
+                 record_topics: tuple[str, ...] = (),
+                 record_output: str | None = None) -> tuple[NodeSpec, ...]:
+    """The stereo motion-capture graph: source, two trackers, triangulator, solver.
+
+    Args:
+        source_parameters: overrides for ``stereo_source`` (e.g. motion, duration_s).
+        record_topics: topics for a ``recorder`` node; none means no recorder.
+        record_output: the recorder's bag folder.
+    """
+    specs = [
+        NodeSpec('source', 'stereo_source', parameters=dict(source_parameters or {})),
+        NodeSpec('tracker_left', 'lk_tracker', namespace='/stereo/left'),
+        NodeSpec('tracker_right', 'lk_tracker', namespace='/stereo/right'),
+        NodeSpec('triangulator', 'triangulator'),
+        NodeSpec('solver', 'skeleton_solver'),
+    ]
+    if record_topics:
+        recorder = {'topics': list(record_topics)}
+        if record_output:
+            recorder['output'] = str(record_output)
+        specs.append(NodeSpec('recorder', 'recorder', parameters=recorder))
+    return tuple(specs)
+
+
+def _parameter_text(value) -> str:
+    """A parameter value as ``--ros-args -p name:=value`` expects it (YAML)."""
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, (list, tuple)):
+        return '[' + ','.join(_parameter_text(v) for v in value) + ']'
+    return str(value)
+
+
+def node_command(spec: NodeSpec, params_file: Path = DEFAULT_PARAMS_FILE) -> list[str]:
+    """The command line that runs one node here (``python -m``, as ``ros2 run`` would)."""
+    command = [sys.executable, '-m', f'stereo_mocap.nodes.{spec.executable}', '--ros-args',
+               '--params-file', str(params_file)]
+    if spec.namespace:
+        command += ['-r', f'__ns:={spec.namespace}']
+    for name, value in spec.parameters.items():
+        command += ['-p', f'{name}:={_parameter_text(value)}']
+    return command
+
+
+def local_ros_environment(log_dir: Path, domain_id: int | None = None) -> dict:
+    """This process's environment for the nodes: DDS kept on this host, logs in ``log_dir``.
+
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is set to LOCALHOST unless the user already set it;
+    ``ROS_DOMAIN_ID`` is set only when given (tests give each run its own).
+    """
+    env = dict(os.environ)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env['ROS_LOG_DIR'] = str(log_dir)
+    env['PYTHONUNBUFFERED'] = '1'
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    return env
+
+
+class GraphProcesses:
+    """The graph's nodes as running processes; a context manager that always stops them.
+
+    Args:
+        specs: the nodes to start.
+        log_dir: each node's output goes to ``<log_dir>/<label>.log``.
+        env: the processes' environment (see ``local_ros_environment``).
+        params_file: the parameters file every node gets.
+    """
+
+    def __init__(self, specs, log_dir: Path, env: dict,
+                 params_file: Path = DEFAULT_PARAMS_FILE):
+        self.specs = tuple(specs)
+        self.log_dir = Path(log_dir)
+        self.env = env
+        self.params_file = params_file
+        self.processes: dict[str, subprocess.Popen] = {}
+
+    def __enter__(self) -> 'GraphProcesses':
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            for spec in self.specs:
+                with open(self.log_dir / f'{spec.label}.log', 'wb') as log:
+                    self.processes[spec.label] = subprocess.Popen(
+                        node_command(spec, self.params_file), cwd=REPO_ROOT, env=self.env,
+                        stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def exited(self) -> dict[str, int]:
+        """Processes that have ended, with their exit codes."""
+        return {label: p.returncode for label, p in self.processes.items()
+                if p.poll() is not None}
+
+    def log(self, label: str) -> str:
+        """What one node has printed so far."""
+        path = self.log_dir / f'{label}.log'
+        return path.read_text(errors='replace') if path.exists() else ''
+
+    def stop(self, timeout_s: float = 15.0, first: tuple[str, ...] = ()) -> dict:
+        """Stop every node: SIGINT (those in ``first`` before the rest), then kill.
+
+        Returns:
+            Exit code per node; None for one that had to be killed.
+        """
+        codes = {}
+        order = [label for label in first if label in self.processes]
+        order += [label for label in self.processes if label not in order]
+        for group in ([label for label in order if label in first],
+                      [label for label in order if label not in first]):
+            for label in group:
+                if self.processes[label].poll() is None:
+                    self.processes[label].send_signal(signal.SIGINT)
+            deadline = time.monotonic() + timeout_s
+            for label in group:
+                process = self.processes[label]
+                try:
+                    codes[label] = process.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait(timeout=timeout_s)
+                    codes[label] = None
+        return codes

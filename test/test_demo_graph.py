@@ -1,0 +1,34 @@
+"""The graph description and `make demo` (the live graph) end to end."""
+
+import sys
+
+from stereo_mocap.cli import demo
+from stereo_mocap.ros.bag_io import BagReader
+from stereo_mocap.ros.graph import node_command, stereo_graph
+
+
+def test_graph_description_and_command_lines():
+    specs = stereo_graph({'motion': 'arm_wave', 'loop': False}, record_topics=('/a', '/b'),
+                         record_output='/tmp/x')
+    labels = [spec.label for spec in specs]
+    assert labels == ['source', 'tracker_left', 'tracker_right', 'triangulator', 'solver',
+                      'recorder']
+    left = node_command(specs[1])
+    assert left[:3] == [sys.executable, '-m', 'stereo_mocap.nodes.lk_tracker']
+    assert left[left.index('-r') + 1] == '__ns:=/stereo/left'
+    source = node_command(specs[0])
+    assert 'motion:=arm_wave' in source and 'loop:=false' in source
+    assert 'topics:=[/a,/b]' in node_command(specs[-1])
+
+
+def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)   # the demo picks a private domain
+    code = demo.main(['--duration', '2', '--fps', '10', '--out', str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert 'frames delivered (100 %)' in out or 'frames delivered (9' in out, out
+    (run_dir,) = tmp_path.iterdir()
+    with BagReader(run_dir / 'bag') as bag:
+        counts = bag.message_counts()
+    assert counts.get('/skeleton/joint_states', 0) >= 18, counts
+    assert counts.get('/ground_truth/points', 0) >= 18, counts
