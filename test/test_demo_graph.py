@@ -32,3 +32,18 @@ def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatc
         counts = bag.message_counts()
     assert counts.get('/skeleton/joint_states', 0) >= 18, counts
     assert counts.get('/ground_truth/points', 0) >= 18, counts
+
+
+def test_launch_file_builds_the_same_graph():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / 'launch' / 'stereo_mocap.launch.py'
+    spec = importlib.util.spec_from_file_location('stereo_mocap_launch', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)          # no launch/launch_ros needed for this part
+    nodes = module.node_arguments('/opt/params.yaml')
+    assert [n['executable'] for n in nodes] == [s.executable for s in stereo_graph()]
+    assert [n['namespace'] for n in nodes] == ['', '/stereo/left', '/stereo/right', '', '']
+    assert all(n['parameters'][0] == '/opt/params.yaml' for n in nodes)
+    assert callable(module.generate_launch_description)
