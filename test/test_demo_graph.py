@@ -11,14 +11,14 @@ def test_graph_description_and_command_lines():
     specs = stereo_graph({'motion': 'arm_wave', 'loop': False}, record_topics=('/a', '/b'),
                          record_output='/tmp/x')
     labels = [spec.label for spec in specs]
-    assert labels == ['source', 'tracker_left', 'tracker_right', 'triangulator', 'solver',
-                      'recorder']
-    left = node_command(specs[1])
+    assert labels == ['recorder', 'solver', 'triangulator', 'tracker_left', 'tracker_right',
+                      'source']
+    left = node_command(specs[3])
     assert left[:3] == [sys.executable, '-m', 'stereo_mocap.nodes.lk_tracker']
     assert left[left.index('-r') + 1] == '__ns:=/stereo/left'
-    source = node_command(specs[0])
+    source = node_command(specs[-1])
     assert 'motion:=arm_wave' in source and 'loop:=false' in source
-    assert 'topics:=[/a,/b]' in node_command(specs[-1])
+    assert 'topics:=[/a,/b]' in node_command(specs[0])
 
 
 def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatch, capsys):
@@ -44,6 +44,6 @@ def test_launch_file_builds_the_same_graph():
     spec.loader.exec_module(module)          # no launch/launch_ros needed for this part
     nodes = module.node_arguments('/opt/params.yaml')
     assert [n['executable'] for n in nodes] == [s.executable for s in stereo_graph()]
-    assert [n['namespace'] for n in nodes] == ['', '/stereo/left', '/stereo/right', '', '']
+    assert [n['namespace'] for n in nodes] == ['', '', '/stereo/left', '/stereo/right', '']
     assert all(n['parameters'][0] == '/opt/params.yaml' for n in nodes)
     assert callable(module.generate_launch_description)

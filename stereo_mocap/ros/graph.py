@@ -45,18 +45,21 @@ def stereo_graph(source_parameters: dict | None = None,
         record_topics: topics for a ``recorder`` node; none means no recorder.
         record_output: the recorder's bag folder.
     """
-    specs = [
-        NodeSpec('source', 'stereo_source', parameters=dict(source_parameters or {})),
-        NodeSpec('tracker_left', 'lk_tracker', namespace='/stereo/left'),
-        NodeSpec('tracker_right', 'lk_tracker', namespace='/stereo/right'),
-        NodeSpec('triangulator', 'triangulator'),
-        NodeSpec('solver', 'skeleton_solver'),
-    ]
+    # Downstream first, the source last: the source waits for its own subscribers before it
+    # starts the scene, and by then the rest of the chain is up too.
+    specs = []
     if record_topics:
         recorder = {'topics': list(record_topics)}
         if record_output:
             recorder['output'] = str(record_output)
         specs.append(NodeSpec('recorder', 'recorder', parameters=recorder))
+    specs += [
+        NodeSpec('solver', 'skeleton_solver'),
+        NodeSpec('triangulator', 'triangulator'),
+        NodeSpec('tracker_left', 'lk_tracker', namespace='/stereo/left'),
+        NodeSpec('tracker_right', 'lk_tracker', namespace='/stereo/right'),
+        NodeSpec('source', 'stereo_source', parameters=dict(source_parameters or {})),
+    ]
     return tuple(specs)
 
 
