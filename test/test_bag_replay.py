@@ -93,7 +93,10 @@ def test_pairs_in_order_with_stamps_images_and_latest_camera_info(stereo_bag):
         assert pair.left.header.stamp == pair.right.header.stamp == _header(stamp, '').stamp
         assert pair.left_info.header.frame_id == 'left_optical'
         assert pair.right_info.p[3] == pytest.approx(-pair.right_info.k[0] * 0.12)
-        assert pair.left_info.k[0] == (60.0 if i < 2 else 61.0)  # the most recent one
+        assert pair.left_info.k[0] == (60.0 if i < 2 else 61.0)
+        # the right camera_info of a frame is recorded after its right image: waited for
+        assert pair.left_info.header.stamp == pair.right_info.header.stamp \
+            == pair.left.header.stamp
         assert pair.loop == 0 and pair.clock_ns == stamp
     assert replay.unmatched == {LEFT: 1, RIGHT: 0}
     assert replay.pair_count == N_PAIRS and replay.loop_count == 0
@@ -222,3 +225,18 @@ def test_looping_a_bag_without_pairs_fails_instead_of_spinning(tmp_path):
     assert list(replay) == [] and replay.unmatched == {LEFT: 1, RIGHT: 1}
     with pytest.raises(StereoMocapError, match=r'has no stereo pair .* cannot be looped'):
         list(_replay(bag, loop=True))
+
+
+def test_camera_info_of_the_pair_is_preferred_and_older_ones_are_reused(tmp_path):
+    records = []
+    for i in range(3):
+        stamp = T0 + i * FRAME_NS
+        records += [(LEFT, stamp + 1, _image(stamp, 'left', i)),
+                    (RIGHT, stamp + 2, _image(stamp, 'right', i))]
+        if i < 2:  # camera_info for frames 0 and 1 only, recorded after both images
+            records += [(RIGHT_INFO, stamp + 3, _info(stamp, 'right', 60.0 + i)),
+                        (LEFT_INFO, stamp + 4, _info(stamp, 'left', 60.0 + i))]
+    pairs = list(_replay(_write(tmp_path / 'infos', records)))
+    assert [p.stamp_ns for p in pairs] == [T0, T0 + FRAME_NS, T0 + 2 * FRAME_NS]
+    assert [(p.left_info.k[0], p.right_info.k[0]) for p in pairs] == [
+        (60.0, 60.0), (61.0, 61.0), (61.0, 61.0)]

@@ -25,7 +25,7 @@ from rclpy.qos import (
     QoSReliabilityPolicy,
     qos_profile_sensor_data,
 )
-from sensor_msgs.msg import Image, JointState
+from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header
 
 from stereo_mocap.core.errors import StereoMocapError
@@ -37,6 +37,7 @@ from stereo_mocap.nodes.recorder import (
     subscription_qos,
 )
 from stereo_mocap.ros.bag_io import BagReader
+from stereo_mocap.ros.bag_replay import StereoBagReplay
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 N_MESSAGES = 6
@@ -231,13 +232,40 @@ def test_discovery_timeout_names_unknown_topic_and_leaves_a_readable_bag(
         executor.spin_once(0.05)
     status, log = recorders.finish(proc)
     assert status == 1, log
-    assert "no publisher or subscriber of ['/nobody_publishes'] appeared within " \
+    assert "no publisher of ['/nobody_publishes'] appeared within " \
            'discovery_timeout_s=2 s' in log, log
-    assert re.search(r"waiting for the types of \[.*'/nobody_publishes'\]", log), log
+    assert re.search(r"waiting for publishers of \[.*'/nobody_publishes'\]", log), log
     assert 'subscribed /known' in log
     with BagReader(bag) as reader:
         assert reader.topics() == {'/known': 'sensor_msgs/msg/JointState'}
         assert reader.message_count == 0
+
+
+def test_late_best_effort_publisher_makes_the_recorder_subscribe_again(
+        tmp_path, recorders, ros):
+    node, executor = ros
+    reliable = node.create_publisher(JointState, '/j', 10)
+    bag = tmp_path / 'late'
+    proc = recorders.start('late', 'topics:=[/j]', f'output:={bag}')
+    spin = lambda: executor.spin_once(0.05)  # noqa: E731
+    _wait_for(lambda: reliable.get_subscription_count() >= 1, 20.0, 'the recorder', spin)
+    assert 'subscribed /j (sensor_msgs/msg/JointState, reliable' in recorders.output(proc)
+    best_effort = node.create_publisher(JointState, '/j', qos_profile_sensor_data)
+    _wait_for(lambda: best_effort.get_subscription_count() >= 1
+              and reliable.get_subscription_count() >= 1, 20.0,
+              'the recorder to subscribe again, best effort', spin)
+    time.sleep(0.5)
+    for i in range(N_MESSAGES):
+        (reliable if i % 2 else best_effort).publish(_joints(i))
+        executor.spin_once(0.02)
+    time.sleep(0.5)
+    status, log = recorders.finish(proc, interrupt=True)
+    assert status == 0, log
+    assert 'a publisher offers an incompatible reliability' in log, log
+    assert 'subscribed /j again (best_effort, volatile)' in log, log
+    with BagReader(bag) as reader:
+        got = [m for _, _, m in reader.messages()]
+    assert [_plain(m) for m in got] == [_plain(_joints(i)) for i in range(N_MESSAGES)]
 
 
 def test_max_duration_stops_and_closes(tmp_path, recorders):
@@ -362,3 +390,40 @@ def test_recordable_qos_fills_in_the_unannounced_history():
 
 def test_default_output_is_a_dated_runs_folder():
     assert default_output(datetime(2026, 12, 13, 9, 5, 7)) == Path('runs/20261213-090507-bag')
+
+
+def test_recorded_stereo_stream_replays_as_pairs(tmp_path, recorders, ros):
+    node, executor = ros
+    names = ['/stereo/left/image_raw', '/stereo/right/image_raw', '/stereo/left/camera_info',
+             '/stereo/right/camera_info']
+    pubs = [node.create_publisher(Image, names[0], 10), node.create_publisher(Image, names[1], 10),
+            node.create_publisher(CameraInfo, names[2], 10),
+            node.create_publisher(CameraInfo, names[3], 10)]
+    bag = tmp_path / 'stereo'
+    proc = recorders.start('stereo', f'topics:=[{",".join(names)}]', f'output:={bag}')
+    _wait_for(lambda: all(p.get_subscription_count() >= 1 for p in pubs), 20.0,
+              'the recorder to subscribe the stereo topics', lambda: executor.spin_once(0.05))
+    time.sleep(0.5)
+    for i in range(N_MESSAGES):
+        left = _image(i)
+        right = Image(header=Header(stamp=left.header.stamp, frame_id='right_optical'),
+                      height=48, width=64, encoding='mono8', step=64, data=_image(i + 100).data)
+        info = CameraInfo(header=left.header, height=48, width=64)
+        pubs[0].publish(left)
+        pubs[2].publish(info)
+        pubs[1].publish(right)
+        pubs[3].publish(info)
+        time.sleep(0.02)
+    time.sleep(0.5)
+    status, log = recorders.finish(proc, interrupt=True)
+    assert status == 0, log
+    replay = StereoBagReplay(bag, *names)
+    pairs = list(replay)
+    assert [p.stamp_ns for p in pairs] == [T0 + i * 33_333_333 for i in range(N_MESSAGES)]
+    assert [p.right.header.frame_id for p in pairs] == ['right_optical'] * N_MESSAGES
+    assert [bytes(p.left.data) for p in pairs] == [bytes(_image(i).data)
+                                                    for i in range(N_MESSAGES)]
+    assert [bytes(p.right.data) for p in pairs] == [bytes(_image(i + 100).data)
+                                                     for i in range(N_MESSAGES)]
+    assert [p.left_info.header.stamp for p in pairs] == [p.left.header.stamp for p in pairs]
+    assert replay.unmatched == {names[0]: 0, names[1]: 0}

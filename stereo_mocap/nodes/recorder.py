@@ -16,10 +16,10 @@ namespace and remappings; the bag stores the resolved, fully qualified names), w
 type the ROS graph reports for it. Publishes nothing.
 
 Type discovery: a topic is subscribed once ``get_topic_names_and_types()`` reports its type
-(polled every 0.1 s; the still unknown topics are logged every 2 s). A topic reporting more
-than one type is an error. If some topic is still unknown after ``discovery_timeout_s``, the
-recorder logs which ones (and the topics it can see), closes the bag with what it recorded so
-far and exits with status 1.
+and ``get_publishers_info_by_topic()`` at least one publisher (polled every 0.1 s; the topics
+still waiting are logged every 2 s). A topic reporting more than one type is an error. If some
+topic has no publisher after ``discovery_timeout_s``, the recorder logs which ones (and the
+topics it can see), closes the bag with what it recorded so far and exits with status 1.
 
 Timestamps: each message is stored with its **receive time**, the node clock's ``now()`` in
 nanoseconds when the subscription callback runs (system time, or ``/clock`` time with
@@ -34,8 +34,10 @@ in which case the subscription is best-effort, which matches reliable and best-e
 publishers alike. Durability is transient-local when every publisher offers it (so latched
 data is recorded), volatile otherwise. The publishers' offered profiles are written into the
 bag, so ``ros2 bag play`` republishes with them; DDS discovery does not announce a publisher's
-history and depth, so those are recorded as keep-last 10 (the rclpy default). A publisher that
-appears after its topic was subscribed does not change the subscription's QoS.
+history and depth, so those are recorded as keep-last 10 (the rclpy default). If a publisher that
+appears later offers an incompatible reliability (best-effort) or durability (volatile), the
+incompatible-QoS event makes the recorder subscribe again with the permissive policy (messages
+in between are lost); the offered QoS stored in the bag stays what was seen first.
 
 Parameters (all read-only, validated at start-up; a bad value stops the node with an error)
 --------------------------------------------------------------------------------------------
@@ -72,6 +74,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.event_handler import QoSRequestedIncompatibleQoSInfo, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidTopicNameException, ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -79,6 +82,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (
     QoSDurabilityPolicy,
     QoSHistoryPolicy,
+    QoSPolicyKind,
     QoSProfile,
     QoSReliabilityPolicy,
 )
@@ -93,6 +97,13 @@ QUEUE_DEPTH = 100
 DISCOVERY_PERIOD_S = 0.1
 #: How often the still unknown topics are logged while waiting (s).
 WAITING_LOG_PERIOD_S = 2.0
+
+
+#: Policies a recording subscription relaxes when a publisher offers less: (attribute, value).
+_PERMISSIVE = {
+    QoSPolicyKind.RELIABILITY: ('reliability', QoSReliabilityPolicy.BEST_EFFORT),
+    QoSPolicyKind.DURABILITY: ('durability', QoSDurabilityPolicy.VOLATILE),
+}
 
 
 def subscription_qos(offered: Sequence[QoSProfile]) -> QoSProfile:
@@ -183,6 +194,10 @@ class Recorder(Node):
         self.counts: dict[str, int] = {}
         self._dropped = 0
         self._subscriptions_by_topic: dict[str, Any] = {}
+        self._classes: dict[str, type] = {}
+        self._forced: dict[str, set[QoSPolicyKind]] = {}  # policies relaxed per topic
+        self._resubscribe: set[str] = set()
+        self._all_subscribed = False
         self._started = time.monotonic()
         self._bag = BagWriter(self.output, storage=storage)
         self._bag.open()
@@ -248,39 +263,48 @@ class Recorder(Node):
     # -- discovery --
 
     def _discover(self) -> None:
-        pending = [t for t in self.topics if t not in self._subscriptions_by_topic]
-        known = dict(self.get_topic_names_and_types())
-        for topic in pending:
-            if topic in known:
-                try:
-                    self._subscribe(topic, known[topic])
-                except StereoMocapError as exc:
-                    self._fail(str(exc))
-                    return
+        for topic in sorted(self._resubscribe):
+            self._resubscribe_permissive(topic)
+        self._resubscribe.clear()
         pending = [t for t in self.topics if t not in self._subscriptions_by_topic]
         if not pending:
-            self._discovery_timer.cancel()
-            self.get_logger().info(f'recording all {len(self.topics)} topics')
+            if not self._all_subscribed:
+                self._all_subscribed = True
+                self.get_logger().info(f'recording all {len(self.topics)} topics')
             return
+        known = dict(self.get_topic_names_and_types())
+        for topic in pending:
+            if topic not in known:
+                continue
+            # The graph also knows types from subscribers (another recorder, say); wait for a
+            # publisher so the subscription's QoS can be matched to what is offered.
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue
+            try:
+                self._subscribe(topic, known[topic], [info.qos_profile for info in publishers])
+            except StereoMocapError as exc:
+                self._fail(str(exc))
+                return
+        pending = [t for t in self.topics if t not in self._subscriptions_by_topic]
         waited = time.monotonic() - self._started
-        if 0 < self.discovery_timeout_s <= waited:
+        if pending and 0 < self.discovery_timeout_s <= waited:
             visible = sorted(t for t in known if t not in self.topics)
-            self._fail(f'no publisher or subscriber of {pending} appeared within '
+            self._fail(f'no publisher of {pending} appeared within '
                        f'discovery_timeout_s={self.discovery_timeout_s:g} s, so their types are '
-                       f'unknown; check the names and ROS_DOMAIN_ID (topics on the graph: '
+                       f'unknown; check the names and ROS_DOMAIN_ID (other topics on the graph: '
                        f'{visible or "none"})')
-            return
-        self.get_logger().info(f'waiting for the types of {pending} ({waited:.1f} s)',
-                               throttle_duration_sec=WAITING_LOG_PERIOD_S)
+        elif pending:
+            self.get_logger().info(f'waiting for publishers of {pending} ({waited:.1f} s)',
+                                   throttle_duration_sec=WAITING_LOG_PERIOD_S)
 
-    def _subscribe(self, topic: str, types: list[str]) -> None:
+    def _subscribe(self, topic: str, types: list[str], offered: list[QoSProfile]) -> None:
         if len(types) != 1:
             raise StereoMocapError(
                 f'topic {topic} is published with several types {types}; a bag topic has one '
                 f'type, so fix the publishers')
         msgtype = types[0]
         cls = message_class(msgtype)
-        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
         try:
             self._bag.add_topic(topic, msgtype, qos=[recordable_qos(p) for p in offered])
         except StereoMocapError as exc:
@@ -290,13 +314,45 @@ class Recorder(Node):
             # the topic over: record it without offered QoS; ros2 bag play uses its default.
             self.get_logger().warn(f'{topic}: offered QoS not recorded ({exc})')
             self._bag.add_topic(topic, msgtype, qos=[])
-        qos = subscription_qos(offered)
         self.counts[topic] = 0
-        self._subscriptions_by_topic[topic] = self.create_subscription(
-            cls, topic, partial(self._on_message, topic), qos, raw=True)
+        self._classes[topic] = cls
+        qos = subscription_qos(offered)
+        self._create_subscription(topic, qos)
         self.get_logger().info(
             f'subscribed {topic} ({msgtype}, {qos.reliability.name.lower()}, '
             f'{qos.durability.name.lower()}, {len(offered)} publisher(s))')
+
+    def _create_subscription(self, topic: str, qos: QoSProfile) -> None:
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=partial(self._on_incompatible_qos, topic))
+        self._subscriptions_by_topic[topic] = self.create_subscription(
+            self._classes[topic], topic, partial(self._on_message, topic), qos,
+            event_callbacks=events, raw=True)
+
+    def _on_incompatible_qos(self, topic: str, info: QoSRequestedIncompatibleQoSInfo) -> None:
+        kind = QoSPolicyKind(info.last_policy_kind)
+        if kind in _PERMISSIVE and kind not in self._forced.setdefault(topic, set()):
+            self._forced[topic].add(kind)
+            self._resubscribe.add(topic)  # not from inside the subscription's own callback
+            self.get_logger().warn(
+                f'{topic}: a publisher offers an incompatible {kind.name.lower()}; '
+                f'subscribing again with the permissive policy')
+        else:
+            self.get_logger().error(
+                f'{topic}: a publisher offers an incompatible {kind.name.lower()}; its messages '
+                f'are not recorded', throttle_duration_sec=WAITING_LOG_PERIOD_S)
+
+    def _resubscribe_permissive(self, topic: str) -> None:
+        qos = subscription_qos(
+            [info.qos_profile for info in self.get_publishers_info_by_topic(topic)])
+        for kind in self._forced.get(topic, ()):
+            name, value = _PERMISSIVE[kind]
+            setattr(qos, name, value)
+        self.destroy_subscription(self._subscriptions_by_topic.pop(topic))
+        self._create_subscription(topic, qos)
+        self.get_logger().info(
+            f'subscribed {topic} again ({qos.reliability.name.lower()}, '
+            f'{qos.durability.name.lower()})')
 
     # -- recording --
 

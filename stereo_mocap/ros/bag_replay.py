@@ -12,10 +12,12 @@ partner is counted in :attr:`StereoBagReplay.unmatched`; an image older than a p
 completed later is given up on then (images are not held for ever), and so is an image replaced
 by another one with the same stamp on the same side.
 
-Calibration. Each pair carries the most recent ``CameraInfo`` of each side in bag order. A
-driver publishes an image and then its camera_info, so a pair still lacking a camera_info waits
-for it until the next pair completes; if it is still missing then (or at the end of the bag),
-:class:`StereoMocapError` names the camera_info topic that has no message yet.
+Calibration. Each pair carries, per side, the most recent ``CameraInfo`` in bag order that is
+not newer than the pair. The four topics of one frame reach a recorder in any order (a driver
+publishes an image, then its camera_info), so a completed pair is held, reading on, until the
+camera_infos with its own stamp arrived on both sides or the next pair completes (or the bag
+ends). A side with no camera_info before the pair takes the first one after it; if there is
+none by then, :class:`StereoMocapError` names the camera_info topic that has no message.
 
 Timing. The original header stamps are kept in the messages. ``StereoPair.due_s`` is when the
 pair should be published, in wall-clock seconds after the replay started, spaced like the
@@ -74,8 +76,8 @@ class StereoPair:
         stamp_ns: The capture stamp both images share (ns since the epoch), as recorded.
         left: Left image, as recorded.
         right: Right image, as recorded.
-        left_info: The most recent left camera_info (bag order) when the pair completed.
-        right_info: The most recent right camera_info.
+        left_info: The most recent left camera_info not newer than the pair (see above).
+        right_info: The same for the right camera.
         due_s: When to publish it: wall-clock seconds after the replay started (>= 0).
         loop: 0 on the first pass through the bag, then 1, 2, ... after each restart.
         clock_ns: Its time on the replay clock (``stamp_ns`` plus the loop offset), the value
@@ -229,21 +231,36 @@ class StereoBagReplay:
             self.loop_count += 1
 
     def _pass(self) -> Iterator[tuple[int, Image, Image, CameraInfo, CameraInfo]]:
-        """One pass over the bag: complete pairs in completion order."""
+        """One pass over the bag: complete pairs in completion order.
+
+        A completed pair is held until camera_infos with its own stamp arrived on both sides,
+        or the next pair completes, or the bag ends; it then takes, per side, the most recent
+        camera_info not newer than itself (or, if none came before it, the first one after).
+        """
         left_topic, right_topic = self.images
         side_of = {left_topic: 0, right_topic: 1, self.infos[0]: 0, self.infos[1]: 1}
         pending: tuple[dict[int, Image], dict[int, Image]] = ({}, {})
-        infos: list[CameraInfo | None] = [None, None]
-        waiting: tuple[int, Image, Image] | None = None  # a pair lacking a camera_info
+        latest: list[CameraInfo | None] = [None, None]  # most recent per side, bag order
+        held: tuple[int, Image, Image] | None = None
+        chosen: list[CameraInfo | None] = [None, None]  # the held pair's camera_infos
+
+        def release() -> tuple[int, Image, Image, CameraInfo, CameraInfo]:
+            if None in chosen:
+                self._missing_info(chosen, held[0])
+            return (*held, chosen[0], chosen[1])
 
         with BagReader(self.path) as reader:
             for topic, _, msg in reader.messages([*self.images, *self.infos]):
                 side = side_of[topic]
                 if topic in self.infos:
-                    infos[side] = msg
-                    if waiting is not None and None not in infos:
-                        yield (*waiting, infos[0], infos[1])
-                        waiting = None
+                    latest[side] = msg
+                    if held is not None and (chosen[side] is None
+                                             or stamp_to_ns(msg.header.stamp) <= held[0]):
+                        chosen[side] = msg
+                        if all(stamp_to_ns(info.header.stamp) == held[0] for info in chosen
+                               if info is not None) and None not in chosen:
+                            yield release()
+                            held = None
                     continue
                 stamp_ns = stamp_to_ns(msg.header.stamp)
                 other = pending[1 - side]
@@ -259,14 +276,15 @@ class StereoBagReplay:
                     for s in stale:
                         del images[s]
                     self.unmatched[name] += len(stale)
-                if waiting is not None:
-                    self._missing_info(infos, waiting[0])
-                if None in infos:
-                    waiting = (stamp_ns, left, right)
-                else:
-                    yield stamp_ns, left, right, infos[0], infos[1]
-        if waiting is not None:
-            self._missing_info(infos, waiting[0])
+                if held is not None:
+                    yield release()
+                held, chosen = (stamp_ns, left, right), list(latest)
+                if None not in chosen and all(
+                        stamp_to_ns(info.header.stamp) == stamp_ns for info in chosen):
+                    yield release()
+                    held = None
+        if held is not None:
+            yield release()
         for images, name in zip(pending, self.images, strict=True):
             self.unmatched[name] += len(images)
 
