@@ -19,9 +19,19 @@
     right_frame_id: right_camera_optical_frame
     world_frame: world
     wait_for_subscribers_s: 30.0 # longest wait for image and camera_info subscribers, s
+    min_image_subscribers: 1     # each image_raw topic: its tracker
+    min_camera_info_subscribers: 2   # each camera_info topic: its tracker and the triangulator
     start_delay_s: 0.5           # pause after they match, for discovery to settle, s
     publish_ground_truth: true   # ground_truth/points and ground_truth/joint_states
     log_throttle_s: 2.0
+    # Keep as many images for a slow subscriber as it keeps (see lk_tracker below).
+    qos_overrides:
+      /stereo/left/image_raw:
+        publisher:
+          depth: 30
+      /stereo/right/image_raw:
+        publisher:
+          depth: 30
 
 /**/lk_tracker:
   ros__parameters:
@@ -36,18 +46,19 @@
     lk_max_iterations: 30
     lk_epsilon_px: 0.01
     log_throttle_s: 2.0
-    # REP 2003 makes the image subscription sensor-data QoS (best effort) by default. On one
-    # host, best effort loses about 10 % of the 300 KB frames between processes, so the graph
-    # subscribes reliably; the source publishes reliably (the default profile) either way.
+    # REP 2003 makes the image subscription sensor-data QoS (best effort, depth 5) by default.
+    # On one host, best effort loses about 10 % of the 300 KB frames between processes, so the
+    # graph subscribes reliably; the source publishes reliably (the default profile) either
+    # way. Depth 30 (1 s at 30 fps) absorbs the slow first frames (labelling) without loss.
     qos_overrides:
       /stereo/left/image_raw:
         subscription:
           reliability: reliable
-          depth: 5
+          depth: 30
       /stereo/right/image_raw:
         subscription:
           reliability: reliable
-          depth: 5
+          depth: 30
 
 /**/triangulator:
   ros__parameters:

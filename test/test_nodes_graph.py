@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
 
 from stereo_mocap.core.body.joint_angles import DOF_NAMES
+from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.tracking.observation import ViewObservation
@@ -33,7 +35,7 @@ from stereo_mocap.ros import conversions
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PARAMS_FILE = REPO_ROOT / 'config' / 'stereo_mocap.yaml'
 STARTUP_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 15.0
+STOP_TIMEOUT_S = 10.0
 SCENE_S, SCENE_FPS = 3.0, 20.0
 
 
@@ -87,20 +89,32 @@ class Graph:
             self.executor.spin_once(timeout_sec=0.05)
 
     def stop(self) -> dict[str, int | None]:
-        """SIGINT every process, kill those still running after STOP_TIMEOUT_S.
+        """SIGINT every process; a second SIGINT, then kill, for those still running.
+
+        Rarely (about one process in a hundred here) a node's first SIGINT is not acted on
+        while it spins (rclpy's handler); ``ros2 launch`` escalates the same way. A process
+        that needed the second SIGINT is reported as a warning, one that needed kill as hung.
 
         Returns:
             Exit code per process; None for one that hung and had to be killed.
         """
-        for process, _ in self.processes.values():
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        codes = {}
-        deadline = time.monotonic() + STOP_TIMEOUT_S
+        codes: dict[str, int | None] = {}
+        for attempt in range(2):
+            running = {label: process for label, (process, _) in self.processes.items()
+                       if label not in codes}
+            for process in running.values():
+                if process.poll() is None:
+                    process.send_signal(signal.SIGINT)
+            deadline = time.monotonic() + STOP_TIMEOUT_S / (1 + attempt)
+            for label, process in running.items():
+                try:
+                    codes[label] = process.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    continue
+                if attempt:
+                    warnings.warn(f'{label} stopped only on a second SIGINT', stacklevel=2)
         for label, (process, _) in self.processes.items():
-            try:
-                codes[label] = process.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
+            if label not in codes:
                 process.kill()
                 process.wait(timeout=STOP_TIMEOUT_S)
                 codes[label] = None
@@ -263,3 +277,82 @@ def test_triangulator_says_which_camera_info_it_waits_for(graph):
         ViewObservation.empty(), 1_000_000_000, 'left_optical'))
     graph.spin_until(lambda: '(1 joints_2d frames dropped so far)' in graph.log('triangulator'),
                      20.0, 'the triangulator to count the dropped joints_2d')
+
+
+def test_source_bag_mode_is_a_clear_parameter_error(tmp_path):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + random.randrange(100)),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp_path))
+    result = subprocess.run(
+        [sys.executable, '-m', 'stereo_mocap.nodes.stereo_source', '--ros-args', '-p',
+         'source:=bag'], cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1
+    assert 'source:=bag is not implemented yet' in result.stdout + result.stderr
+
+
+@pytest.fixture
+def ros_context():
+    """A private rclpy context for in-process node tests."""
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=100 + random.randrange(100))
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_parameters_out_of_range_are_refused_at_start_up(ros_context):
+    from rclpy.exceptions import ParameterException
+    from rclpy.parameter import Parameter
+
+    from stereo_mocap.nodes.lk_tracker import LkTracker
+    from stereo_mocap.nodes.triangulator import Triangulator
+
+    with pytest.raises(ParameterException, match='pyramid_levels'):
+        LkTracker(context=ros_context,
+                  parameter_overrides=[Parameter('pyramid_levels', value=20)])
+    with pytest.raises(ParameterException, match='window_px'):   # the ROS range has step 2
+        LkTracker(context=ros_context, parameter_overrides=[Parameter('window_px', value=16)])
+    with pytest.raises(StereoMocapError, match='predictor'):
+        Triangulator(context=ros_context,
+                     parameter_overrides=[Parameter('predictor', value='magic')])
+    with pytest.raises(StereoMocapError, match='max_depth_m'):
+        Triangulator(context=ros_context, parameter_overrides=[
+            Parameter('min_depth_m', value=5.0), Parameter('max_depth_m', value=2.0)])
+
+
+def test_triangulator_pairs_by_stamp_and_counts_what_it_cannot_pair(ros_context):
+    from rclpy.parameter import Parameter
+
+    from stereo_mocap.nodes.triangulator import Triangulator
+
+    node = Triangulator(context=ros_context,
+                        parameter_overrides=[Parameter('sync_buffer_size', value=2)])
+    try:
+        def joints(stamp_ns: int) -> PointCloud2:
+            return conversions.observation_to_cloud(ViewObservation.empty(), stamp_ns, 'cam')
+
+        node._on_joints('left', joints(10 ** 9))
+        assert node.dropped_no_calibration == 1
+        for side, info in zip(('left', 'right'), _camera_info_msgs(0), strict=True):
+            node._on_camera_info(side, info)
+        step = 100_000_000   # 10 fps
+        base = 2 * 10 ** 9
+
+        def frame(k: int, right_offset_ns: int = 0) -> None:
+            node._on_joints('left', joints(base + k * step))
+            node._on_joints('right', joints(base + k * step + right_offset_ns))
+
+        frame(0, 400_000)                       # within the 1 ms tolerance: a pair
+        frame(1)
+        assert (node.pairs, node.unpaired, node.skipped) == (2, 0, 0)
+        frame(2, 2_000_000)                     # 2 ms apart: no pair, both kept
+        assert (node.pairs, node.unpaired) == (2, 0)
+        frame(3)                                # a pair: frame 2 can no longer pair
+        assert (node.pairs, node.unpaired, node.skipped) == (3, 2, 1)
+        for k in range(4, 7):                   # the right camera is silent
+            node._on_joints('left', joints(base + k * step))
+        assert node.unpaired == 3               # a buffer of 2: the oldest evicted
+        frame(7)
+        assert (node.pairs, node.unpaired, node.skipped) == (4, 5, 4)
+    finally:
+        node.destroy_node()

@@ -6,9 +6,14 @@ Sources (``source`` parameter):
   of the calibrated synthetic rig) at ``fps``, and publishes its exact ground truth too.
 - ``bag``: not implemented yet; start-up fails with 'source:=bag is not implemented yet'.
 
-The scene begins only once every image and camera_info topic has a matched subscriber (or,
-logging it, after ``wait_for_subscribers_s``); until then the node says, throttled, which topics
-it waits for. Frames are then published in order, none skipped: stamps are
+The scene begins only once every image topic has ``min_image_subscribers`` matched
+subscribers and every camera_info topic ``min_camera_info_subscribers`` (or, logging it, after
+``wait_for_subscribers_s``); until then the node says, throttled, which topics it waits for.
+camera_info is volatile, as from a camera driver: a triangulator that subscribes after the
+scene started gets the next frame's, so ``config/stereo_mocap.yaml`` asks for two camera_info
+subscribers (tracker and triangulator): those nodes may start in any order.
+
+Frames are then published in order, none skipped: stamps are
 ``start + frame_index / fps`` (ROS time at the start), so they stay on the frame grid even if
 rendering (~13 ms a pair) is late; the frame index keeps counting across loops, so stamps only
 grow.
@@ -29,7 +34,8 @@ Parameters (read once at start-up): ``source`` ('synthetic' | 'bag'), ``motion``
 (0.1-3600 s), ``fps`` (1-240), ``seed`` (>= 0), ``noise_sigma`` (grey levels, 0-100),
 ``blur_sigma_px`` (0-20), ``body_height_m`` (0.3-3.0), ``loop`` (bool),
 ``left_frame_id``, ``right_frame_id``, ``world_frame``, ``wait_for_subscribers_s``
-(0-3600 s), ``start_delay_s`` (0-60 s, after the subscribers match, for discovery to settle),
+(0-3600 s), ``min_image_subscribers``, ``min_camera_info_subscribers`` (0-100),
+``start_delay_s`` (0-60 s, after the subscribers match, for discovery to settle),
 ``publish_ground_truth`` (bool), ``log_throttle_s`` (s).
 """
 
@@ -112,6 +118,11 @@ class StereoSource(Node):
             'wait_for_subscribers_s': (30.0, _descriptor(
                 'longest wait for image and camera_info subscribers before starting, s',
                 0.0, 3600.0)),
+            'min_image_subscribers': (1, _descriptor(
+                'subscribers each image_raw topic needs before the scene starts', 0, 100)),
+            'min_camera_info_subscribers': (1, _descriptor(
+                'subscribers each camera_info topic needs before the scene starts (2 in the '
+                'graph: the tracker and the triangulator)', 0, 100)),
             'start_delay_s': (0.5, _descriptor(
                 'pause after the subscribers match, for discovery to settle, s', 0.0, 60.0)),
             'publish_ground_truth': (True, _descriptor(
@@ -138,6 +149,8 @@ class StereoSource(Node):
         self._world_frame = p['world_frame']
         self._wait_s = float(p['wait_for_subscribers_s'])
         self._start_delay_s = float(p['start_delay_s'])
+        self._min_subscribers = (int(p['min_image_subscribers']),
+                                 int(p['min_camera_info_subscribers']))
         self._ground_truth = bool(p['publish_ground_truth'])
         self._throttle_s = float(p['log_throttle_s'])
 
@@ -168,8 +181,10 @@ class StereoSource(Node):
             f'{" (looping)" if self._loop else ""}')
 
     def _unmatched_topics(self) -> list[str]:
-        publishers = [*self._image_pubs.values(), *self._info_pubs.values()]
-        return [pub.topic_name for pub in publishers if pub.get_subscription_count() == 0]
+        wanted = [(pub, self._min_subscribers[0]) for pub in self._image_pubs.values()]
+        wanted += [(pub, self._min_subscribers[1]) for pub in self._info_pubs.values()]
+        return [f'{pub.topic_name} ({pub.get_subscription_count()} of {count})'
+                for pub, count in wanted if pub.get_subscription_count() < count]
 
     def _wait_for_subscribers(self) -> None:
         missing = self._unmatched_topics()

@@ -9,7 +9,8 @@ Topics (relative; in the default namespace they are the architecture's names):
 - ``stereo/left/joints_2d``, ``stereo/right/joints_2d`` (sub, ``sensor_msgs/PointCloud2``,
   reliable, keep last 10): the trackers' joints, paired by exact stamp within
   ``sync_tolerance_s`` from a bounded buffer of ``sync_buffer_size`` frames per camera.
-  Frames that find no partner (too old, evicted) are counted and reported, throttled.
+  Frames that find no partner (too old, evicted) are counted and reported, throttled, and so
+  are the frames whose stamps are skipped between two consecutive pairs (lost upstream).
 - ``stereo/left/camera_info``, ``stereo/right/camera_info`` (sub, ``sensor_msgs/CameraInfo``,
   sensor-data QoS).
 - ``skeleton/points`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): the 16 joints
@@ -178,6 +179,9 @@ class Triangulator(Node):
         self.unpaired = 0
         self.dropped_no_calibration = 0
         self.pairs = 0
+        self.skipped = 0
+        self._last_pair_ns: int | None = None
+        self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
 
         reliable = QoSProfile(depth=10)
         self._points_pub = self.create_publisher(PointCloud2, 'skeleton/points', reliable)
@@ -223,7 +227,8 @@ class Triangulator(Node):
         self._reconstructor = StereoReconstructor(rig, self._world_from_left, self._config)
         self.get_logger().info(
             f'stereo rig from camera_info: {rig.left.width}x{rig.left.height}, baseline '
-            f'{rig.baseline_m:.3f} m; triangulating into {self._points_pub.topic_name}')
+            f'{rig.baseline_m:.3f} m; triangulating into {self._points_pub.topic_name} '
+            f'({self.dropped_no_calibration} joints_2d frames dropped while waiting)')
 
     # -- pairing ------------------------------------------------------------------------------
 
@@ -249,7 +254,7 @@ class Triangulator(Node):
             for s in stale:
                 del self._buffers[name][s]
             if stale:
-                self._count_unpaired(len(stale), f'no {name} partner')
+                self._count_unpaired(len(stale), f'{name} frames older than the last pair')
         left, right = (msg, partner) if side == 'left' else (partner, msg)
         self._reconstruct(left, right)
 
@@ -282,6 +287,7 @@ class Triangulator(Node):
                                     throttle_duration_sec=self._throttle_s)
             return
         self.pairs += 1
+        self._note_skipped_frames(conversions.stamp_to_ns(stamp))
         for warning in result.warnings:
             self.get_logger().warn(f'reconstruction: {warning}',
                                    throttle_duration_sec=self._throttle_s)
@@ -292,6 +298,23 @@ class Triangulator(Node):
         self._points_pub.publish(conversions.joints_to_cloud(
             result.points_world, result.states, result.reprojection_error_px,
             result.epipolar_residual_px, stamp, self._world_frame))
+
+
+    def _note_skipped_frames(self, stamp_ns: int) -> None:
+        """Count frames whose stamps never came as a pair (lost upstream, or unpaired)."""
+        last, self._last_pair_ns = self._last_pair_ns, stamp_ns
+        if last is None or stamp_ns <= last:
+            return
+        gap = stamp_ns - last
+        if self._interval_ns is None or gap < self._interval_ns:
+            self._interval_ns = gap
+        missing = round(gap / self._interval_ns) - 1
+        if missing > 0:
+            self.skipped += missing
+            self.get_logger().warn(
+                f'{self.skipped} frames skipped between pairs so far ({missing} before stamp '
+                f'{stamp_ns * 1e-9:.6f} s, frame interval {self._interval_ns * 1e-9:.4f} s)',
+                throttle_duration_sec=self._throttle_s)
 
 
 def main(args: list[str] | None = None) -> int:
