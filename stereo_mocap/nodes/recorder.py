@@ -45,8 +45,8 @@ Parameters (all read-only, validated at start-up; a bad value stops the node wit
 - ``output`` (string, default ``''``): the bag folder to create; ``''`` means
   ``runs/<YYYYmmdd>-<HHMMSS>-bag`` under the working directory. An existing path is refused.
 - ``storage`` (string, default ``mcap``): ``mcap`` or ``sqlite3``.
-- ``discovery_timeout_s`` (double, default 10.0, 0 to 3600): how long to wait for every topic's
-  type to be known; 0 waits forever.
+- ``discovery_timeout_s`` (double, default 10.0, 0 to 3600): how long (steady clock) to wait
+  for a publisher of every topic; 0 waits forever.
 - ``max_duration_s`` (double, default 0.0, 0 to 1e6): stop recording this many seconds (steady
   clock) after start-up; 0 records until shut down.
 
@@ -74,6 +74,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import QoSRequestedIncompatibleQoSInfo, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidTopicNameException, ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -203,10 +204,13 @@ class Recorder(Node):
         self._bag.open()
         self._closed = False
         try:
-            self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+            # Steady timers: with use_sim_time and no /clock yet, ROS-time timers never fire.
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover,
+                                                      clock=steady)
             if self.max_duration_s > 0:
                 self._stop_timer = self.create_timer(self.max_duration_s,
-                                                     self._max_duration_reached)
+                                                     self._max_duration_reached, clock=steady)
             self.get_logger().info(f'recording {self.topics} to {self.output} ({storage})')
         except BaseException:  # e.g. Ctrl-C right now: main() has no node to close yet
             self.close()
@@ -228,8 +232,8 @@ class Recorder(Node):
             additional_constraints=f'Must be one of: {", ".join(STORAGES)}',
             read_only=True))
         self.declare_parameter('discovery_timeout_s', 10.0, ParameterDescriptor(
-            description='Seconds to wait until every topic type is known on the graph, then '
-                        'fail naming the unknown topics; 0 waits forever',
+            description='Seconds to wait for a publisher of every topic, then fail naming '
+                        'the topics without one; 0 waits forever',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)],
             read_only=True))
         self.declare_parameter('max_duration_s', 0.0, ParameterDescriptor(
