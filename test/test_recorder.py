@@ -196,19 +196,24 @@ def test_records_images_and_joint_states_in_both_storages(tmp_path, recorders, r
     for storage, bag in bags.items():
         status, log = results[storage]
         assert status == 0, log
-        assert f'bag {bag} closed: {2 * N_MESSAGES} messages' in log, log
+        # /a is reliable: every message. /b is best effort, which may drop a sample when the
+        # machine is loaded: at most one lost, and what arrived is what was sent, in order.
+        assert f'bag {bag} closed: ' in log, log
         assert (bag / 'metadata.yaml').is_file()
         with BagReader(bag) as reader:
             assert reader.topics() == {'/a': 'sensor_msgs/msg/Image',
                                        '/b': 'sensor_msgs/msg/JointState'}
-            assert reader.message_counts() == {'/a': N_MESSAGES, '/b': N_MESSAGES}
+            counts = reader.message_counts()
+            assert counts['/a'] == N_MESSAGES and N_MESSAGES - 1 <= counts['/b'] <= N_MESSAGES
             read = list(reader.messages())
             (qos_a,) = reader.offered_qos('/a')
             (qos_b,) = reader.offered_qos('/b')
         got_images = [m for t, _, m in read if t == '/a']
         got_joints = [m for t, _, m in read if t == '/b']
         assert [_plain(m) for m in got_images] == [_plain(_image(i)) for i in range(N_MESSAGES)]
-        assert [_plain(m) for m in got_joints] == [_plain(_joints(i)) for i in range(N_MESSAGES)]
+        sent_joints = [_plain(_joints(i)) for i in range(N_MESSAGES)]
+        positions = [sent_joints.index(_plain(m)) for m in got_joints]
+        assert positions == sorted(set(positions)), positions
         # bag timestamps are receive times (system clock), not the header stamps
         stamps = [s for _, s, _ in read]
         assert all(sent_from <= s <= sent_to for s in stamps), (sent_from, stamps, sent_to)

@@ -30,10 +30,7 @@ Single-threaded: one callback runs at a time, so the tracker state needs no lock
 
 import sys
 
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -42,6 +39,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tracking.observation import MarkerHints
+from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
 
 _ENCODINGS = ('mono8', 'bgr8', 'rgb8')
@@ -182,27 +180,8 @@ class LkTracker(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the node until shut down (Ctrl-C or an external shutdown).
-
-    Returns:
-        0 on a normal shutdown, 1 when the parameters are invalid.
-    """
-    rclpy.init(args=args)
-    try:
-        node = LkTracker()
-    except (ParameterException, StereoMocapError) as error:
-        rclpy.logging.get_logger('lk_tracker').fatal(f'invalid parameters: {error}')
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    """Run the node until shut down (Ctrl-C or an external shutdown); 1 on bad parameters."""
+    return run_node(LkTracker, 'lk_tracker', args)
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -28,11 +28,8 @@ resets the solver and the bone lengths. Single-threaded: no lock needed.
 import math
 import sys
 
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState, PointCloud2
@@ -44,6 +41,7 @@ from stereo_mocap.core.body.joint_angles import DEFAULT_TWIST_MIN_BEND_RAD, Join
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
 
 
@@ -152,27 +150,8 @@ class SkeletonSolver(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the node until shut down (Ctrl-C or an external shutdown).
-
-    Returns:
-        0 on a normal shutdown, 1 when the parameters are invalid.
-    """
-    rclpy.init(args=args)
-    try:
-        node = SkeletonSolver()
-    except (ParameterException, StereoMocapError) as error:
-        rclpy.logging.get_logger('skeleton_solver').fatal(f'invalid parameters: {error}')
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    """Run the node until shut down (Ctrl-C or an external shutdown); 1 on bad parameters."""
+    return run_node(SkeletonSolver, 'skeleton_solver', args)
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -43,10 +43,7 @@ import sys
 import time
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -60,6 +57,7 @@ from stereo_mocap.core.scene.motions import MOTIONS
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
+from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
 
 SOURCES = ('synthetic', 'bag')
@@ -247,27 +245,8 @@ class StereoSource(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the node until shut down (Ctrl-C or an external shutdown).
-
-    Returns:
-        0 on a normal shutdown, 1 when the parameters are invalid.
-    """
-    rclpy.init(args=args)
-    try:
-        node = StereoSource()
-    except (ParameterException, StereoMocapError) as error:
-        rclpy.logging.get_logger('stereo_source').fatal(f'invalid parameters: {error}')
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    """Run the node until shut down (Ctrl-C or an external shutdown); 1 on bad parameters."""
+    return run_node(StereoSource, 'stereo_source', args)
 
 if __name__ == '__main__':
     sys.exit(main())

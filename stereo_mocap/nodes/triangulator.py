@@ -41,10 +41,7 @@ import sys
 from collections import OrderedDict
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
@@ -56,6 +53,7 @@ from stereo_mocap.core.reconstruction import (
     StereoReconstructor,
 )
 from stereo_mocap.core.scene.synthetic import rig_pose_in_world
+from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
 
 _SIDES = ('left', 'right')
@@ -318,27 +316,8 @@ class Triangulator(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the node until shut down (Ctrl-C or an external shutdown).
-
-    Returns:
-        0 on a normal shutdown, 1 when the parameters are invalid.
-    """
-    rclpy.init(args=args)
-    try:
-        node = Triangulator()
-    except (ParameterException, StereoMocapError) as error:
-        rclpy.logging.get_logger('triangulator').fatal(f'invalid parameters: {error}')
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    """Run the node until shut down (Ctrl-C or an external shutdown); 1 on bad parameters."""
+    return run_node(Triangulator, 'triangulator', args)
 
 if __name__ == '__main__':
     sys.exit(main())
