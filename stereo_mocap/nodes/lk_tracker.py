@@ -30,7 +30,6 @@ Single-threaded: one callback runs at a time, so the tracker state needs no lock
 
 import sys
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -39,22 +38,11 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tracking.observation import MarkerHints
+from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
 
 _ENCODINGS = ('mono8', 'bgr8', 'rgb8')
-
-
-def _descriptor(description: str, low=None, high=None, step=None) -> ParameterDescriptor:
-    """A read-only descriptor, with an integer or floating-point range when bounded."""
-    descriptor = ParameterDescriptor(description=description, read_only=True)
-    if isinstance(low, int) and isinstance(high, int):
-        descriptor.integer_range = [IntegerRange(from_value=low, to_value=high,
-                                                 step=step or 1)]
-    elif low is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float(low), to_value=float(high), step=0.0)]
-    return descriptor
 
 
 class LkTracker(Node):

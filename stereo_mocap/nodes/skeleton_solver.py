@@ -29,7 +29,6 @@ import math
 import sys
 
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState, PointCloud2
@@ -41,19 +40,9 @@ from stereo_mocap.core.body.joint_angles import DEFAULT_TWIST_MIN_BEND_RAD, Join
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
-
-
-def _descriptor(description: str, low=None, high=None) -> ParameterDescriptor:
-    """A read-only descriptor, with an integer or floating-point range when bounded."""
-    descriptor = ParameterDescriptor(description=description, read_only=True)
-    if isinstance(low, int) and isinstance(high, int):
-        descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
-    elif low is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float(low), to_value=float(high), step=0.0)]
-    return descriptor
 
 
 class SkeletonSolver(Node):

@@ -43,7 +43,6 @@ import sys
 import time
 
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -57,6 +56,7 @@ from stereo_mocap.core.scene.motions import MOTIONS
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
+from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
 
@@ -64,16 +64,6 @@ SOURCES = ('synthetic', 'bag')
 _SIDES = ('left', 'right')
 _WAIT_POLL_S = 0.1
 
-
-def _descriptor(description: str, low=None, high=None) -> ParameterDescriptor:
-    """A read-only descriptor, with an integer or floating-point range when bounded."""
-    descriptor = ParameterDescriptor(description=description, read_only=True)
-    if isinstance(low, int) and isinstance(high, int):
-        descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
-    elif low is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float(low), to_value=float(high), step=0.0)]
-    return descriptor
 
 
 class StereoSource(Node):

@@ -41,7 +41,6 @@ import sys
 from collections import OrderedDict
 
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
@@ -53,6 +52,7 @@ from stereo_mocap.core.reconstruction import (
     StereoReconstructor,
 )
 from stereo_mocap.core.scene.synthetic import rig_pose_in_world
+from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
 
@@ -79,16 +79,6 @@ _RANGES = {
     'calibration_warning_factor': (1e-6, 1000.0),
 }
 
-
-def _descriptor(description: str, low=None, high=None) -> ParameterDescriptor:
-    """A read-only descriptor, with an integer or floating-point range when bounded."""
-    descriptor = ParameterDescriptor(description=description, read_only=True)
-    if isinstance(low, int) and isinstance(high, int):
-        descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
-    elif low is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float(low), to_value=float(high), step=0.0)]
-    return descriptor
 
 
 def _field_description(name: str) -> str:
