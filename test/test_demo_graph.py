@@ -19,6 +19,10 @@ def test_graph_description_and_command_lines():
     source = node_command(specs[-1])
     assert 'motion:=arm_wave' in source and 'loop:=false' in source
     assert 'topics:=[/a,/b]' in node_command(specs[0])
+    info = ('/stereo/left/camera_info', '/stereo/right/camera_info')
+    recorded = stereo_graph(record_topics=info)
+    assert recorded[-1].parameters['min_camera_info_subscribers'] == 3   # + the recorder
+    assert stereo_graph()[-1].parameters['min_camera_info_subscribers'] == 2
 
 
 def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatch, capsys):

@@ -47,6 +47,15 @@ def stereo_graph(source_parameters: dict | None = None,
     """
     # Downstream first, the source last: the source waits for its own subscribers before it
     # starts the scene, and by then the rest of the chain is up too.
+    # The source starts its scene once every subscriber of the graph has matched: the
+    # trackers (images, camera_info), the triangulator (camera_info), and the recorder for
+    # what it records. Counting fewer lets the scene start before the triangulator has its
+    # calibration, and the first seconds are lost.
+    records = {kind: any(topic.endswith(kind) for topic in record_topics)
+               for kind in ('image_raw', 'camera_info')}
+    source = {'min_image_subscribers': 1 + records['image_raw'],
+              'min_camera_info_subscribers': 2 + records['camera_info']}
+    source.update(source_parameters or {})
     specs = []
     if record_topics:
         recorder = {'topics': list(record_topics)}
@@ -58,7 +67,7 @@ def stereo_graph(source_parameters: dict | None = None,
         NodeSpec('triangulator', 'triangulator'),
         NodeSpec('tracker_left', 'lk_tracker', namespace='/stereo/left'),
         NodeSpec('tracker_right', 'lk_tracker', namespace='/stereo/right'),
-        NodeSpec('source', 'stereo_source', parameters=dict(source_parameters or {})),
+        NodeSpec('source', 'stereo_source', parameters=source),
     ]
     return tuple(specs)
 
