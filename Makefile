@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Keep DDS traffic on this machine unless the user already chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: demo preview test lint venv clean bench-accuracy
+.PHONY: demo preview test lint venv clean bench-accuracy bench-graph
 
 venv: $(STAMP)
 
@@ -33,3 +33,6 @@ clean:
 
 bench-accuracy: $(STAMP)
 	$(PY) -m stereo_mocap.cli.bench_accuracy $(ARGS)
+
+bench-graph: $(STAMP)
+	$(PY) -m stereo_mocap.cli.bench_graph $(ARGS)
