@@ -53,8 +53,12 @@ def stereo_graph(source_parameters: dict | None = None,
     # calibration, and the first seconds are lost.
     records = {kind: any(topic.endswith(kind) for topic in record_topics)
                for kind in ('image_raw', 'camera_info')}
+    # The source's barrier sees only its own subscribers; the links further down (trackers
+    # to triangulator to solver) are discovered in parallel, which takes up to a second or
+    # two with five processes on two cores. The settle delay covers them.
     source = {'min_image_subscribers': 1 + records['image_raw'],
-              'min_camera_info_subscribers': 2 + records['camera_info']}
+              'min_camera_info_subscribers': 2 + records['camera_info'],
+              'start_delay_s': 2.0}
     source.update(source_parameters or {})
     specs = []
     if record_topics:
