@@ -272,9 +272,11 @@ def test_triangulator_says_which_camera_info_it_waits_for(graph):
         return only_right in graph.log('triangulator')
 
     graph.spin_until(left_info_taken, 25.0, 'the triangulator to wait for the right only')
-    # joints_2d without calibration are counted as dropped, not lost silently.
-    joints_pub.publish(conversions.observation_to_cloud(
-        ViewObservation.empty(), 1_000_000_000, 'left_optical'))
+    # joints_2d without calibration are held (10 by default) and counted as dropped once
+    # they overflow, not lost silently.
+    for k in range(11):
+        joints_pub.publish(conversions.observation_to_cloud(
+            ViewObservation.empty(), 1_000_000_000 + k * 50_000_000, 'left_optical'))
     graph.spin_until(lambda: '(1 joints_2d frames dropped so far)' in graph.log('triangulator'),
                      20.0, 'the triangulator to count the dropped joints_2d')
 
@@ -331,10 +333,14 @@ def test_triangulator_pairs_by_stamp_and_counts_what_it_cannot_pair(ros_context)
         def joints(stamp_ns: int) -> PointCloud2:
             return conversions.observation_to_cloud(ViewObservation.empty(), stamp_ns, 'cam')
 
-        node._on_joints('left', joints(10 ** 9))
+        # Before the calibration, frames are held (a buffer of 2: the oldest is dropped) ...
+        for k in (5, 6, 7):
+            node._on_joints('left', joints(k * 10 ** 8))
         assert node.dropped_no_calibration == 1
         for side, info in zip(('left', 'right'), _camera_info_msgs(0), strict=True):
             node._on_camera_info(side, info)
+        # ... and paired once it arrives; these two find no partner, and count as unpaired
+        # when frame 0 pairs.
         step = 100_000_000   # 10 fps
         base = 2 * 10 ** 9
 
@@ -344,15 +350,15 @@ def test_triangulator_pairs_by_stamp_and_counts_what_it_cannot_pair(ros_context)
 
         frame(0, 400_000)                       # within the 1 ms tolerance: a pair
         frame(1)
-        assert (node.pairs, node.unpaired, node.skipped) == (2, 0, 0)
+        assert (node.pairs, node.unpaired, node.skipped) == (2, 2, 0)
         frame(2, 2_000_000)                     # 2 ms apart: no pair, both kept
-        assert (node.pairs, node.unpaired) == (2, 0)
+        assert (node.pairs, node.unpaired) == (2, 2)
         frame(3)                                # a pair: frame 2 can no longer pair
-        assert (node.pairs, node.unpaired, node.skipped) == (3, 2, 1)
+        assert (node.pairs, node.unpaired, node.skipped) == (3, 4, 1)
         for k in range(4, 7):                   # the right camera is silent
             node._on_joints('left', joints(base + k * step))
-        assert node.unpaired == 3               # a buffer of 2: the oldest evicted
+        assert node.unpaired == 5               # a buffer of 2: the oldest evicted
         frame(7)
-        assert (node.pairs, node.unpaired, node.skipped) == (4, 5, 4)
+        assert (node.pairs, node.unpaired, node.skipped) == (4, 7, 4)
     finally:
         node.destroy_node()

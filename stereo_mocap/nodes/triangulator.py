@@ -2,7 +2,8 @@
 
 The only node that knows both cameras. It wraps a core ``StereoReconstructor``, built once both
 camera_info messages have arrived (``conversions.stereo_rig_from_camera_infos``); until then it
-says, throttled, which camera_info it waits for, and counts the joints_2d frames it drops.
+says, throttled, which camera_info it waits for, and holds the joints_2d frames that arrive
+meanwhile (``sync_buffer_size`` per camera; the overflow is counted as dropped).
 
 Topics (relative; in the default namespace they are the architecture's names):
 
@@ -217,12 +218,25 @@ class Triangulator(Node):
             f'stereo rig from camera_info: {rig.left.width}x{rig.left.height}, baseline '
             f'{rig.baseline_m:.3f} m; triangulating into {self._points_pub.topic_name} '
             f'({self.dropped_no_calibration} joints_2d frames dropped while waiting)')
+        # Pair and reconstruct, oldest first, the frames that waited for the calibration.
+        waiting = sorted((stamp, side, msg) for side in _SIDES
+                         for stamp, msg in self._buffers[side].items())
+        for buffer in self._buffers.values():
+            buffer.clear()
+        for _, side, msg in waiting:
+            self._on_joints(side, msg)
 
     # -- pairing ------------------------------------------------------------------------------
 
     def _on_joints(self, side: str, msg: PointCloud2) -> None:
         if self._reconstructor is None:
-            self.dropped_no_calibration += 1
+            # Keep the frame (bounded) until the calibration arrives: a tracker's first
+            # joints_2d can beat the camera_info of the same pair to this node.
+            buffer = self._buffers[side]
+            buffer[conversions.stamp_to_ns(msg.header.stamp)] = msg
+            while len(buffer) > self._buffer_size:
+                buffer.popitem(last=False)
+                self.dropped_no_calibration += 1
             self._report_waiting()
             return
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
