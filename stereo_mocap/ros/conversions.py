@@ -81,7 +81,7 @@ from stereo_mocap.core.body.joint_angles import DOF_NAMES, SkeletonPose
 from stereo_mocap.core.body.skeleton import JOINT_NAMES, NUM_JOINTS, SEGMENTS
 from stereo_mocap.core.errors import CalibrationError, StereoMocapError
 from stereo_mocap.core.geometry.camera import PLUMB_BOB, PinholeCamera
-from stereo_mocap.core.geometry.camera_info_yaml import CameraInfo
+from stereo_mocap.core.geometry.camera_info_yaml import CameraInfo, stereo_rig_from_infos
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
@@ -383,7 +383,6 @@ def _bytes_array(contiguous: np.ndarray) -> array.array:
 _STRUCTURE_ATOL = 1e-6
 # Tolerance on R R^T - I; R is then snapped to the nearest rotation, as the YAML reader does.
 _ROTATION_ATOL = 1e-5
-_MIN_BASELINE_M = 1e-6
 
 
 def camera_info_to_msg(info: CameraInfo, stamp: Time | int, frame_id: str) -> CameraInfoMsg:
@@ -490,29 +489,8 @@ def stereo_rig_from_camera_infos(left_msg: CameraInfoMsg, right_msg: CameraInfoM
         CalibrationError: either message is invalid (see :func:`camera_info_from_msg`), the
             image sizes differ, the left P carries a translation or the right P no baseline.
     """
-    left = camera_info_from_msg(left_msg)
-    right = camera_info_from_msg(right_msg)
-    if left.camera.size != right.camera.size:
-        raise CalibrationError(
-            f'right camera_info: width, height: expected {left.camera.width}x'
-            f'{left.camera.height} as in the left camera_info, got {right.camera.width}x'
-            f'{right.camera.height}')
-    left_offset = left.projection[:2, 3]
-    if np.any(np.abs(left_offset) > _STRUCTURE_ATOL):
-        raise CalibrationError(
-            f'left camera_info: p: expected Tx = Ty = 0 for the left camera of a stereo pair, '
-            f'got Tx = {left_offset[0]:g}, Ty = {left_offset[1]:g} (left and right swapped?)')
-    p2 = right.projection
-    baseline = float(np.linalg.norm(np.linalg.solve(p2[:, :3], p2[:, 3])))
-    if baseline < _MIN_BASELINE_M:
-        raise CalibrationError(
-            f"right camera_info: p: expected Tx = -fx' * B with a baseline B > 0, got "
-            f'Tx = {p2[0, 3]:g}, Ty = {p2[1, 3]:g} (baseline {baseline:g} m)')
-    try:
-        return StereoRig.from_rectification(left.camera, right.camera, left.rectification,
-                                            right.rectification, p2)
-    except CalibrationError as error:
-        raise CalibrationError(f'left/right camera_info: {error}') from None
+    return stereo_rig_from_infos(camera_info_from_msg(left_msg), camera_info_from_msg(right_msg),
+                                 'left camera_info', 'right camera_info', 'width, height', 'p')
 
 
 def _msg_vector(values, field: str, length: int | None, where: str) -> np.ndarray:

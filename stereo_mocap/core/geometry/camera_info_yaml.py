@@ -206,26 +206,49 @@ def read_stereo_calibration(left_path, right_path) -> StereoRig:
         CalibrationError: either file is invalid, the image sizes differ, the left P carries
             a translation, or the right P carries no baseline.
     """
-    left_source, right_source = str(left_path), str(right_path)
-    left = read_camera_info(left_path)
-    right = read_camera_info(right_path)
+    return stereo_rig_from_infos(read_camera_info(left_path), read_camera_info(right_path),
+                                 str(left_path), str(right_path))
+
+
+def stereo_rig_from_infos(left: CameraInfo, right: CameraInfo, left_source: str = 'left',
+                          right_source: str = 'right',
+                          size_key: str = 'image_width, image_height',
+                          projection_key: str = 'projection_matrix') -> StereoRig:
+    """Check that two cameras' calibrations make a stereo pair, and build the rig.
+
+    Shared by the YAML files and the camera_info messages; the sources and key names only
+    word the errors.
+
+    Args:
+        left: the left camera's calibration.
+        right: the right camera's calibration.
+        left_source: where the left one came from (a file name, a topic).
+        right_source: where the right one came from.
+        size_key: the name of the image size fields in that source.
+        projection_key: the name of the projection matrix field in that source.
+
+    Raises:
+        CalibrationError: the image sizes differ, the left P carries a translation, or the
+            right P carries no baseline.
+    """
     if left.camera.size != right.camera.size:
         raise CalibrationError(
-            f'{right_source}: image_width, image_height: expected '
+            f'{right_source}: {size_key}: expected '
             f'{left.camera.width}x{left.camera.height} as in {left_source}, '
             f'got {right.camera.width}x{right.camera.height}')
     left_offset = left.projection[:2, 3]
     if np.any(np.abs(left_offset) > _STRUCTURE_ATOL):
         raise CalibrationError(
-            f'{left_source}: projection_matrix: expected Tx = Ty = 0 for the left camera of '
+            f'{left_source}: {projection_key}: expected Tx = Ty = 0 for the left camera of '
             f'a stereo pair, got Tx = {left_offset[0]:g}, Ty = {left_offset[1]:g} '
-            f'(are the left and right files swapped?)')
+            f'(are the left and right swapped?)')
     p2 = right.projection
     baseline_rect = np.linalg.solve(p2[:, :3], p2[:, 3])
     if np.linalg.norm(baseline_rect) < _MIN_BASELINE_M:
         raise CalibrationError(
-            f"{right_source}: projection_matrix: expected the right camera's Tx = -fx' * B "
-            f'with a non-zero baseline B, got Tx = {p2[0, 3]:g}, Ty = {p2[1, 3]:g} '
+            f"{right_source}: {projection_key}: expected the right camera's Tx = -fx' * B "
+            f'for a non-zero baseline (a baseline B > 0), got Tx = {p2[0, 3]:g}, '
+            f'Ty = {p2[1, 3]:g} '
             f'(baseline {np.linalg.norm(baseline_rect):g} m)')
     try:
         return StereoRig.from_rectification(
