@@ -254,7 +254,9 @@ def test_late_best_effort_publisher_makes_the_recorder_subscribe_again(
     proc = recorders.start('late', 'topics:=[/j]', f'output:={bag}')
     spin = lambda: executor.spin_once(0.05)  # noqa: E731
     _wait_for(lambda: reliable.get_subscription_count() >= 1, 20.0, 'the recorder', spin)
-    assert 'subscribed /j (sensor_msgs/msg/JointState, reliable' in recorders.output(proc)
+    # The match can be seen here before the recorder's log line reaches its output file.
+    _wait_for(lambda: 'subscribed /j (sensor_msgs/msg/JointState, reliable'
+              in recorders.output(proc), 10.0, 'the recorder to log its subscription', spin)
     best_effort = node.create_publisher(JointState, '/j', qos_profile_sensor_data)
     _wait_for(lambda: best_effort.get_subscription_count() >= 1
               and reliable.get_subscription_count() >= 1, 20.0,
@@ -270,7 +272,11 @@ def test_late_best_effort_publisher_makes_the_recorder_subscribe_again(
     assert 'subscribed /j again (best_effort, volatile)' in log, log
     with BagReader(bag) as reader:
         got = [m for _, _, m in reader.messages()]
-    assert [_plain(m) for m in got] == [_plain(_joints(i)) for i in range(N_MESSAGES)]
+    # The subscription is best effort now: under load one sample may be lost, never reordered
+    # or altered.
+    sent = [_plain(_joints(i)) for i in range(N_MESSAGES)]
+    positions = [sent.index(_plain(m)) for m in got]
+    assert len(got) >= N_MESSAGES - 1 and positions == sorted(set(positions)), positions
 
 
 def test_max_duration_stops_and_closes(tmp_path, recorders):
