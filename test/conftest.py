@@ -1,9 +1,11 @@
 """Test-wide settings: keep ROS logs and DDS traffic local to each run."""
 
+import array
 import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 # rclpy writes logs under ~/.ros/log unless told otherwise; DDS stays on loopback.
@@ -21,3 +23,15 @@ def shared_data() -> Path:
         pytest.fail(f'shared data folder {SHARED_DATA} is missing: clone the project with '
                     f'shared/ beside it (see README)')
     return SHARED_DATA
+
+
+def plain_message(value):
+    """A comparable value: ROS messages as dicts of fields, arrays as lists."""
+    if hasattr(type(value), 'get_fields_and_field_types'):
+        return {name: plain_message(getattr(value, name))
+                for name in type(value).get_fields_and_field_types()}
+    if isinstance(value, (array.array, np.ndarray)):
+        return value.tolist()
+    if isinstance(value, list):
+        return [plain_message(v) for v in value]
+    return value

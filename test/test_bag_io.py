@@ -1,11 +1,11 @@
 """Bag I/O: rclpy messages through rosbag2 MCAP and sqlite3 bags, checked independently."""
 
-import array
 
 import numpy as np
 import pytest
 import yaml
 from builtin_interfaces.msg import Time
+from conftest import plain_message as _plain
 from rclpy.duration import Duration
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -87,17 +87,6 @@ def records():
 def bag(tmp_path, storage, records):
     return _write(tmp_path / f'bag_{storage}', storage, records)
 
-
-def _plain(value):
-    """A comparable value: messages as dicts of fields, arrays as lists."""
-    if hasattr(type(value), 'get_fields_and_field_types'):
-        return {name: _plain(getattr(value, name))
-                for name in type(value).get_fields_and_field_types()}
-    if isinstance(value, (array.array, np.ndarray)):
-        return value.tolist()
-    if isinstance(value, list):
-        return [_plain(v) for v in value]
-    return value
 
 
 # ------------------------------------------------------------------------------------ round trip

@@ -1,6 +1,5 @@
 """recorder node: topics recorded over real DDS into MCAP and sqlite3 bags, and its errors."""
 
-import array
 import os
 import random
 import re
@@ -16,6 +15,7 @@ import pytest
 import rclpy
 import yaml
 from builtin_interfaces.msg import Time
+from conftest import plain_message as _plain
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -46,16 +46,6 @@ T0 = 1_700_000_000_000_000_000
 
 # ------------------------------------------------------------------------------ helpers
 
-
-def _plain(value):
-    if hasattr(type(value), 'get_fields_and_field_types'):
-        return {name: _plain(getattr(value, name))
-                for name in type(value).get_fields_and_field_types()}
-    if isinstance(value, (array.array, np.ndarray)):
-        return value.tolist()
-    if isinstance(value, list):
-        return [_plain(v) for v in value]
-    return value
 
 
 def _header(i: int, frame_id: str) -> Header:
