@@ -16,6 +16,7 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_PARAMS_FILE = REPO_ROOT / 'config' / 'stereo_mocap.yaml'
+FASTDDS_PROFILES_FILE = REPO_ROOT / 'config' / 'dds' / 'fastdds_profiles.xml'
 
 
 @dataclass(frozen=True)
@@ -100,10 +101,13 @@ def local_ros_environment(log_dir: Path, domain_id: int | None = None) -> dict:
     """This process's environment for the nodes: DDS kept on this host, logs in ``log_dir``.
 
     ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is set to LOCALHOST unless the user already set it;
-    ``ROS_DOMAIN_ID`` is set only when given (tests give each run its own).
+    ``ROS_DOMAIN_ID`` is set only when given (tests give each run its own);
+    ``FASTRTPS_DEFAULT_PROFILES_FILE`` points at ``config/dds/fastdds_profiles.xml`` (faster
+    re-discovery of a restarted node) unless the user already set it.
     """
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(FASTDDS_PROFILES_FILE))
     env['ROS_LOG_DIR'] = str(log_dir)
     env['PYTHONUNBUFFERED'] = '1'
     if domain_id is not None:
@@ -133,14 +137,34 @@ class GraphProcesses:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         try:
             for spec in self.specs:
-                with open(self.log_dir / f'{spec.label}.log', 'wb') as log:
-                    self.processes[spec.label] = subprocess.Popen(
-                        node_command(spec, self.params_file), cwd=REPO_ROOT, env=self.env,
-                        stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+                self._spawn(spec)
         except BaseException:
             self.stop()
             raise
         return self
+
+    def _spawn(self, spec: NodeSpec, log_mode: str = 'wb') -> None:
+        with open(self.log_dir / f'{spec.label}.log', log_mode) as log:
+            self.processes[spec.label] = subprocess.Popen(
+                node_command(spec, self.params_file), cwd=REPO_ROOT, env=self.env,
+                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    def kill(self, label: str) -> int:
+        """Kill one node at once (SIGKILL, as a crash would end it); returns its exit code."""
+        process = self.processes[label]
+        process.kill()
+        return process.wait(timeout=15.0)
+
+    def restart(self, label: str) -> None:
+        """Start one node again with its spec (its log is appended to); it must have ended.
+
+        Raises:
+            RuntimeError: the node is still running.
+        """
+        if self.processes[label].poll() is None:
+            raise RuntimeError(f'{label} is still running; stop or kill it first')
+        spec = next(spec for spec in self.specs if spec.label == label)
+        self._spawn(spec, log_mode='ab')
 
     def __exit__(self, *exc) -> None:
         self.stop()
