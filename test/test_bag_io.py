@@ -8,14 +8,20 @@ from builtin_interfaces.msg import Time
 from conftest import plain_message as _plain
 from rclpy.duration import Duration
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header, String
 
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.ros.bag_io import BAG_VERSION, BagReader, BagWriter, message_class
+from stereo_mocap.ros.bag_io import (
+    BAG_VERSION,
+    BagReader,
+    BagWriter,
+    cdr_header_stamp_ns,
+    message_class,
+)
 
 STORAGES = ['mcap', 'sqlite3']
 IMAGE = '/stereo/left/image_raw'
@@ -435,3 +441,34 @@ def test_write_serialized_round_trip(tmp_path, storage):
         read = list(reader.messages())
     assert [s for _, s, _ in read] == [T0, T0 + 1, T0 + 2]
     assert [_plain(m) for _, _, m in read] == [_plain(m) for m in joints]
+
+
+# ------------------------------------------------------------------------------ raw access
+
+
+def test_raw_messages_are_the_serialised_bytes_and_carry_the_header_stamp(bag, records):
+    with BagReader(bag) as reader:
+        raw = list(reader.raw_messages([IMAGE, INFO], start_ns=T0 + 1))
+    expected = [(t, s, m) for t, s, m in sorted(records, key=lambda r: r[1])
+                if t in (IMAGE, INFO) and s >= T0 + 1]
+    assert [(t, s) for t, s, _ in raw] == [(t, s) for t, s, _ in expected]
+    assert all(type(data) is bytes for _, _, data in raw)
+    # Compared decoded: CDR padding bytes are not defined, so two serialisations of one
+    # message may differ in them.
+    assert [deserialize_message(data, type(m)) for (_, _, data), (_, _, m)
+            in zip(raw, expected, strict=True)] == [m for _, _, m in expected]
+    assert [cdr_header_stamp_ns(data) for _, _, data in raw] == [
+        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, _, m in expected]
+    with BagReader(bag) as reader, pytest.raises(StereoMocapError, match='not in bag'):
+        reader.raw_messages('/nope')
+
+
+def test_cdr_header_stamp_reads_both_byte_orders_and_refuses_other_data():
+    little = serialize_message(_joints(0, T0 + 5))
+    assert cdr_header_stamp_ns(little) == T0 + 5
+    sec, nanosec = divmod(T0 + 5, 10**9)
+    big = b'\x00\x00\x00\x00' + sec.to_bytes(4, 'big') + nanosec.to_bytes(4, 'big')
+    assert cdr_header_stamp_ns(big) == T0 + 5
+    for data in (b'\x00\x01\x00', b'\x00\x03' + little[2:], b''):
+        with pytest.raises(StereoMocapError, match='not plain CDR'):
+            cdr_header_stamp_ns(data)

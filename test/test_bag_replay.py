@@ -5,6 +5,7 @@ import itertools
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header
@@ -240,3 +241,20 @@ def test_camera_info_of_the_pair_is_preferred_and_older_ones_are_reused(tmp_path
     assert [p.stamp_ns for p in pairs] == [T0, T0 + FRAME_NS, T0 + 2 * FRAME_NS]
     assert [(p.left_info.k[0], p.right_info.k[0]) for p in pairs] == [
         (60.0, 60.0), (61.0, 61.0), (61.0, 61.0)]
+
+
+def test_raw_replay_gives_the_same_pairs_as_serialised_bytes(tmp_path):
+    records = _stereo_records()
+    path = _write(tmp_path / 'stereo', records)
+    pairs = list(_replay(path))
+    raw_replay = _replay(path, raw=True, loop=True)
+    raw = list(itertools.islice(raw_replay, 2 * N_PAIRS))
+    assert [p.stamp_ns for p in raw] == [p.stamp_ns for p in pairs] * 2
+    assert [(p.due_s, p.loop, p.clock_ns) for p in raw[:N_PAIRS]] == [
+        (p.due_s, p.loop, p.clock_ns) for p in pairs]
+    for message, data in zip(pairs, raw[N_PAIRS:], strict=True):
+        fields = ('left', 'right', 'left_info', 'right_info')
+        assert all(type(getattr(data, name)) is bytes for name in fields)
+        assert [deserialize_message(getattr(data, name), type(getattr(message, name)))
+                for name in fields] == [getattr(message, name) for name in fields]
+    assert raw_replay.unmatched == {LEFT: 2, RIGHT: 0}

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib
 import re
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from functools import cache
 from numbers import Integral
@@ -163,6 +164,42 @@ def _definition(msgtype: str, cls: type) -> tuple[str, str]:
             f'ROS 2 Jazzy definition has {theirs}; install the Jazzy message packages')
     msgdef, _ = store.generate_msgdef(msgtype, ros_version=2)
     return msgdef, store.hash_rihs01(msgtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# serialised messages
+
+#: CDR encapsulation identifiers (the first two bytes of a serialised message) whose top-level
+#: struct starts right after the 4-byte encapsulation header (plain CDR and plain XCDR2; not
+#: the parameter-list or delimited forms), with their byte order.
+_PLAIN_CDR = {b'\x00\x00': '>', b'\x00\x01': '<', b'\x00\x06': '>', b'\x00\x07': '<'}
+
+
+def cdr_header_stamp_ns(data: bytes) -> int:
+    """The ``header.stamp`` (ns since the epoch) of a serialised stamped message, not decoded.
+
+    For types whose first field is a ``std_msgs/Header`` (``sensor_msgs/Image``,
+    ``CameraInfo``, ...): the stamp is int32 seconds at byte 4 and uint32 nanoseconds at
+    byte 8, in the byte order the encapsulation header names. Reading these 8 bytes costs
+    microseconds where deserialising a 300 KB image costs a copy of it.
+
+    Args:
+        data: The serialised message (CDR, as :meth:`BagReader.raw_messages` yields it).
+
+    Returns:
+        ``sec * 1e9 + nanosec``, as ``conversions.stamp_to_ns`` of the decoded stamp.
+
+    Raises:
+        StereoMocapError: ``data`` is too short or not plain CDR / XCDR2.
+    """
+    order = _PLAIN_CDR.get(bytes(data[:2]))
+    if order is None or len(data) < 12:
+        raise StereoMocapError(
+            f'serialised message ({len(data)} bytes, encapsulation {bytes(data[:4]).hex()}) is '
+            f'not plain CDR starting with a std_msgs/Header; was the bag recorded from a '
+            f'ROS 2 (Fast DDS / Cyclone DDS) publisher of a stamped message type?')
+    sec, nanosec = struct.unpack_from(f'{order}iI', data, 4)
+    return sec * _NS_PER_S + nanosec
 
 
 # ----------------------------------------------------------------------------------------------
@@ -600,6 +637,37 @@ class BagReader:
             StereoMocapError: A topic is not in the bag, or a topic's message type cannot be
                 imported. Iterating raises it if a message does not deserialise.
         """
+        conns, start_ns, stop_ns = self._selection(topics, start_ns, stop_ns)
+        classes = {conn.id: self._class_for(conn) for conn in conns}
+        return self._iterate(self._require_open(), conns, classes, start_ns, stop_ns)
+
+    def raw_messages(self, topics: Iterable[str] | str | None = None,
+                     start_ns: int | None = None,
+                     stop_ns: int | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """Iterate over messages in timestamp order as their stored CDR bytes, not decoded.
+
+        The bytes are what DDS carries for the topic's type (a 4-byte encapsulation header,
+        then the fields), so an rclpy ``Publisher.publish(data)`` sends them on as they are
+        and :func:`cdr_header_stamp_ns` reads a stamped message's stamp from them. This is
+        the cheap path for replaying images: deserialising a 640 x 480 image into an rclpy
+        message and serialising it again costs more than reading it.
+
+        Args:
+            topics: Topics to read (a name or a collection of names); None reads all.
+            start_ns: Only messages with timestamp >= start_ns.
+            stop_ns: Only messages with timestamp < stop_ns.
+
+        Returns:
+            Iterator of ``(topic, timestamp_ns, data)`` with ``data`` of type ``bytes``.
+
+        Raises:
+            StereoMocapError: A topic is not in the bag (checked when this is called).
+        """
+        conns, start_ns, stop_ns = self._selection(topics, start_ns, stop_ns)
+        return self._iterate(self._require_open(), conns, None, start_ns, stop_ns)
+
+    def _selection(self, topics: Iterable[str] | str | None, start_ns: int | None,
+                   stop_ns: int | None) -> tuple[list[Connection], int | None, int | None]:
         for name, value in (('start_ns', start_ns), ('stop_ns', stop_ns)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, Integral)):
                 raise StereoMocapError(
@@ -607,14 +675,13 @@ class BagReader:
         if isinstance(topics, str):
             topics = [topics]
         conns = self._connections(None if topics is None else list(topics))
-        classes = {conn.id: self._class_for(conn) for conn in conns}
-        reader = self._require_open()
-        return self._iterate(reader, conns, classes,
-                             None if start_ns is None else int(start_ns),
-                             None if stop_ns is None else int(stop_ns))
+        return (conns, None if start_ns is None else int(start_ns),
+                None if stop_ns is None else int(stop_ns))
 
-    def _iterate(self, reader: Reader, conns: list[Connection], classes: dict[int, type],
-                 start_ns: int | None, stop_ns: int | None) -> Iterator[tuple[str, int, Any]]:
+    def _iterate(self, reader: Reader, conns: list[Connection],
+                 classes: dict[int, type] | None, start_ns: int | None,
+                 stop_ns: int | None) -> Iterator[tuple[str, int, Any]]:
+        """Messages of ``conns``: deserialised with ``classes``, or raw bytes if it is None."""
         if not conns:
             return
         closed = f'bag {self.path} was closed while reading it; consume messages() inside "with"'
@@ -631,6 +698,9 @@ class BagReader:
             if self._reader is not reader:
                 raise StereoMocapError(closed)
             raw = data if isinstance(data, bytes) else bytes(data)
+            if classes is None:
+                yield conn.topic, timestamp, raw
+                continue
             try:
                 message = deserialize_message(raw, classes[conn.id])
             except Exception as exc:

@@ -41,6 +41,14 @@ source node can publish ``rosgraph_msgs/Clock`` for nodes running with ``use_sim
 
 A node that wants stamps that keep increasing across loops restamps the headers with
 ``pair.clock_ns``; by default the recorded stamps are published as they are.
+
+Raw mode. With ``raw=True`` the pair's images and camera_infos are the serialised CDR
+``bytes`` stored in the bag (``BagReader.raw_messages``), never deserialised: the stamps are
+read from the first bytes of each message (``bag_io.cdr_header_stamp_ns``), and an rclpy
+publisher sends the bytes on as they are (``Publisher.publish(data)``). Pairing, camera_info
+choice and schedule are the same as with messages. ``stereo_source`` uses it: a 640 x 480
+mono8 pair then costs the source a read and two raw publishes, not a deserialise, a
+conversion and a serialise per image.
 """
 
 from __future__ import annotations
@@ -51,12 +59,13 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from numbers import Real
 from pathlib import Path
+from typing import Any
 
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.ros.bag_io import BagReader
+from stereo_mocap.ros.bag_io import BagReader, cdr_header_stamp_ns
 from stereo_mocap.ros.conversions import ns_to_stamp, stamp_to_ns
 
 __all__ = ['StereoBagReplay', 'StereoPair', 'clock_message']
@@ -74,9 +83,10 @@ class StereoPair:
 
     Attributes:
         stamp_ns: The capture stamp both images share (ns since the epoch), as recorded.
-        left: Left image, as recorded.
-        right: Right image, as recorded.
-        left_info: The most recent left camera_info not newer than the pair (see above).
+        left: Left image, as recorded (an ``Image``, or its CDR ``bytes`` in raw mode).
+        right: Right image, as recorded (the same).
+        left_info: The most recent left camera_info not newer than the pair (see above; a
+            ``CameraInfo``, or its CDR ``bytes`` in raw mode).
         right_info: The same for the right camera.
         due_s: When to publish it: wall-clock seconds after the replay started (>= 0).
         loop: 0 on the first pass through the bag, then 1, 2, ... after each restart.
@@ -85,10 +95,10 @@ class StereoPair:
     """
 
     stamp_ns: int
-    left: Image
-    right: Image
-    left_info: CameraInfo
-    right_info: CameraInfo
+    left: Image | bytes
+    right: Image | bytes
+    left_info: CameraInfo | bytes
+    right_info: CameraInfo | bytes
     due_s: float
     loop: int
     clock_ns: int
@@ -113,6 +123,8 @@ class StereoBagReplay:
         right_info_topic: ``sensor_msgs/CameraInfo`` topic of the right camera.
         rate: Playback speed factor (> 0): 1.0 real time, 2.0 twice as fast.
         loop: Restart at the beginning after the last pair, for ever.
+        raw: Yield the images and camera_infos as their serialised CDR ``bytes`` (see "Raw
+            mode" above) instead of rclpy messages.
 
     Raises:
         StereoMocapError: The bag cannot be read, a topic is missing (the message lists the
@@ -122,7 +134,7 @@ class StereoBagReplay:
 
     def __init__(self, path: str | Path, left_image_topic: str, right_image_topic: str,
                  left_info_topic: str, right_info_topic: str, rate: float = 1.0,
-                 loop: bool = False) -> None:
+                 loop: bool = False, raw: bool = False) -> None:
         if isinstance(rate, bool) or not isinstance(rate, Real) or not math.isfinite(rate) \
                 or rate <= 0:
             raise StereoMocapError(
@@ -130,6 +142,7 @@ class StereoBagReplay:
         self.path = Path(path)
         self.rate = float(rate)
         self.loop = bool(loop)
+        self.raw = bool(raw)
         self.images = (left_image_topic, right_image_topic)
         self.infos = (left_info_topic, right_info_topic)
         wanted = {left_image_topic: _IMAGE, right_image_topic: _IMAGE,
@@ -147,7 +160,8 @@ class StereoBagReplay:
             listing = ', '.join(f'{t} ({in_bag[t]}, {counts.get(t, 0)} msgs)' for t in in_bag)
             raise StereoMocapError(
                 f'bag {self.path} has no topic {missing}; it has: {listing or "no topics"} '
-                f'(set the stereo source topic parameters to names from this list)')
+                f'(use names from this list; for stereo_source: bag_left_image_topic, '
+                f'bag_right_image_topic, bag_left_info_topic, bag_right_info_topic)')
         wrong = [f'{t} holds {in_bag[t]}, expected {want}' for t, want in wanted.items()
                  if in_bag[t] != want]
         if wrong:
@@ -230,7 +244,7 @@ class StereoBagReplay:
                 self.loop_period_ns = _loop_period_ns(stamps)
             self.loop_count += 1
 
-    def _pass(self) -> Iterator[tuple[int, Image, Image, CameraInfo, CameraInfo]]:
+    def _pass(self) -> Iterator[tuple[int, Any, Any, Any, Any]]:
         """One pass over the bag: complete pairs in completion order.
 
         A completed pair is held until camera_infos with its own stamp arrived on both sides,
@@ -239,30 +253,39 @@ class StereoBagReplay:
         """
         left_topic, right_topic = self.images
         side_of = {left_topic: 0, right_topic: 1, self.infos[0]: 0, self.infos[1]: 1}
-        pending: tuple[dict[int, Image], dict[int, Image]] = ({}, {})
-        latest: list[CameraInfo | None] = [None, None]  # most recent per side, bag order
-        held: tuple[int, Image, Image] | None = None
-        chosen: list[CameraInfo | None] = [None, None]  # the held pair's camera_infos
+        pending: tuple[dict[int, Any], dict[int, Any]] = ({}, {})
+        # camera_infos as (stamp ns, message): the most recent per side in bag order, and the
+        # held pair's choice.
+        latest: list[tuple[int, Any] | None] = [None, None]
+        held: tuple[int, Any, Any] | None = None
+        chosen: list[tuple[int, Any] | None] = [None, None]
 
-        def release() -> tuple[int, Image, Image, CameraInfo, CameraInfo]:
+        def release() -> tuple[int, Any, Any, Any, Any]:
             if None in chosen:
-                self._missing_info(chosen, held[0])
-            return (*held, chosen[0], chosen[1])
+                self._missing_info([info and info[1] for info in chosen], held[0])
+            return (*held, chosen[0][1], chosen[1][1])
+
+        def own_infos(stamp_ns: int) -> bool:
+            return None not in chosen and all(info[0] == stamp_ns for info in chosen)
 
         with BagReader(self.path) as reader:
-            for topic, _, msg in reader.messages([*self.images, *self.infos]):
+            topics = [*self.images, *self.infos]
+            if self.raw:
+                messages = ((topic, cdr_header_stamp_ns(data), data)
+                            for topic, _, data in reader.raw_messages(topics))
+            else:
+                messages = ((topic, stamp_to_ns(msg.header.stamp), msg)
+                            for topic, _, msg in reader.messages(topics))
+            for topic, stamp_ns, msg in messages:
                 side = side_of[topic]
                 if topic in self.infos:
-                    latest[side] = msg
-                    if held is not None and (chosen[side] is None
-                                             or stamp_to_ns(msg.header.stamp) <= held[0]):
-                        chosen[side] = msg
-                        if all(stamp_to_ns(info.header.stamp) == held[0] for info in chosen
-                               if info is not None) and None not in chosen:
+                    latest[side] = (stamp_ns, msg)
+                    if held is not None and (chosen[side] is None or stamp_ns <= held[0]):
+                        chosen[side] = latest[side]
+                        if own_infos(held[0]):
                             yield release()
                             held = None
                     continue
-                stamp_ns = stamp_to_ns(msg.header.stamp)
                 other = pending[1 - side]
                 if stamp_ns not in other:
                     if stamp_ns in pending[side]:
@@ -279,8 +302,7 @@ class StereoBagReplay:
                 if held is not None:
                     yield release()
                 held, chosen = (stamp_ns, left, right), list(latest)
-                if None not in chosen and all(
-                        stamp_to_ns(info.header.stamp) == stamp_ns for info in chosen):
+                if own_infos(stamp_ns):
                     yield release()
                     held = None
         if held is not None:
