@@ -5,7 +5,9 @@
 
 /**/stereo_source:
   ros__parameters:
-    source: synthetic            # synthetic | bag (bag is not implemented yet)
+    source: synthetic            # synthetic (render the scene) | bag (replay bag_path)
+    loop: false                  # play the scene / bag again when it ends
+    # -- synthetic
     motion: walk                 # arm_wave, squat_jump, turn, walk, walk_across
     bvh_path: ''                 # a BVH file to play instead of the motion ('' for none)
     duration_s: 10.0             # scene length, s
@@ -14,15 +16,32 @@
     noise_sigma: 0.0             # additive pixel noise, grey levels
     blur_sigma_px: 0.0           # defocus blur, pixels
     body_height_m: 1.75          # the synthetic person's height, m
-    loop: false                  # play the scene again when it ends (stamps keep growing)
     left_frame_id: left_camera_optical_frame
     right_frame_id: right_camera_optical_frame
     world_frame: world
-    wait_for_subscribers_s: 30.0 # longest wait for image and camera_info subscribers, s
+    publish_ground_truth: true   # ground_truth/points and ground_truth/joint_states
+    # -- bag (stamps and frame_ids as recorded; /clock for use_sim_time:=true nodes)
+    bag_path: ''                 # rosbag2 folder (MCAP or sqlite3), e.g. a recorder's output
+    bag_left_image_topic: /stereo/left/image_raw     # topics in the bag (what the recorder
+    bag_right_image_topic: /stereo/right/image_raw   # records from this node)
+    bag_left_info_topic: /stereo/left/camera_info
+    bag_right_info_topic: /stereo/right/camera_info
+    bag_rate: 1.0                # playback speed factor (2.0 = twice as fast)
+    clock_hz: 100.0              # /clock messages a second between pairs (0: only at each pair)
+    # -- start barrier: start once these have matched (or after wait_for_subscribers_s)
+    wait_for_subscribers_s: 30.0 # longest wait for the barrier, s (then start anyway, warning)
     min_image_subscribers: 1     # each image_raw topic: its tracker
     min_camera_info_subscribers: 2   # each camera_info topic: its tracker and the triangulator
-    start_delay_s: 0.5           # pause after they match, for discovery to settle, s
-    publish_ground_truth: true   # ground_truth/points and ground_truth/joint_states
+    # The links further down the standard graph: "<topic> <min publishers> <min subscribers>"
+    # (ros/graph.py GRAPH_LINKS; stereo_graph adds a recorder's subscriptions).
+    wait_for_topics:
+      - /stereo/left/joints_2d 1 1       # tracker -> triangulator
+      - /stereo/right/joints_2d 1 1
+      - /stereo/left/joints_2d_hint 1 1  # triangulator -> tracker
+      - /stereo/right/joints_2d_hint 1 1
+      - /skeleton/points 1 1             # triangulator -> solver
+      - /skeleton/joint_states 1 0       # solver
+    start_delay_s: 0.5           # settle after the barrier (the other nodes match each other), s
     log_throttle_s: 2.0
     # Keep as many images for a slow subscriber as it keeps (see lk_tracker below).
     qos_overrides:
@@ -45,6 +64,7 @@
     predict_motion: true
     lk_max_iterations: 30
     lk_epsilon_px: 0.01
+    hint_max_age_frames: 3       # use hints from any of the last 3 images (late triangulator)
     log_throttle_s: 2.0
     # REP 2003 makes the image subscription sensor-data QoS (best effort, depth 5) by default.
     # On one host, best effort loses about 10 % of the 300 KB frames between processes, so the

@@ -281,16 +281,6 @@ def test_triangulator_says_which_camera_info_it_waits_for(graph):
                      20.0, 'the triangulator to count the dropped joints_2d')
 
 
-def test_source_bag_mode_is_a_clear_parameter_error(tmp_path):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + random.randrange(100)),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp_path))
-    result = subprocess.run(
-        [sys.executable, '-m', 'stereo_mocap.nodes.stereo_source', '--ros-args', '-p',
-         'source:=bag'], cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=60)
-    assert result.returncode == 1
-    assert 'source:=bag is not implemented yet' in result.stdout + result.stderr
-
-
 @pytest.fixture
 def ros_context():
     """A private rclpy context for in-process node tests."""

@@ -4,48 +4,84 @@ Sources (``source`` parameter):
 
 - ``synthetic`` (default): renders a ``SyntheticStereoScene`` (a marker-suit person in front
   of the calibrated synthetic rig) at ``fps``, and publishes its exact ground truth too.
-- ``bag``: not implemented yet; start-up fails with 'source:=bag is not implemented yet'.
+  Stamps are ``start + frame_index / fps`` (ROS time at the start), so they stay on the frame
+  grid even if rendering (~13 ms a pair) is late; the frame index keeps counting across loops,
+  so stamps only grow.
+- ``bag``: replays the stereo pairs of a rosbag2 bag (``bag_path``: the folder, MCAP or
+  sqlite3, e.g. one the ``recorder`` node wrote) with ``ros.bag_replay.StereoBagReplay``:
+  left and right images paired by equal stamp, each with its camera_info. Each pair is
+  published with its ORIGINAL header stamps and frame_ids (the recorded bytes, unchanged), at
+  the recorded spacing divided by ``bag_rate``. The messages are never deserialised: the CDR
+  bytes in the bag go to ``Publisher.publish`` as they are (measured: about 0.1 ms of source
+  CPU per 640 x 480 mono8 pair, see below). ``/clock`` (``rosgraph_msgs/Clock``, best effort,
+  keep last 1, as ``ros2 bag play`` offers it) carries the replay time: the first pair's stamp
+  while waiting for subscribers, then the time at ``bag_rate`` every ``1 / clock_hz`` s and
+  each pair's stamp just before the pair (it never goes back), so nodes run with
+  ``use_sim_time:=true`` see the recorded time. With ``loop`` the bag starts again after one
+  frame period; the stamps start again too (the trackers reset on a stamp going back) while
+  ``/clock`` keeps counting. No ground truth is published in bag mode. A missing or unreadable
+  bag, a missing topic (the error lists the bag's topics) or a pair without camera_info stops
+  the node at start-up (exit status 1) with the parameter to fix. At the end the node logs
+  the pairs published and the source's own CPU per pair.
 
-The scene begins only once every image topic has ``min_image_subscribers`` matched
-subscribers and every camera_info topic ``min_camera_info_subscribers`` (or, logging it, after
-``wait_for_subscribers_s``); until then the node says, throttled, which topics it waits for.
-camera_info is volatile, as from a camera driver: a triangulator that subscribes after the
-scene started gets the next frame's, so ``config/stereo_mocap.yaml`` asks for two camera_info
-subscribers (tracker and triangulator): those nodes may start in any order.
-
-Frames are then published in order, none skipped: stamps are
-``start + frame_index / fps`` (ROS time at the start), so they stay on the frame grid even if
-rendering (~13 ms a pair) is late; the frame index keeps counting across loops, so stamps only
-grow.
+Start barrier. The scene (or replay) begins only once every image topic has
+``min_image_subscribers`` matched subscribers, every camera_info topic
+``min_camera_info_subscribers``, and every ``wait_for_topics`` entry its publishers and
+subscribers in the ROS graph (or, logging it, after ``wait_for_subscribers_s``), then
+``start_delay_s`` later. ``wait_for_topics`` lets the source wait for the whole chain, not
+only its own subscribers: entries are ``'<topic> <min publishers> <min subscribers>'``, e.g.
+``'/skeleton/points 1 1'`` (the triangulator publishes it, the solver subscribes);
+``config/stereo_mocap.yaml`` and ``ros.graph.stereo_graph`` list the standard graph's links.
+The counts are what this node's graph cache sees; two other nodes match each other at about
+the same moment, which the short ``start_delay_s`` covers. Until then the node says, throttled,
+which topics it waits for and how many endpoints they have. camera_info is volatile, as from
+a camera driver, so the barrier asks for two camera_info subscribers (tracker and
+triangulator): a triangulator that subscribes late would otherwise miss the first frames.
+Frames are then published in order, none skipped.
 
 Topics (relative; in the default namespace they are the architecture's names):
 
 - ``stereo/left/image_raw``, ``stereo/right/image_raw`` (pub, ``sensor_msgs/Image``, mono8,
   default QoS: reliable, volatile, keep last 10; overridable per REP 2003 tooling).
 - ``stereo/left/camera_info``, ``stereo/right/camera_info`` (pub, ``sensor_msgs/CameraInfo``,
-  default QoS): the same stamp as the images.
+  default QoS): the same stamp as the images, published just before them.
 - ``ground_truth/points`` (pub, ``sensor_msgs/PointCloud2``, the /skeleton/points layout,
-  reliable keep last 10): the true 16 joints in ``world_frame``, all TRACKED.
-- ``ground_truth/joint_states`` (pub, ``sensor_msgs/JointState``, reliable keep last 10): the
-  joint angles that the solver computes from the true joints (names ``DOF_NAMES``).
+  reliable keep last 10; synthetic only): the true 16 joints in ``world_frame``, all TRACKED.
+- ``ground_truth/joint_states`` (pub, ``sensor_msgs/JointState``, reliable keep last 10;
+  synthetic only): the joint angles that the solver computes from the true joints (names
+  ``DOF_NAMES``).
+- ``/clock`` (pub, ``rosgraph_msgs/Clock``, bag mode only; absolute name, like ROS's time
+  source).
 
-Parameters (read once at start-up): ``source`` ('synthetic' | 'bag'), ``motion`` (see
-``core.scene.motions.MOTIONS``), ``bvh_path`` ('' for a procedural motion), ``duration_s``
-(0.1-3600 s), ``fps`` (1-240), ``seed`` (>= 0), ``noise_sigma`` (grey levels, 0-100),
-``blur_sigma_px`` (0-20), ``body_height_m`` (0.3-3.0), ``loop`` (bool),
-``left_frame_id``, ``right_frame_id``, ``world_frame``, ``wait_for_subscribers_s``
-(0-3600 s), ``min_image_subscribers``, ``min_camera_info_subscribers`` (0-100),
-``start_delay_s`` (0-60 s, after the subscribers match, for discovery to settle),
-``publish_ground_truth`` (bool), ``log_throttle_s`` (s).
+Parameters (read once at start-up): ``source`` ('synthetic' | 'bag'); synthetic: ``motion``
+(see ``core.scene.motions.MOTIONS``), ``bvh_path`` ('' for a procedural motion),
+``duration_s`` (0.1-3600 s), ``fps`` (1-240), ``seed`` (>= 0), ``noise_sigma`` (grey levels,
+0-100), ``blur_sigma_px`` (0-20), ``body_height_m`` (0.3-3.0), ``left_frame_id``,
+``right_frame_id``, ``world_frame``, ``publish_ground_truth`` (bool); bag: ``bag_path``,
+``bag_left_image_topic``, ``bag_right_image_topic``, ``bag_left_info_topic``,
+``bag_right_info_topic`` (the topics in the bag; defaults: what the recorder records,
+``/stereo/{left,right}/{image_raw,camera_info}``), ``bag_rate`` (0.01-100, 1 = real time),
+``clock_hz`` (0-1000; 0: ``/clock`` only at each pair); both: ``loop`` (bool),
+``wait_for_subscribers_s`` (0-3600 s), ``min_image_subscribers``,
+``min_camera_info_subscribers`` (0-100), ``wait_for_topics`` (string array, see above),
+``start_delay_s`` (0-60 s, after the barrier), ``log_throttle_s`` (s).
 """
 
+import math
+import os
 import sys
+import threading
 import time
 
 import numpy as np
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
 
 from stereo_mocap.core.body.joint_angles import JointAngleSolver
@@ -59,15 +95,49 @@ from stereo_mocap.core.states import TrackState
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
+from stereo_mocap.ros.bag_replay import StereoBagReplay, clock_message
 
 SOURCES = ('synthetic', 'bag')
 _SIDES = ('left', 'right')
 _WAIT_POLL_S = 0.1
+#: The bag topics replayed by default: what the recorder records from this node.
+DEFAULT_BAG_TOPICS = {
+    'bag_left_image_topic': '/stereo/left/image_raw',
+    'bag_right_image_topic': '/stereo/right/image_raw',
+    'bag_left_info_topic': '/stereo/left/camera_info',
+    'bag_right_info_topic': '/stereo/right/camera_info',
+}
+#: ``/clock`` QoS, as ``ros2 bag play`` offers it (rclcpp::ClockQoS); ROS's time source
+#: subscribes best effort, keep last 1.
+CLOCK_QOS = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.BEST_EFFORT)
 
+
+def parse_wait_for_topics(entries: list[str] | None) -> list[tuple[str, int, int]]:
+    """``wait_for_topics`` entries as (topic, min publishers, min subscribers).
+
+    Args:
+        entries: strings ``'<topic> <min publishers> <min subscribers>'`` (None: none).
+
+    Raises:
+        StereoMocapError: an entry is not of that form or a count is negative.
+    """
+    parsed = []
+    for entry in entries or []:
+        fields = entry.split()
+        try:
+            topic, publishers, subscribers = fields[0], int(fields[1]), int(fields[2])
+            if len(fields) != 3 or publishers < 0 or subscribers < 0:
+                raise ValueError
+        except (IndexError, ValueError):
+            raise StereoMocapError(
+                f'wait_for_topics entry {entry!r} is not "<topic> <min publishers> '
+                f'<min subscribers>" with counts >= 0, e.g. "/skeleton/points 1 1"') from None
+        parsed.append((topic, publishers, subscribers))
+    return parsed
 
 
 class StereoSource(Node):
-    """Stereo image source node (synthetic scene; bag replay to come).
+    """Stereo image source node: a synthetic scene or a bag replay.
 
     Args:
         node_name: the node's name.
@@ -75,11 +145,48 @@ class StereoSource(Node):
 
     Raises:
         rclpy.exceptions.ParameterException: a parameter is out of range or of the wrong type.
-        StereoMocapError: an invalid source, motion or scene configuration.
+        StereoMocapError: an invalid source, motion or scene configuration; in bag mode a
+            missing or unreadable bag, a missing topic or a pair without camera_info.
     """
 
     def __init__(self, node_name: str = 'stereo_source', **kwargs):
         super().__init__(node_name, **kwargs)
+        p = self._declare_parameters()
+        if p['source'] not in SOURCES:
+            raise StereoMocapError(f'source:={p["source"]!r} is not one of '
+                                   f'{", ".join(SOURCES)}')
+        self._bag_mode = p['source'] == 'bag'
+        self._loop = bool(p['loop'])
+        self._wait_s = float(p['wait_for_subscribers_s'])
+        self._start_delay_s = float(p['start_delay_s'])
+        self._min_subscribers = (int(p['min_image_subscribers']),
+                                 int(p['min_camera_info_subscribers']))
+        self._graph_topics = [(self.resolve_topic_name(topic), pubs, subs) for topic, pubs, subs
+                              in parse_wait_for_topics(p['wait_for_topics'])]
+        self._throttle_s = float(p['log_throttle_s'])
+
+        default_qos = QoSProfile(depth=10)
+        overrides = QoSOverridingOptions.with_default_policies()
+        self._image_pubs = {side: self.create_publisher(
+            Image, f'stereo/{side}/image_raw', default_qos, qos_overriding_options=overrides)
+            for side in _SIDES}
+        self._info_pubs = {side: self.create_publisher(
+            CameraInfo, f'stereo/{side}/camera_info', default_qos) for side in _SIDES}
+        self.frames_published = 0
+        self._frame_timer = None
+        if self._bag_mode:
+            self._init_bag(p)
+        else:
+            self._init_synthetic(p)
+
+        self._waiting_since = time.monotonic()
+        self._matched_at: float | None = None
+        # A steady timer: with use_sim_time and no /clock yet, a ROS-time timer never fires.
+        self._steady = RosClock(clock_type=ClockType.STEADY_TIME)
+        self._wait_timer = self.create_timer(_WAIT_POLL_S, self._wait_for_subscribers,
+                                             clock=self._steady)
+
+    def _declare_parameters(self) -> dict:
         defaults = SceneConfig()
         params = {
             'source': ('synthetic', _descriptor(f'image source: {" or ".join(SOURCES)}')),
@@ -97,14 +204,24 @@ class StereoSource(Node):
                 'Gaussian blur (defocus), pixels', 0.0, 20.0)),
             'body_height_m': (DEFAULT_BODY_HEIGHT_M, _descriptor(
                 'the synthetic person\'s height, m', 0.3, 3.0)),
-            'loop': (False, _descriptor('start the scene again when it ends')),
+            'loop': (False, _descriptor('start the scene or bag again when it ends')),
             'left_frame_id': ('left_camera_optical_frame', _descriptor(
-                'frame_id of the left images and camera_info')),
+                'frame_id of the left images and camera_info (synthetic)')),
             'right_frame_id': ('right_camera_optical_frame', _descriptor(
-                'frame_id of the right images and camera_info')),
+                'frame_id of the right images and camera_info (synthetic)')),
             'world_frame': ('world', _descriptor('frame_id of the ground truth (z up)')),
+            'bag_path': ('', _descriptor('source:=bag: the rosbag2 folder (MCAP or sqlite3) '
+                                         'to replay')),
+            **{name: (topic, _descriptor(f'source:=bag: the bag topic of the '
+                                         f'{name.split("_")[1]} '
+                                         f'{"images" if "image" in name else "camera_info"}'))
+               for name, topic in DEFAULT_BAG_TOPICS.items()},
+            'bag_rate': (1.0, _descriptor('source:=bag: playback speed factor (2 = twice as '
+                                          'fast)', 0.01, 100.0)),
+            'clock_hz': (100.0, _descriptor('source:=bag: /clock messages a second between '
+                                            'pairs (0: only at each pair)', 0.0, 1000.0)),
             'wait_for_subscribers_s': (30.0, _descriptor(
-                'longest wait for image and camera_info subscribers before starting, s',
+                'longest wait for the start barrier (subscribers, wait_for_topics), s',
                 0.0, 3600.0)),
             'min_image_subscribers': (1, _descriptor(
                 'subscribers each image_raw topic needs before the scene starts', 0, 100)),
@@ -112,43 +229,39 @@ class StereoSource(Node):
                 'subscribers each camera_info topic needs before the scene starts (2 in the '
                 'graph: the tracker and the triangulator)', 0, 100)),
             'start_delay_s': (0.5, _descriptor(
-                'pause after the subscribers match, for discovery to settle, s', 0.0, 60.0)),
+                'pause after the barrier is met, for discovery between the other nodes to '
+                'settle, s', 0.0, 60.0)),
             'publish_ground_truth': (True, _descriptor(
-                'publish ground_truth/points and ground_truth/joint_states')),
+                'publish ground_truth/points and ground_truth/joint_states (synthetic)')),
             'log_throttle_s': (2.0, _descriptor(
                 'at most one log line per condition per this many seconds', 0.0, 3600.0)),
         }
         for name, (value, descriptor) in params.items():
             self.declare_parameter(name, value, descriptor)
-        p = {name: self.get_parameter(name).value for name in params}
-        if p['source'] == 'bag':
-            raise StereoMocapError('source:=bag is not implemented yet (use source:=synthetic)')
-        if p['source'] not in SOURCES:
-            raise StereoMocapError(f'source:={p["source"]!r} is not one of '
-                                   f'{", ".join(SOURCES)}')
+        # A string array without a default: an empty list cannot be declared with a type.
+        self.declare_parameter('wait_for_topics', Parameter.Type.STRING_ARRAY, _descriptor(
+            'start barrier on other links of the graph: "<topic> <min publishers> '
+            '<min subscribers>" entries (unset: none)'))
+        values = {name: self.get_parameter(name).value for name in params}
+        try:
+            values['wait_for_topics'] = self.get_parameter('wait_for_topics').value
+        except ParameterUninitializedException:
+            values['wait_for_topics'] = []
+        return values
+
+    # -- synthetic scene --
+
+    def _init_synthetic(self, p: dict) -> None:
         config = SceneConfig(
             motion=p['motion'], bvh_path=p['bvh_path'] or None, duration_s=p['duration_s'],
             fps=p['fps'], body_height_m=p['body_height_m'], seed=p['seed'],
             render=RenderOptions(noise_sigma=p['noise_sigma'],
                                  blur_sigma_px=p['blur_sigma_px']))
         self._scene = SyntheticStereoScene(config)
-        self._loop = bool(p['loop'])
         self._frame_ids = {'left': p['left_frame_id'], 'right': p['right_frame_id']}
         self._world_frame = p['world_frame']
-        self._wait_s = float(p['wait_for_subscribers_s'])
-        self._start_delay_s = float(p['start_delay_s'])
-        self._min_subscribers = (int(p['min_image_subscribers']),
-                                 int(p['min_camera_info_subscribers']))
         self._ground_truth = bool(p['publish_ground_truth'])
-        self._throttle_s = float(p['log_throttle_s'])
-
         default_qos = QoSProfile(depth=10)
-        overrides = QoSOverridingOptions.with_default_policies()
-        self._image_pubs = {side: self.create_publisher(
-            Image, f'stereo/{side}/image_raw', default_qos, qos_overriding_options=overrides)
-            for side in _SIDES}
-        self._info_pubs = {side: self.create_publisher(
-            CameraInfo, f'stereo/{side}/camera_info', default_qos) for side in _SIDES}
         self._truth_points_pub = self.create_publisher(PointCloud2, 'ground_truth/points',
                                                        default_qos)
         self._truth_joints_pub = self.create_publisher(JointState, 'ground_truth/joint_states',
@@ -156,42 +269,13 @@ class StereoSource(Node):
         self._camera_infos = dict(zip(_SIDES, stereo_camera_infos(self._scene.rig), strict=True))
         self._images: dict[str, Image | None] = dict.fromkeys(_SIDES)
         self._truth_solver = JointAngleSolver(self._scene.skeleton)
-
-        self.frames_published = 0
         self._start_ns: int | None = None
-        self._waiting_since = time.monotonic()
-        self._matched_at: float | None = None
-        self._frame_timer = None
-        self._wait_timer = self.create_timer(_WAIT_POLL_S, self._wait_for_subscribers)
         self.get_logger().info(
             f'synthetic scene: {config.motion if config.bvh_path is None else config.bvh_path}'
             f', {self._scene.num_frames} frames at {config.fps:g} fps'
             f'{" (looping)" if self._loop else ""}')
 
-    def _unmatched_topics(self) -> list[str]:
-        wanted = [(pub, self._min_subscribers[0]) for pub in self._image_pubs.values()]
-        wanted += [(pub, self._min_subscribers[1]) for pub in self._info_pubs.values()]
-        return [f'{pub.topic_name} ({pub.get_subscription_count()} of {count})'
-                for pub, count in wanted if pub.get_subscription_count() < count]
-
-    def _wait_for_subscribers(self) -> None:
-        missing = self._unmatched_topics()
-        waited = time.monotonic() - self._waiting_since
-        if missing and waited < self._wait_s:
-            self.get_logger().info(
-                f'waiting for subscribers on {", ".join(missing)} before starting the scene '
-                f'({waited:.0f} s of {self._wait_s:g} s)',
-                throttle_duration_sec=self._throttle_s)
-            return
-        if missing:
-            self.get_logger().warn(
-                f'no subscriber on {", ".join(missing)} after {self._wait_s:g} s: starting '
-                'the scene anyway')
-        elif self._matched_at is None:
-            self._matched_at = time.monotonic()
-        if not missing and time.monotonic() - self._matched_at < self._start_delay_s:
-            return
-        self._wait_timer.cancel()
+    def _start_scene(self) -> None:
         self._start_ns = self.get_clock().now().nanoseconds
         self.get_logger().info(f'starting the scene: {self._scene.num_frames} frames')
         self._frame_timer = self.create_timer(1.0 / self._scene.fps, self._publish_frame)
@@ -232,6 +316,150 @@ class StereoSource(Node):
         except StereoMocapError as error:
             self.get_logger().error(f'ground truth joint states not published: {error}',
                                     throttle_duration_sec=self._throttle_s)
+
+    # -- bag replay --
+
+    def _init_bag(self, p: dict) -> None:
+        path = p['bag_path']
+        if not path:
+            raise StereoMocapError(
+                'source:=bag needs the bag to replay: set bag_path:=<rosbag2 folder> (e.g. the '
+                '"bag" folder of a make demo run recorded with --record-images)')
+        topics = [p[name] for name in DEFAULT_BAG_TOPICS]
+        try:
+            # raw: the recorded CDR bytes are published as they are, never deserialised.
+            self._replay = StereoBagReplay(path, *topics, rate=p['bag_rate'],
+                                           loop=self._loop, raw=True)
+            self._pairs = iter(self._replay)
+            # Reading the first pair now turns a bag without pairs or camera_info into a
+            # start-up error instead of a silent replay of nothing.
+            self._first_pair = next(self._pairs, None)
+        except StereoMocapError as error:
+            raise StereoMocapError(f'source:=bag, bag_path:={path}: {error}') from None
+        if self._first_pair is None:
+            raise StereoMocapError(
+                f'source:=bag, bag_path:={path}: no stereo pair (left and right images with '
+                f'equal stamps) on {topics[:2]}; {self._replay.summary()}; check '
+                f'bag_left_image_topic and bag_right_image_topic')
+        self._clock_period_s = 1.0 / p['clock_hz'] if p['clock_hz'] > 0 else math.inf
+        self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
+        self._last_clock_ns = 0
+        self._stop = threading.Event()
+        self._replay_thread: threading.Thread | None = None
+        self.replay_cpu_s = 0.0
+        self.get_logger().info(
+            f'bag replay: {path} ({", ".join(topics)}) at rate {p["bag_rate"]:g}'
+            f'{" (looping)" if self._loop else ""}')
+
+    def _publish_clock(self, time_ns: int) -> None:
+        """Publish ``/clock``, never going back (a late pair's stamp may lie behind it)."""
+        if time_ns > self._last_clock_ns:
+            self._last_clock_ns = time_ns
+            self._clock_pub.publish(clock_message(time_ns))
+
+    def _start_replay(self) -> None:
+        self.get_logger().info('starting the replay')
+        self._replay_thread = threading.Thread(target=self._run_replay, name='bag_replay',
+                                               daemon=True)
+        self._replay_thread.start()
+
+    def _run_replay(self) -> None:
+        """Publish the pairs on their schedule, and /clock between them (its own thread).
+
+        A thread sleeping until the next due time keeps the schedule to a fraction of a
+        millisecond and costs nothing while it sleeps; an executor timer would wake the
+        executor at a fixed period and add its dispatch cost to every pair.
+        """
+        cpu_start, process_start = time.thread_time(), time.process_time()
+        start = time.monotonic()
+        next_clock = start
+        pair = self._first_pair
+        try:
+            while pair is not None:
+                due = start + pair.due_s
+                while (now := time.monotonic()) < due:
+                    if now >= next_clock:
+                        self._publish_clock(self._replay.clock_at(now - start))
+                        next_clock = max(next_clock + self._clock_period_s, now)
+                    if self._stop.wait(min(due, next_clock) - now):
+                        return
+                if self._stop.is_set():
+                    return
+                self._publish_clock(pair.clock_ns)
+                # camera_info first: a tracker or triangulator that needs it has it in time.
+                self._info_pubs['left'].publish(pair.left_info)
+                self._info_pubs['right'].publish(pair.right_info)
+                self._image_pubs['left'].publish(pair.left)
+                self._image_pubs['right'].publish(pair.right)
+                self.frames_published += 1
+                pair = next(self._pairs, None)
+        except StereoMocapError as error:
+            self.get_logger().error(f'bag replay stopped after {self.frames_published} pairs: '
+                                    f'{error}')
+            return
+        except Exception:  # the context was shut down while publishing (Ctrl-C)
+            if self._stop.is_set() or not self.context.ok():
+                return
+            raise
+        self.replay_cpu_s = time.thread_time() - cpu_start
+        process_cpu_s = time.process_time() - process_start
+        count = max(self.frames_published, 1)
+        self.get_logger().info(
+            f'replay finished: {self.frames_published} stereo pairs published in '
+            f'{time.monotonic() - start:.2f} s ({self._replay.summary()}); source CPU per '
+            f'pair: {self.replay_cpu_s / count * 1e3:.3f} ms replay thread, '
+            f'{process_cpu_s / count * 1e3:.3f} ms whole process (pid {os.getpid()})')
+
+    # -- start barrier --
+
+    def _unmatched_topics(self) -> list[str]:
+        wanted = [(pub, self._min_subscribers[0]) for pub in self._image_pubs.values()]
+        wanted += [(pub, self._min_subscribers[1]) for pub in self._info_pubs.values()]
+        missing = [f'{pub.topic_name} ({pub.get_subscription_count()} of {count} subscribers)'
+                   for pub, count in wanted if pub.get_subscription_count() < count]
+        for topic, publishers, subscribers in self._graph_topics:
+            have = (self.count_publishers(topic), self.count_subscribers(topic))
+            if have[0] < publishers or have[1] < subscribers:
+                missing.append(f'{topic} ({have[0]} of {publishers} publishers, {have[1]} of '
+                               f'{subscribers} subscribers)')
+        return missing
+
+    def _wait_for_subscribers(self) -> None:
+        if self._bag_mode:
+            # Sim-time nodes get the replay's start time at once, not 0 until the first pair.
+            self._publish_clock(self._first_pair.clock_ns)
+        missing = self._unmatched_topics()
+        waited = time.monotonic() - self._waiting_since
+        if missing and waited < self._wait_s:
+            self.get_logger().info(
+                f'waiting for {", ".join(missing)} before starting '
+                f'({waited:.0f} s of {self._wait_s:g} s)',
+                throttle_duration_sec=self._throttle_s)
+            return
+        if missing:
+            self.get_logger().warn(
+                f'still missing {", ".join(missing)} after {self._wait_s:g} s: starting '
+                'anyway')
+        elif self._matched_at is None:
+            self._matched_at = time.monotonic()
+            self.get_logger().info(
+                f'start barrier met after {self._matched_at - self._waiting_since:.2f} s '
+                f'({4 + len(self._graph_topics)} topics); starting in {self._start_delay_s:g} s')
+        if not missing and time.monotonic() - self._matched_at < self._start_delay_s:
+            return
+        self._wait_timer.cancel()
+        if self._bag_mode:
+            self._start_replay()
+        else:
+            self._start_scene()
+
+    def destroy_node(self) -> None:
+        """Stop the replay thread (if any), then destroy the node."""
+        if self._bag_mode:
+            self._stop.set()
+            if self._replay_thread is not None:
+                self._replay_thread.join(timeout=5.0)
+        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -36,6 +36,38 @@ class NodeSpec:
     parameters: dict = field(default_factory=dict)
 
 
+#: The links of the standard graph downstream of the source, as the source's
+#: ``wait_for_topics`` start barrier takes them: (topic, min publishers, min subscribers).
+#: The source counts its own subscribers itself (``min_*_subscribers``).
+GRAPH_LINKS = (
+    ('/stereo/left/joints_2d', 1, 1),          # tracker -> triangulator
+    ('/stereo/right/joints_2d', 1, 1),
+    ('/stereo/left/joints_2d_hint', 1, 1),     # triangulator -> tracker
+    ('/stereo/right/joints_2d_hint', 1, 1),
+    ('/skeleton/points', 1, 1),                # triangulator -> solver
+    ('/skeleton/joint_states', 1, 0),          # solver -> whoever listens
+)
+#: The source's own topics; the recorder's subscriptions to them are counted by
+#: ``min_image_subscribers`` / ``min_camera_info_subscribers``.
+SOURCE_TOPICS = ('/stereo/left/image_raw', '/stereo/right/image_raw',
+                 '/stereo/left/camera_info', '/stereo/right/camera_info')
+
+
+def wait_for_topics(record_topics: tuple[str, ...] = ()) -> list[str]:
+    """The source's ``wait_for_topics`` entries for the standard graph and a recorder.
+
+    Each recorded topic other than the source's own needs one more subscriber (the recorder)
+    and a publisher (it subscribes only once it has seen one).
+    """
+    links = {topic: [publishers, subscribers] for topic, publishers, subscribers in GRAPH_LINKS}
+    for topic in record_topics:
+        if topic not in SOURCE_TOPICS:
+            counts = links.setdefault(topic, [1, 0])
+            counts[0], counts[1] = max(counts[0], 1), counts[1] + 1
+    return [f'{topic} {publishers} {subscribers}'
+            for topic, (publishers, subscribers) in links.items()]
+
+
 def stereo_graph(source_parameters: dict | None = None,
                  record_topics: tuple[str, ...] = (),
                  record_output: str | None = None) -> tuple[NodeSpec, ...]:
@@ -46,20 +78,19 @@ def stereo_graph(source_parameters: dict | None = None,
         record_topics: topics for a ``recorder`` node; none means no recorder.
         record_output: the recorder's bag folder.
     """
-    # Downstream first, the source last: the source waits for its own subscribers before it
-    # starts the scene, and by then the rest of the chain is up too.
-    # The source starts its scene once every subscriber of the graph has matched: the
-    # trackers (images, camera_info), the triangulator (camera_info), and the recorder for
-    # what it records. Counting fewer lets the scene start before the triangulator has its
-    # calibration, and the first seconds are lost.
+    # Downstream first, the source last. The source starts its scene once the whole graph
+    # is matched: its own subscribers (the trackers' images and camera_info, the
+    # triangulator's camera_info, the recorder for what it records) and, through
+    # wait_for_topics, every link further down (trackers -> triangulator -> solver), then
+    # after a short settle for the other nodes to match each other. Counting fewer lets the
+    # scene start before the triangulator has its calibration or the solver its points,
+    # and the first frames are lost; a fixed 2 s delay did the same job slower.
     records = {kind: any(topic.endswith(kind) for topic in record_topics)
                for kind in ('image_raw', 'camera_info')}
-    # The source's barrier sees only its own subscribers; the links further down (trackers
-    # to triangulator to solver) are discovered in parallel, which takes up to a second or
-    # two with five processes on two cores. The settle delay covers them.
     source = {'min_image_subscribers': 1 + records['image_raw'],
               'min_camera_info_subscribers': 2 + records['camera_info'],
-              'start_delay_s': 2.0}
+              'wait_for_topics': wait_for_topics(record_topics),
+              'start_delay_s': 0.5}
     source.update(source_parameters or {})
     specs = []
     if record_topics:
