@@ -217,10 +217,17 @@ class StereoBagReplay:
         self._reset()
         due_s = 0.0
         stamps: list[int] = []
+        # One open reader for all passes: opening parses metadata.yaml (about 0.1 s), which
+        # would stall a looping replay at every restart.
+        with BagReader(self.path) as reader:
+            yield from self._passes(reader, due_s, stamps)
+
+    def _passes(self, reader: BagReader, due_s: float,
+                stamps: list[int]) -> Iterator[StereoPair]:
         while True:
             offset_ns = 0 if self.loop_count == 0 else self.loop_count * self.loop_period_ns
             found = 0
-            for stamp_ns, left, right, left_info, right_info in self._pass():
+            for stamp_ns, left, right, left_info, right_info in self._pass(reader):
                 found += 1
                 if self._first_ns is None:
                     self._first_ns = stamp_ns
@@ -244,7 +251,7 @@ class StereoBagReplay:
                 self.loop_period_ns = _loop_period_ns(stamps)
             self.loop_count += 1
 
-    def _pass(self) -> Iterator[tuple[int, Any, Any, Any, Any]]:
+    def _pass(self, reader: BagReader) -> Iterator[tuple[int, Any, Any, Any, Any]]:
         """One pass over the bag: complete pairs in completion order.
 
         A completed pair is held until camera_infos with its own stamp arrived on both sides,
@@ -268,43 +275,42 @@ class StereoBagReplay:
         def own_infos(stamp_ns: int) -> bool:
             return None not in chosen and all(info[0] == stamp_ns for info in chosen)
 
-        with BagReader(self.path) as reader:
-            topics = [*self.images, *self.infos]
-            if self.raw:
-                messages = ((topic, cdr_header_stamp_ns(data), data)
-                            for topic, _, data in reader.raw_messages(topics))
-            else:
-                messages = ((topic, stamp_to_ns(msg.header.stamp), msg)
-                            for topic, _, msg in reader.messages(topics))
-            for topic, stamp_ns, msg in messages:
-                side = side_of[topic]
-                if topic in self.infos:
-                    latest[side] = (stamp_ns, msg)
-                    if held is not None and (chosen[side] is None or stamp_ns <= held[0]):
-                        chosen[side] = latest[side]
-                        if own_infos(held[0]):
-                            yield release()
-                            held = None
-                    continue
-                other = pending[1 - side]
-                if stamp_ns not in other:
-                    if stamp_ns in pending[side]:
-                        self.unmatched[topic] += 1  # replaced by a second image of that stamp
-                    pending[side][stamp_ns] = msg
-                    continue
-                partner = other.pop(stamp_ns)
-                left, right = (msg, partner) if side == 0 else (partner, msg)
-                for images, name in zip(pending, self.images, strict=True):
-                    stale = [s for s in images if s < stamp_ns]
-                    for s in stale:
-                        del images[s]
-                    self.unmatched[name] += len(stale)
-                if held is not None:
-                    yield release()
-                held, chosen = (stamp_ns, left, right), list(latest)
-                if own_infos(stamp_ns):
-                    yield release()
-                    held = None
+        topics = [*self.images, *self.infos]
+        if self.raw:
+            messages = ((topic, cdr_header_stamp_ns(data), data)
+                        for topic, _, data in reader.raw_messages(topics))
+        else:
+            messages = ((topic, stamp_to_ns(msg.header.stamp), msg)
+                        for topic, _, msg in reader.messages(topics))
+        for topic, stamp_ns, msg in messages:
+            side = side_of[topic]
+            if topic in self.infos:
+                latest[side] = (stamp_ns, msg)
+                if held is not None and (chosen[side] is None or stamp_ns <= held[0]):
+                    chosen[side] = latest[side]
+                    if own_infos(held[0]):
+                        yield release()
+                        held = None
+                continue
+            other = pending[1 - side]
+            if stamp_ns not in other:
+                if stamp_ns in pending[side]:
+                    self.unmatched[topic] += 1  # replaced by a second image of that stamp
+                pending[side][stamp_ns] = msg
+                continue
+            partner = other.pop(stamp_ns)
+            left, right = (msg, partner) if side == 0 else (partner, msg)
+            for images, name in zip(pending, self.images, strict=True):
+                stale = [s for s in images if s < stamp_ns]
+                for s in stale:
+                    del images[s]
+                self.unmatched[name] += len(stale)
+            if held is not None:
+                yield release()
+            held, chosen = (stamp_ns, left, right), list(latest)
+            if own_infos(stamp_ns):
+                yield release()
+                held = None
         if held is not None:
             yield release()
         for images, name in zip(pending, self.images, strict=True):
