@@ -20,6 +20,7 @@ from stereo_mocap.ros.bag_io import (
     BagReader,
     BagWriter,
     cdr_header_stamp_ns,
+    cdr_with_header_stamp,
     message_class,
 )
 
@@ -472,3 +473,18 @@ def test_cdr_header_stamp_reads_both_byte_orders_and_refuses_other_data():
     for data in (b'\x00\x01\x00', b'\x00\x03' + little[2:], b''):
         with pytest.raises(StereoMocapError, match='not plain CDR'):
             cdr_header_stamp_ns(data)
+
+
+def test_cdr_with_header_stamp_rewrites_only_the_stamp():
+    message = _image(3, T0)
+    data = serialize_message(message)
+    moved = cdr_with_header_stamp(data, T0 + 123_456_789_012)
+    assert type(moved) is bytes and len(moved) == len(data)
+    assert cdr_header_stamp_ns(moved) == T0 + 123_456_789_012
+    assert moved[:4] == data[:4] and moved[12:] == data[12:]
+    decoded = deserialize_message(moved, Image)
+    assert decoded.data == message.data and decoded.header.frame_id == 'left_optical'
+    with pytest.raises(StereoMocapError, match='does not fit'):
+        cdr_with_header_stamp(data, 2**31 * 10**9)
+    with pytest.raises(StereoMocapError, match='not plain CDR'):
+        cdr_with_header_stamp(b'\x00\x03' + data[2:], T0)

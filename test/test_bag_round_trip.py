@@ -52,12 +52,12 @@ NUM_FRAMES = round(SCENE_S * SCENE_FPS)
 STARTUP_TIMEOUT_S = 60.0
 STORAGES = ('mcap', 'sqlite3')
 #: Largest difference of a replayed joint angle from the live one (rad). The replay feeds the
-#: trackers the same image bytes in the same order, and every stage is deterministic
-#: (float64 numpy and OpenCV on the same input give the same result), so the angles agree
-#: to the last bit; 1e-9 rad leaves room only for a JointState float64 being printed, not for
-#: a different tracking result (the smallest change a different blob assignment makes is
-#: orders of magnitude larger). The stamps whose tracker hints were late in either run (a
-#: timing effect, logged by the trackers) are the exception the test reports.
+#: trackers the same image bytes in the same order, and every stage after them is
+#: deterministic (the same float64 numpy / OpenCV operations on the same input), so the angles
+#: agree to the last bit (measured: 0.0 rad on both storages). 1e-9 rad admits nothing but
+#: rounding; a single different blob assignment or LK result moves an angle by more than
+#: 1e-4 rad. The one timing effect that could differ between the runs, a tracker ignoring a
+#: hint that came too late, is logged by the trackers, and the failure message says if it was.
 ANGLE_TOLERANCE_RAD = 1e-9
 
 
@@ -153,7 +153,7 @@ def _replay_specs(bag: Path, record_output: Path) -> list[NodeSpec]:
 
 @pytest.mark.parametrize('storage', STORAGES)
 def test_replayed_bag_gives_the_live_joint_angles(live_run, storage, tmp_path):
-    live, bags, _ = live_run
+    live, bags, live_graph = live_run
     with BagReader(bags[storage]) as bag:
         counts = bag.message_counts()
     assert all(counts[topic] >= 0.95 * NUM_FRAMES for topic in SOURCE_TOPICS), counts
@@ -172,9 +172,12 @@ def test_replayed_bag_gives_the_live_joint_angles(live_run, storage, tmp_path):
     differences = np.array([np.max(np.abs(live[s] - replayed[s])) for s in common])
     print(f'{storage}: {len(common)} stamps compared, largest angle difference '
           f'{differences.max():.3g} rad')
+    late = [f'{run} {label}' for run, logs in (('live', live_graph), ('replay', graph))
+            for label in ('tracker_left', 'tracker_right')
+            if 'hints not for the previous frame ignored' in logs.log(label)]
     assert differences.max() <= ANGLE_TOLERANCE_RAD, (
         f'{np.count_nonzero(differences > ANGLE_TOLERANCE_RAD)} of {len(common)} frames '
-        f'differ, by up to {differences.max():.3g} rad')
+        f'differ, by up to {differences.max():.3g} rad; late hints in: {late or "none"}')
 
     # The nodes ran on the replayed time: the recorder (use_sim_time) stamped what it
     # received with /clock time, i.e. near the recorded capture stamps, not now.
@@ -393,3 +396,36 @@ def test_source_waits_for_the_listed_links_and_says_which(context):
         executor.shutdown()
         source.destroy_node()
         other.destroy_node()
+
+
+def test_a_looping_replay_restamps_later_passes_on_the_replay_clock(context, tmp_path):
+    bag = _tiny_bag(tmp_path / 'bag', pairs=2)
+    source = _source(context, bag_path=str(bag), bag_rate=5.0, loop=True, clock_hz=0.0,
+                     min_camera_info_subscribers=1, start_delay_s=0.0)
+    watcher = Node('loop_watcher', context=context)
+    images: list[Image] = []
+    infos: list[CameraInfo] = []
+    watcher.create_subscription(Image, SOURCE_TOPICS[0], images.append, QoSProfile(depth=50))
+    watcher.create_subscription(CameraInfo, SOURCE_TOPICS[2], infos.append,
+                                QoSProfile(depth=50))
+    for topic, cls in ((SOURCE_TOPICS[1], Image), (SOURCE_TOPICS[3], CameraInfo)):
+        watcher.create_subscription(cls, topic, lambda _: None, QoSProfile(depth=50))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(source)
+    executor.add_node(watcher)
+    try:
+        deadline = time.monotonic() + 20.0
+        while (len(images) < 6 or len(infos) < 6) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+    finally:
+        executor.shutdown()
+        source.destroy_node()
+        watcher.destroy_node()
+    t0, frame = 1_700_000_000_000_000_000, 50_000_000
+    period = 2 * frame                 # first to last stamp plus one frame
+    expected = [t0, t0 + frame, t0 + period, t0 + period + frame, t0 + 2 * period,
+                t0 + 2 * period + frame]
+    assert [conversions.stamp_to_ns(m.header.stamp) for m in images[:6]] == expected
+    assert [conversions.stamp_to_ns(m.header.stamp) for m in infos[:6]] == expected
+    assert [bytes(m.data)[0] for m in images[:6]] == [0, 10] * 3   # the recorded pixels
+    assert {m.header.frame_id for m in images} == {'left_optical'}

@@ -12,17 +12,21 @@ Sources (``source`` parameter):
   left and right images paired by equal stamp, each with its camera_info. Each pair is
   published with its ORIGINAL header stamps and frame_ids (the recorded bytes, unchanged), at
   the recorded spacing divided by ``bag_rate``. The messages are never deserialised: the CDR
-  bytes in the bag go to ``Publisher.publish`` as they are (measured: about 0.1 ms of source
-  CPU per 640 x 480 mono8 pair, see below). ``/clock`` (``rosgraph_msgs/Clock``, best effort,
-  keep last 1, as ``ros2 bag play`` offers it) carries the replay time: the first pair's stamp
-  while waiting for subscribers, then the time at ``bag_rate`` every ``1 / clock_hz`` s and
-  each pair's stamp just before the pair (it never goes back), so nodes run with
-  ``use_sim_time:=true`` see the recorded time. With ``loop`` the bag starts again after one
-  frame period; the stamps start again too (the trackers reset on a stamp going back) while
-  ``/clock`` keeps counting. No ground truth is published in bag mode. A missing or unreadable
-  bag, a missing topic (the error lists the bag's topics) or a pair without camera_info stops
-  the node at start-up (exit status 1) with the parameter to fix. At the end the node logs
-  the pairs published and the source's own CPU per pair.
+  bytes in the bag go to ``Publisher.publish`` as they are (measured at 120 pairs/s of
+  640 x 480 mono8 beside the four other nodes on 2 cores: about 0.9 ms of replay-thread CPU
+  per pair, 1.1-1.6 ms for the whole process with the DDS threads; the four publishes are
+  most of it, reading a pair from the bag about 0.1 ms). ``/clock``
+  (``rosgraph_msgs/Clock``, best effort, keep last 1, as ``ros2 bag play`` offers it) carries
+  the replay time: the first pair's stamp while waiting for subscribers, then the time at
+  ``bag_rate`` every ``1 / clock_hz`` s and each pair's stamp just before the pair (it never
+  goes back), so nodes run with ``use_sim_time:=true`` see the recorded time. With ``loop``
+  the bag starts again after one frame period; the passes after the first are restamped on
+  the replay clock (recorded stamp + loop x pass length, ``StereoPair.clock_ns``), so stamps
+  keep growing with ``/clock`` as in synthetic mode (the triangulator's predictors need time
+  to run forward). No ground truth is published in bag
+  mode. A missing or unreadable bag, a missing topic (the error lists the bag's topics) or a
+  pair without camera_info stops the node at start-up (exit status 1) with the parameter to
+  fix. At the end the node logs the pairs published and the source's own CPU per pair.
 
 Start barrier. The scene (or replay) begins only once every image topic has
 ``min_image_subscribers`` matched subscribers, every camera_info topic
@@ -95,6 +99,7 @@ from stereo_mocap.core.states import TrackState
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import run_node
 from stereo_mocap.ros import conversions
+from stereo_mocap.ros.bag_io import cdr_with_header_stamp
 from stereo_mocap.ros.bag_replay import StereoBagReplay, clock_message
 
 SOURCES = ('synthetic', 'bag')
@@ -343,6 +348,8 @@ class StereoSource(Node):
                 f'bag_left_image_topic and bag_right_image_topic')
         self._clock_period_s = 1.0 / p['clock_hz'] if p['clock_hz'] > 0 else math.inf
         self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
+        self._publishers_in_order = (self._info_pubs['left'], self._info_pubs['right'],
+                                     self._image_pubs['left'], self._image_pubs['right'])
         self._last_clock_ns = 0
         self._stop = threading.Event()
         self._replay_thread: threading.Thread | None = None
@@ -386,11 +393,14 @@ class StereoSource(Node):
                 if self._stop.is_set():
                     return
                 self._publish_clock(pair.clock_ns)
+                messages = (pair.left_info, pair.right_info, pair.left, pair.right)
+                if pair.loop:
+                    # Later passes are stamped on the replay clock, so stamps keep growing
+                    # like /clock (the triangulator's predictors need time to run forward).
+                    messages = [cdr_with_header_stamp(data, pair.clock_ns) for data in messages]
                 # camera_info first: a tracker or triangulator that needs it has it in time.
-                self._info_pubs['left'].publish(pair.left_info)
-                self._info_pubs['right'].publish(pair.right_info)
-                self._image_pubs['left'].publish(pair.left)
-                self._image_pubs['right'].publish(pair.right)
+                for publisher, data in zip(self._publishers_in_order, messages, strict=True):
+                    publisher.publish(data)
                 self.frames_published += 1
                 pair = next(self._pairs, None)
         except StereoMocapError as error:

@@ -202,6 +202,28 @@ def cdr_header_stamp_ns(data: bytes) -> int:
     return sec * _NS_PER_S + nanosec
 
 
+def cdr_with_header_stamp(data: bytes, stamp_ns: int) -> bytes:
+    """A copy of a serialised stamped message with its ``header.stamp`` replaced.
+
+    The counterpart of :func:`cdr_header_stamp_ns` (same layout and checks): the 8 stamp bytes
+    are rewritten in the message's byte order, the rest is copied unchanged.
+
+    Args:
+        data: The serialised message (plain CDR or XCDR2, starting with a std_msgs/Header).
+        stamp_ns: The new stamp, ns since the epoch (its seconds must fit an int32).
+
+    Raises:
+        StereoMocapError: ``data`` is not such a message, or the stamp does not fit.
+    """
+    cdr_header_stamp_ns(data)  # checks the encapsulation and the length
+    sec, nanosec = divmod(int(stamp_ns), _NS_PER_S)
+    if not -2**31 <= sec < 2**31:
+        raise StereoMocapError(f'stamp {stamp_ns} ns does not fit a builtin_interfaces/Time')
+    out = bytearray(data)
+    struct.pack_into(f'{_PLAIN_CDR[bytes(data[:2])]}iI', out, 4, sec, nanosec)
+    return bytes(out)
+
+
 # ----------------------------------------------------------------------------------------------
 # QoS
 
