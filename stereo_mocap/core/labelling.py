@@ -63,8 +63,8 @@ are the same candidates, reordered as ``JOINT_NAMES``.
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from stereo_mocap.core.assignment import linear_sum_assignment
 from stereo_mocap.core.body.skeleton import (
     DEFAULT_BODY_HEIGHT_M,
     JOINT_INDEX,

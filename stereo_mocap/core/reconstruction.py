@@ -27,8 +27,8 @@ optical frame and in the world frame (z up) through ``world_from_left``.
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from stereo_mocap.core.assignment import linear_sum_assignment
 from stereo_mocap.core.body.bone_lengths import BoneLengthEstimator
 from stereo_mocap.core.body.rotations import best_fit_rotation
 from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS, SEGMENTS, Skeleton

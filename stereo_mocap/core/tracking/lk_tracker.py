@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from stereo_mocap.core.assignment import linear_sum_assignment
 from stereo_mocap.core.body.skeleton import NUM_JOINTS
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.states import TrackState
