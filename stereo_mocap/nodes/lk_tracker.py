@@ -11,7 +11,12 @@ Topics (relative, so the namespace and remaps place them):
 - ``camera_info`` (sub, ``sensor_msgs/CameraInfo``, sensor-data QoS): only its image size is
   used, to check the images against it.
 - ``joints_2d_hint`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): labels and
-  predictions from the triangulator (the joints_2d layout of ``ros.conversions``).
+  predictions from the triangulator (the joints_2d layout of ``ros.conversions``). The newest
+  hints are used once, with the next image, if they were computed from one of the last
+  ``hint_max_age_frames`` images this node processed: at high frame rates the round trip to
+  the triangulator takes longer than one frame, and a hint one frame older (a few pixels of
+  motion at 60-120 fps, inside ``search_radius_px``) still labels and re-acquires markers,
+  where dropping it left the tracker without labels. Older hints are ignored and counted.
 - ``joints_2d`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): the 16 joints
   and the unclaimed blobs, with the image's stamp and frame_id.
 
@@ -23,18 +28,22 @@ Parameters (read once at start-up; ranges checked by ROS, combinations by ``Trac
 ``window_px`` (5-101, odd), ``pyramid_levels`` (1-8), ``fb_max_error_px``,
 ``snap_radius_px``, ``search_radius_px`` (px, > 0), ``predicted_timeout_frames`` (>= 0),
 ``lk_floor`` (0-254), ``predict_motion`` (bool), ``lk_max_iterations`` (1-1000),
-``lk_epsilon_px`` (> 0), ``log_throttle_s`` (s). Meanings: ``core.tracking.lk_tracker``.
+``lk_epsilon_px`` (> 0), ``hint_max_age_frames`` (1-100; 1 = only hints from the previous
+image, as ``core.pipeline`` uses them), ``log_throttle_s`` (s). Meanings:
+``core.tracking.lk_tracker``.
 
 Single-threaded: one callback runs at a time, so the tracker state needs no lock.
 """
 
 import sys
+from collections import deque
 
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
+from stereo_mocap.core import assignment
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tracking.observation import MarkerHints
@@ -83,6 +92,9 @@ class LkTracker(Node):
                 'LK iterations per pyramid level', 1, 1000)),
             'lk_epsilon_px': (defaults.lk_epsilon_px, _descriptor(
                 'LK convergence threshold, pixels', 1e-9, 10.0)),
+            'hint_max_age_frames': (3, _descriptor(
+                'use hints computed from any of this many last images (1: the previous only)',
+                1, 100)),
             'log_throttle_s': (2.0, _descriptor(
                 'at most one log line per condition per this many seconds', 0.0, 3600.0)),
         }
@@ -90,6 +102,8 @@ class LkTracker(Node):
             self.declare_parameter(name, value, descriptor)
         value = {name: self.get_parameter(name).value for name in params}
         self._throttle_s = float(value.pop('log_throttle_s'))
+        # Stamps of the last images processed, newest last: a hint from one of them is used.
+        self._recent_stamps: deque[int] = deque(maxlen=int(value.pop('hint_max_age_frames')))
         self._tracker = MarkerTracker(TrackerConfig(**value))
 
         self._camera_size: tuple[int, int] | None = None
@@ -112,6 +126,8 @@ class LkTracker(Node):
         self.get_logger().info(
             f'tracking markers in {self._image_sub.topic_name}, publishing '
             f'{self._pub.topic_name}')
+        # SciPy's assignment (~0.4 s to import) loads while discovery matches this node.
+        assignment.preload_in_background()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._camera_size = (int(msg.width), int(msg.height))
@@ -131,11 +147,11 @@ class LkTracker(Node):
             return None
         stamp_ns, hints = self._hint
         self._hint = None
-        if stamp_ns != self._last_stamp_ns:
+        if stamp_ns not in self._recent_stamps:
             self._stale_hints += 1
             self.get_logger().warn(
-                f'{self._hint_sub.topic_name}: {self._stale_hints} hints not for the previous '
-                'frame ignored (the triangulator is late)',
+                f'{self._hint_sub.topic_name}: {self._stale_hints} hints not for the last '
+                f'{self._recent_stamps.maxlen} frames ignored (the triangulator is late)',
                 throttle_duration_sec=self._throttle_s)
             return None
         return hints
@@ -153,6 +169,7 @@ class LkTracker(Node):
                 self._tracker.reset()
                 self._hint = None
                 self._last_stamp_ns = None
+                self._recent_stamps.clear()
             hints = self._hints_for_next_frame()
             observation = self._tracker.update(image, hints)
         except StereoMocapError as error:
@@ -162,6 +179,7 @@ class LkTracker(Node):
                 f'{error}', throttle_duration_sec=self._throttle_s)
             return
         self._last_stamp_ns = stamp_ns
+        self._recent_stamps.append(stamp_ns)
         self._processed += 1
         self._pub.publish(conversions.observation_to_cloud(
             observation, msg.header.stamp, msg.header.frame_id))
