@@ -13,6 +13,7 @@ from std_msgs.msg import Header
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.ros.bag_io import BagWriter
 from stereo_mocap.ros.bag_replay import (
+    MAX_WAITING_PAIRS,
     SINGLE_PAIR_PERIOD_NS,
     StereoBagReplay,
     StereoPair,
@@ -258,3 +259,28 @@ def test_raw_replay_gives_the_same_pairs_as_serialised_bytes(tmp_path):
         assert [deserialize_message(getattr(data, name), type(getattr(message, name)))
                 for name in fields] == [getattr(message, name) for name in fields]
     assert raw_replay.unmatched == {LEFT: 2, RIGHT: 0}
+
+
+def test_first_camera_info_received_after_later_images_is_waited_for(tmp_path):
+    records = [(RIGHT_INFO, 1, _info(T0, 'right'))]
+    for i in range(3):
+        stamp = T0 + i * FRAME_NS
+        records += [(LEFT, stamp + 2, _image(stamp, 'left', i)),
+                    (RIGHT, stamp + 3, _image(stamp, 'right', i))]
+    # The left camera_info of frame 0 arrives only after frame 2's images, then frame 2's.
+    records += [(LEFT_INFO, T0 + 3 * FRAME_NS, _info(T0, 'left', 60.0)),
+                (LEFT_INFO, T0 + 3 * FRAME_NS + 1, _info(T0 + 2 * FRAME_NS, 'left', 62.0))]
+    pairs = list(_replay(_write(tmp_path / 'late_first_info', records)))
+    assert [p.stamp_ns for p in pairs] == [T0 + i * FRAME_NS for i in range(3)]
+    assert [p.left_info.k[0] for p in pairs] == [60.0, 60.0, 62.0]
+    assert {p.right_info.k[0] for p in pairs} == {60.0}
+    # Never any left camera_info: an error naming it, once MAX_WAITING_PAIRS are held.
+    many = [(RIGHT_INFO, 1, _info(T0, 'right'))]
+    for i in range(MAX_WAITING_PAIRS + 2):
+        stamp = T0 + i * FRAME_NS
+        many += [(LEFT, stamp + 2, _image(stamp, 'left', 0)),
+                 (RIGHT, stamp + 3, _image(stamp, 'right', 1))]
+    replay = _replay(_write(tmp_path / 'no_left_info', many))
+    with pytest.raises(StereoMocapError, match=rf"stamped {T0} ns has no camera_info on "
+                                               rf"\['{LEFT_INFO}'\]"):
+        list(replay)

@@ -71,21 +71,22 @@ class _Collector:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.joint_states: dict[int, np.ndarray] = {}
-        self.node.create_subscription(JointState, '/skeleton/joint_states', self._on_joints,
-                                      QoSProfile(depth=200))
+        self.subscription = self.node.create_subscription(
+            JointState, '/skeleton/joint_states', self._on_joints, QoSProfile(depth=200))
 
     def _on_joints(self, msg: JointState) -> None:
         stamp = conversions.stamp_to_ns(msg.header.stamp)
         self.joint_states.setdefault(stamp, np.array(msg.position, dtype=float))
 
-    def spin_until(self, graph: GraphProcesses, done, timeout_s: float, what: str,
-                   allow_exit: tuple[str, ...] = ()) -> bool:
+    def spin_until(self, graphs: list[GraphProcesses], done, timeout_s: float,
+                   what: str) -> bool:
+        """Spin until ``done()`` (True) or ``timeout_s`` (False); fail if a node exits."""
         deadline = time.monotonic() + timeout_s
         while not done():
-            exited = {k: v for k, v in graph.exited().items() if k not in allow_exit}
-            if exited:
-                pytest.fail(f'{exited} exited while waiting for {what}:\n'
-                            + '\n'.join(graph.log(k)[-3000:] for k in exited))
+            for graph in graphs:
+                if graph.exited():
+                    pytest.fail(f'{graph.exited()} exited while waiting for {what}:\n'
+                                + '\n'.join(graph.log(k)[-3000:] for k in graph.exited()))
             if time.monotonic() > deadline:
                 return False
             self.executor.spin_once(timeout_sec=0.05)
@@ -97,33 +98,52 @@ class _Collector:
         rclpy.try_shutdown(context=self.context)
 
 
-def _run(specs, log_dir: Path, finished: str, expected: int) -> tuple[dict, GraphProcesses]:
-    """Run a graph until the source logs ``finished`` and the joint states stop coming."""
+def _run(specs, log_dir: Path, finished: str, expected: int) -> tuple[dict, dict[str, str]]:
+    """Run a graph until the source logs ``finished`` and the joint states stop coming.
+
+    The source starts only once this process's own subscription has matched the solver: the
+    source's start barrier sees the watcher in the graph, but whether the solver's publisher
+    has matched it yet only the watcher can tell (under load it took seconds).
+
+    Returns:
+        The joint states by stamp, and every node's log by label.
+    """
     domain = random.randrange(100, 200)
     env = local_ros_environment(log_dir, domain)
     env['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'
     collector = _Collector(domain)
-    graph = GraphProcesses(specs, log_dir, env)
+    graph = GraphProcesses([s for s in specs if s.label != 'source'], log_dir, env)
+    source = GraphProcesses([s for s in specs if s.label == 'source'], log_dir, env)
+    codes = {}
     try:
         with graph:
-            started = time.monotonic()
-            if not collector.spin_until(graph, lambda: finished in graph.log('source'),
-                                        STARTUP_TIMEOUT_S, 'the source to finish'):
-                pytest.fail(f'the source did not finish within {STARTUP_TIMEOUT_S:g} s:\n'
-                            + '\n'.join(f'--- {spec.label}\n{graph.log(spec.label)[-2000:]}'
-                                        for spec in specs))
-            # The last frames are still on their way through the chain.
-            collector.spin_until(graph, lambda: len(collector.joint_states) >= expected, 3.0,
-                                 'the last joint states')
-            print(f'\n{log_dir.name}: {len(collector.joint_states)} joint states in '
-                  f'{time.monotonic() - started:.1f} s')
-            codes = graph.stop(first=tuple(s.label for s in specs
-                                           if not s.label.startswith('recorder')))
+            if not collector.spin_until(
+                    [graph], lambda: collector.subscription.get_publisher_count() >= 1,
+                    STARTUP_TIMEOUT_S, 'the solver to match the watcher'):
+                pytest.fail(f'the watcher saw no solver within {STARTUP_TIMEOUT_S:g} s')
+            with source:
+                started = time.monotonic()
+                if not collector.spin_until([graph, source],
+                                            lambda: finished in source.log('source'),
+                                            STARTUP_TIMEOUT_S, 'the source to finish'):
+                    pytest.fail(f'the source did not finish within {STARTUP_TIMEOUT_S:g} s:\n'
+                                + '\n'.join(f'--- {spec.label}\n{graph.log(spec.label)[-2000:]}'
+                                            for spec in specs))
+                # The last frames are still on their way through the chain.
+                collector.spin_until([graph], lambda: len(collector.joint_states) >= expected,
+                                     3.0, 'the last joint states')
+                print(f'\n{log_dir.name}: {len(collector.joint_states)} joint states in '
+                      f'{time.monotonic() - started:.1f} s')
+                codes.update(source.stop())
+            codes.update(graph.stop(first=tuple(s.label for s in specs
+                                                if not s.label.startswith('recorder'))))
     finally:
         collector.close()
+    logs = {spec.label: (source if spec.label == 'source' else graph).log(spec.label)
+            for spec in specs}
     assert all(code == 0 for code in codes.values()), (codes, {
-        label: graph.log(label)[-2000:] for label, code in codes.items() if code != 0})
-    return collector.joint_states, graph
+        label: logs[label][-2000:] for label, code in codes.items() if code != 0})
+    return collector.joint_states, logs
 
 
 @pytest.fixture(scope='module')
@@ -135,46 +155,48 @@ def live_run(tmp_path_factory):
         {'duration_s': SCENE_S, 'fps': SCENE_FPS, 'motion': 'walk',
          # one more subscriber per topic: the second recorder
          'min_image_subscribers': 3, 'min_camera_info_subscribers': 4},
-        record_topics=SOURCE_TOPICS, record_output=str(bags['mcap'])))
+        record_topics=SOURCE_TOPICS, record_output=str(bags['mcap']),
+        observers=('/skeleton/joint_states',)))
     specs.insert(0, NodeSpec('recorder_sqlite3', 'recorder', parameters={
         'topics': list(SOURCE_TOPICS), 'output': str(bags['sqlite3']), 'storage': 'sqlite3'}))
-    joint_states, graph = _run(specs, tmp / 'logs', 'scene finished', NUM_FRAMES)
-    return joint_states, bags, graph
+    joint_states, logs = _run(specs, tmp / 'logs', 'scene finished', NUM_FRAMES)
+    return joint_states, bags, logs
 
 
 def _replay_specs(bag: Path, record_output: Path) -> list[NodeSpec]:
     """The standard graph with the bag source; every other node on the source's /clock."""
     specs = stereo_graph({'source': 'bag', 'bag_path': str(bag)},
                          record_topics=('/skeleton/joint_states',),
-                         record_output=str(record_output))
+                         record_output=str(record_output),
+                         observers=('/skeleton/joint_states',))
     return [spec if spec.label == 'source' else dataclasses.replace(
         spec, parameters={**spec.parameters, 'use_sim_time': True}) for spec in specs]
 
 
 @pytest.mark.parametrize('storage', STORAGES)
 def test_replayed_bag_gives_the_live_joint_angles(live_run, storage, tmp_path):
-    live, bags, live_graph = live_run
+    live, bags, live_logs = live_run
     with BagReader(bags[storage]) as bag:
         counts = bag.message_counts()
     assert all(counts[topic] >= 0.95 * NUM_FRAMES for topic in SOURCE_TOPICS), counts
     pairs = [pair.stamp_ns for pair in StereoBagReplay(bags[storage], *SOURCE_TOPICS)]
     assert len(live) >= 0.95 * NUM_FRAMES, f'live run: {len(live)} of {NUM_FRAMES}'
 
-    replayed, graph = _run(_replay_specs(bags[storage], tmp_path / 'out'), tmp_path / 'logs',
-                           'replay finished', len(pairs))
-    print(graph.log('source').splitlines()[-1])
+    replayed, logs = _run(_replay_specs(bags[storage], tmp_path / 'out'), tmp_path / 'logs',
+                          'replay finished', len(pairs))
+    print(logs['source'].splitlines()[-1])
 
     # The same stamps come back: the recorded ones, at least 95 % of what the live run gave.
     assert set(replayed) <= set(pairs)
     common = sorted(set(live) & set(replayed))
     assert len(common) >= 0.95 * len(live), (
-        f'{len(common)} of {len(live)} live stamps replayed\n' + graph.log('triangulator'))
+        f'{len(common)} of {len(live)} live stamps replayed\n' + logs['triangulator'])
     differences = np.array([np.max(np.abs(live[s] - replayed[s])) for s in common])
     print(f'{storage}: {len(common)} stamps compared, largest angle difference '
           f'{differences.max():.3g} rad')
-    late = [f'{run} {label}' for run, logs in (('live', live_graph), ('replay', graph))
+    late = [f'{run} {label}' for run, run_logs in (('live', live_logs), ('replay', logs))
             for label in ('tracker_left', 'tracker_right')
-            if 'hints not for the previous frame ignored' in logs.log(label)]
+            if 'hints not for the previous frame ignored' in run_logs[label]]
     assert differences.max() <= ANGLE_TOLERANCE_RAD, (
         f'{np.count_nonzero(differences > ANGLE_TOLERANCE_RAD)} of {len(common)} frames '
         f'differ, by up to {differences.max():.3g} rad; late hints in: {late or "none"}')
@@ -184,7 +206,7 @@ def test_replayed_bag_gives_the_live_joint_angles(live_run, storage, tmp_path):
     with BagReader(tmp_path / 'out') as bag:
         received = [(stamp, conversions.stamp_to_ns(msg.header.stamp))
                     for _, stamp, msg in bag.messages('/skeleton/joint_states')]
-    assert received, graph.log('recorder')
+    assert received, logs['recorder']
     lags_s = np.array([receive - capture for receive, capture in received]) * 1e-9
     assert np.all((lags_s >= -0.1) & (lags_s < 2.0)), lags_s
 
@@ -344,11 +366,21 @@ def test_yaml_lists_every_source_parameter_and_the_graph_links(context):
 
 def test_graph_barrier_lists_every_link_and_the_recorders_subscriptions():
     from stereo_mocap.nodes.stereo_source import parse_wait_for_topics
-    from stereo_mocap.ros.graph import GRAPH_LINKS, wait_for_topics
+    from stereo_mocap.ros.graph import (
+        GRAPH_LINKS,
+        SETTLE_S,
+        UNDECLARED_OBSERVERS_SETTLE_S,
+        wait_for_topics,
+    )
 
-    source = stereo_graph()[-1].parameters
-    assert 'start_delay_s' in source and source['start_delay_s'] <= 0.5
+    source = stereo_graph(observers=())[-1].parameters
+    assert source['start_delay_s'] == SETTLE_S == 0.5
     assert parse_wait_for_topics(source['wait_for_topics']) == list(GRAPH_LINKS)
+    # Subscribers outside the graph that nobody declared: the longer settle.
+    assert stereo_graph()[-1].parameters['start_delay_s'] == UNDECLARED_OBSERVERS_SETTLE_S
+    watched = stereo_graph(observers=('/skeleton/joint_states', '/skeleton/root_pose'))
+    assert parse_wait_for_topics(watched[-1].parameters['wait_for_topics'])[-2:] == [
+        ('/skeleton/joint_states', 1, 1), ('/skeleton/root_pose', 1, 1)]
     recorded = dict((t, (p, s)) for t, p, s in parse_wait_for_topics(wait_for_topics(
         ('/stereo/left/image_raw', '/skeleton/joint_states', '/skeleton/points',
          '/ground_truth/points'))))

@@ -16,8 +16,11 @@ Calibration. Each pair carries, per side, the most recent ``CameraInfo`` in bag 
 not newer than the pair. The four topics of one frame reach a recorder in any order (a driver
 publishes an image, then its camera_info), so a completed pair is held, reading on, until the
 camera_infos with its own stamp arrived on both sides or the next pair completes (or the bag
-ends). A side with no camera_info before the pair takes the first one after it; if there is
-none by then, :class:`StereoMocapError` names the camera_info topic that has no message.
+ends). A side with no camera_info before the pair takes the first one after it: the pair,
+and the ones completing after it, wait for it (a recorder under load may receive the first
+camera_info after the next images), up to ``MAX_WAITING_PAIRS``; if there is none by then or
+by the end of the bag, :class:`StereoMocapError` names the camera_info topic that has no
+message.
 
 Timing. The original header stamps are kept in the messages. ``StereoPair.due_s`` is when the
 pair should be published, in wall-clock seconds after the replay started, spaced like the
@@ -55,6 +58,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from numbers import Real
@@ -75,6 +79,9 @@ _CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
 _NS_PER_S = 1_000_000_000
 #: Loop period added after the last pair when the bag holds a single pair (ns).
 SINGLE_PAIR_PERIOD_NS = _NS_PER_S
+#: Pairs held at most while a side has had no camera_info yet in the pass (then it is an
+#: error naming the camera_info topic).
+MAX_WAITING_PAIRS = 30
 
 
 @dataclass(frozen=True, slots=True)
@@ -257,23 +264,35 @@ class StereoBagReplay:
         A completed pair is held until camera_infos with its own stamp arrived on both sides,
         or the next pair completes, or the bag ends; it then takes, per side, the most recent
         camera_info not newer than itself (or, if none came before it, the first one after).
+        A pair with no camera_info at all yet on a side (the recorder received the first
+        camera_info after the next images, say) waits for that side's first one, and so do
+        the pairs after it, up to :data:`MAX_WAITING_PAIRS`.
         """
         left_topic, right_topic = self.images
         side_of = {left_topic: 0, right_topic: 1, self.infos[0]: 0, self.infos[1]: 1}
         pending: tuple[dict[int, Any], dict[int, Any]] = ({}, {})
-        # camera_infos as (stamp ns, message): the most recent per side in bag order, and the
-        # held pair's choice.
+        # camera_infos as (stamp ns, message): the most recent per side in bag order.
         latest: list[tuple[int, Any] | None] = [None, None]
-        held: tuple[int, Any, Any] | None = None
-        chosen: list[tuple[int, Any] | None] = [None, None]
+        # Completed pairs not yet released, oldest first: [stamp, left, right, chosen infos].
+        waiting: deque[list] = deque()
 
-        def release() -> tuple[int, Any, Any, Any, Any]:
+        def releasable(entry: list, last: bool) -> bool:
+            chosen = entry[3]
             if None in chosen:
-                self._missing_info([info and info[1] for info in chosen], held[0])
-            return (*held, chosen[0][1], chosen[1][1])
+                return False
+            return not last or all(info[0] == entry[0] for info in chosen)
 
-        def own_infos(stamp_ns: int) -> bool:
-            return None not in chosen and all(info[0] == stamp_ns for info in chosen)
+        def release(entry: list) -> tuple[int, Any, Any, Any, Any]:
+            stamp_ns, left, right, chosen = entry
+            if None in chosen:
+                self._missing_info([info and info[1] for info in chosen], stamp_ns)
+            return stamp_ns, left, right, chosen[0][1], chosen[1][1]
+
+        def ready() -> Iterator[tuple[int, Any, Any, Any, Any]]:
+            while waiting and releasable(waiting[0], last=len(waiting) == 1):
+                yield release(waiting.popleft())
+            if len(waiting) > MAX_WAITING_PAIRS:
+                yield release(waiting.popleft())  # raises: no camera_info on a side
 
         topics = [*self.images, *self.infos]
         if self.raw:
@@ -286,11 +305,10 @@ class StereoBagReplay:
             side = side_of[topic]
             if topic in self.infos:
                 latest[side] = (stamp_ns, msg)
-                if held is not None and (chosen[side] is None or stamp_ns <= held[0]):
-                    chosen[side] = latest[side]
-                    if own_infos(held[0]):
-                        yield release()
-                        held = None
+                for entry in waiting:
+                    if entry[3][side] is None or stamp_ns <= entry[0]:
+                        entry[3][side] = latest[side]
+                yield from ready()
                 continue
             other = pending[1 - side]
             if stamp_ns not in other:
@@ -305,14 +323,10 @@ class StereoBagReplay:
                 for s in stale:
                     del images[s]
                 self.unmatched[name] += len(stale)
-            if held is not None:
-                yield release()
-            held, chosen = (stamp_ns, left, right), list(latest)
-            if own_infos(stamp_ns):
-                yield release()
-                held = None
-        if held is not None:
-            yield release()
+            waiting.append([stamp_ns, left, right, list(latest)])
+            yield from ready()
+        while waiting:
+            yield release(waiting.popleft())
         for images, name in zip(pending, self.images, strict=True):
             self.unmatched[name] += len(images)
 
