@@ -39,6 +39,7 @@ from stereo_mocap.ros import conversions
 from stereo_mocap.ros.bag_io import BagReader, BagWriter
 from stereo_mocap.ros.bag_replay import StereoBagReplay
 from stereo_mocap.ros.graph import (
+    GRAPH_SETTLE_S,
     REPO_ROOT,
     SOURCE_TOPICS,
     GraphProcesses,
@@ -153,10 +154,11 @@ def live_run(tmp_path_factory):
     bags = {storage: tmp / f'bag_{storage}' for storage in STORAGES}
     specs = list(stereo_graph(
         {'duration_s': SCENE_S, 'fps': SCENE_FPS, 'motion': 'walk',
+         # _run confirms its own subscription matched: the graph's own settle is enough
+         'start_delay_s': GRAPH_SETTLE_S,
          # one more subscriber per topic: the second recorder
          'min_image_subscribers': 3, 'min_camera_info_subscribers': 4},
-        record_topics=SOURCE_TOPICS, record_output=str(bags['mcap']),
-        observers=('/skeleton/joint_states',)))
+        record_topics=SOURCE_TOPICS, record_output=str(bags['mcap'])))
     specs.insert(0, NodeSpec('recorder_sqlite3', 'recorder', parameters={
         'topics': list(SOURCE_TOPICS), 'output': str(bags['sqlite3']), 'storage': 'sqlite3'}))
     joint_states, logs = _run(specs, tmp / 'logs', 'scene finished', NUM_FRAMES)
@@ -165,10 +167,10 @@ def live_run(tmp_path_factory):
 
 def _replay_specs(bag: Path, record_output: Path) -> list[NodeSpec]:
     """The standard graph with the bag source; every other node on the source's /clock."""
-    specs = stereo_graph({'source': 'bag', 'bag_path': str(bag)},
+    specs = stereo_graph({'source': 'bag', 'bag_path': str(bag),
+                          'start_delay_s': GRAPH_SETTLE_S},
                          record_topics=('/skeleton/joint_states',),
-                         record_output=str(record_output),
-                         observers=('/skeleton/joint_states',))
+                         record_output=str(record_output))
     return [spec if spec.label == 'source' else dataclasses.replace(
         spec, parameters={**spec.parameters, 'use_sim_time': True}) for spec in specs]
 
@@ -368,19 +370,14 @@ def test_graph_barrier_lists_every_link_and_the_recorders_subscriptions():
     from stereo_mocap.nodes.stereo_source import parse_wait_for_topics
     from stereo_mocap.ros.graph import (
         GRAPH_LINKS,
-        SETTLE_S,
-        UNDECLARED_OBSERVERS_SETTLE_S,
+        WATCHER_SETTLE_S,
         wait_for_topics,
     )
 
-    source = stereo_graph(observers=())[-1].parameters
-    assert source['start_delay_s'] == SETTLE_S == 0.5
+    source = stereo_graph()[-1].parameters
+    assert source['start_delay_s'] == WATCHER_SETTLE_S      # for watchers outside the graph
+    assert GRAPH_SETTLE_S < WATCHER_SETTLE_S
     assert parse_wait_for_topics(source['wait_for_topics']) == list(GRAPH_LINKS)
-    # Subscribers outside the graph that nobody declared: the longer settle.
-    assert stereo_graph()[-1].parameters['start_delay_s'] == UNDECLARED_OBSERVERS_SETTLE_S
-    watched = stereo_graph(observers=('/skeleton/joint_states', '/skeleton/root_pose'))
-    assert parse_wait_for_topics(watched[-1].parameters['wait_for_topics'])[-2:] == [
-        ('/skeleton/joint_states', 1, 1), ('/skeleton/root_pose', 1, 1)]
     recorded = dict((t, (p, s)) for t, p, s in parse_wait_for_topics(wait_for_topics(
         ('/stereo/left/image_raw', '/skeleton/joint_states', '/skeleton/points',
          '/ground_truth/points'))))

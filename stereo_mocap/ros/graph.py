@@ -53,23 +53,24 @@ SOURCE_TOPICS = ('/stereo/left/image_raw', '/stereo/right/image_raw',
                  '/stereo/left/camera_info', '/stereo/right/camera_info')
 
 
-#: The settle after the barrier (s) when every outside subscriber is declared
-#: (``stereo_graph(observers=...)``), and when it is not: a subscriber outside the graph that
-#: the barrier does not count (a watcher in a process without the graph's Fast DDS profile,
-#: which announces itself every 3 s) may be matched by the solver only seconds later.
-SETTLE_S, UNDECLARED_OBSERVERS_SETTLE_S = 0.5, 2.0
+#: The settle after the barrier (s) that the graph's own links need (measured: no frame lost
+#: inside the graph with 0.5 s), and the one ``stereo_graph`` sets by default: a subscriber
+#: outside the graph (the demo's or a test's watcher, in a process without the graph's Fast
+#: DDS profile, so announced every 3 s) may be matched by the solver seconds after the source
+#: saw it, and the source cannot observe that. A caller that confirms its own subscriptions
+#: matched (``Subscription.get_publisher_count``) before the source starts, or whose watcher
+#: loads ``config/dds/fastdds_profiles.xml``, passes ``start_delay_s=GRAPH_SETTLE_S``.
+GRAPH_SETTLE_S, WATCHER_SETTLE_S = 0.5, 2.0
 
 
-def wait_for_topics(record_topics: tuple[str, ...] = (),
-                    observers: tuple[str, ...] = ()) -> list[str]:
-    """The source's ``wait_for_topics`` entries for the standard graph, a recorder, observers.
+def wait_for_topics(record_topics: tuple[str, ...] = ()) -> list[str]:
+    """The source's ``wait_for_topics`` entries for the standard graph and a recorder.
 
-    Each recorded or observed topic other than the source's own needs one more subscriber
-    (the recorder, the observer) and a publisher (the recorder subscribes only once it has
-    seen one).
+    Each recorded topic other than the source's own needs one more subscriber (the recorder)
+    and a publisher (it subscribes only once it has seen one).
     """
     links = {topic: [publishers, subscribers] for topic, publishers, subscribers in GRAPH_LINKS}
-    for topic in (*record_topics, *observers):
+    for topic in record_topics:
         if topic not in SOURCE_TOPICS:
             counts = links.setdefault(topic, [1, 0])
             counts[0], counts[1] = max(counts[0], 1), counts[1] + 1
@@ -79,19 +80,13 @@ def wait_for_topics(record_topics: tuple[str, ...] = (),
 
 def stereo_graph(source_parameters: dict | None = None,
                  record_topics: tuple[str, ...] = (),
-                 record_output: str | None = None,
-                 observers: tuple[str, ...] | None = None) -> tuple[NodeSpec, ...]:
+                 record_output: str | None = None) -> tuple[NodeSpec, ...]:
     """The stereo motion-capture graph: source, two trackers, triangulator, solver.
 
     Args:
         source_parameters: overrides for ``stereo_source`` (e.g. motion, duration_s).
         record_topics: topics for a ``recorder`` node; none means no recorder.
         record_output: the recorder's bag folder.
-        observers: topics the caller subscribes to itself (outside the graph), one
-            subscription each, e.g. ``('/skeleton/joint_states',)``: the source waits to see
-            them too, and the settle is then :data:`SETTLE_S`. None (not declared) keeps the
-            longer :data:`UNDECLARED_OBSERVERS_SETTLE_S` for subscribers it cannot count;
-            ``()`` declares that there are none.
     """
     # Downstream first, the source last. The source starts its scene once the whole graph
     # is matched: its own subscribers (the trackers' images and camera_info, the
@@ -99,15 +94,14 @@ def stereo_graph(source_parameters: dict | None = None,
     # wait_for_topics, every link further down (trackers -> triangulator -> solver), then
     # after a short settle for the other nodes to match each other. Counting fewer lets the
     # scene start before the triangulator has its calibration or the solver its points,
-    # and the first frames are lost; a fixed 2 s delay did the same job slower. A subscriber
-    # outside the graph (a test's or the demo's watcher) is counted only when declared.
+    # and the first frames are lost. The settle stays 2 s for watchers outside the graph
+    # (see WATCHER_SETTLE_S); the graph itself needs 0.5 s.
     records = {kind: any(topic.endswith(kind) for topic in record_topics)
                for kind in ('image_raw', 'camera_info')}
     source = {'min_image_subscribers': 1 + records['image_raw'],
               'min_camera_info_subscribers': 2 + records['camera_info'],
-              'wait_for_topics': wait_for_topics(record_topics, observers or ()),
-              'start_delay_s': SETTLE_S if observers is not None
-              else UNDECLARED_OBSERVERS_SETTLE_S}
+              'wait_for_topics': wait_for_topics(record_topics),
+              'start_delay_s': WATCHER_SETTLE_S}
     source.update(source_parameters or {})
     specs = []
     if record_topics:
