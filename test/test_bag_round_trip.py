@@ -198,7 +198,7 @@ def test_replayed_bag_gives_the_live_joint_angles(live_run, storage, tmp_path):
           f'{differences.max():.3g} rad')
     late = [f'{run} {label}' for run, run_logs in (('live', live_logs), ('replay', logs))
             for label in ('tracker_left', 'tracker_right')
-            if 'hints not for the previous frame ignored' in run_logs[label]]
+            if 'ignored (the triangulator is late)' in run_logs[label]]
     assert differences.max() <= ANGLE_TOLERANCE_RAD, (
         f'{np.count_nonzero(differences > ANGLE_TOLERANCE_RAD)} of {len(common)} frames '
         f'differ, by up to {differences.max():.3g} rad; late hints in: {late or "none"}')
