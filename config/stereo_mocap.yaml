@@ -85,7 +85,7 @@
 /**/triangulator:
   ros__parameters:
     sync_tolerance_s: 0.001      # largest left/right stamp difference of a pair, s
-    sync_buffer_size: 10         # unpaired frames kept per camera
+    sync_buffer_size: 60         # unpaired frames kept per camera (0.5 s at 120 fps)
     world_frame: world
     # Pose of the left optical frame in the world (z up): the synthetic rig,
     # rig_pose_in_world(3.0, 1.1, 0.3). Rotation row-major; translation in metres.

@@ -17,7 +17,7 @@ Topics (relative, so the namespace and remaps place them):
   the triangulator takes longer than one frame, and a hint one frame older (a few pixels of
   motion at 60-120 fps, inside ``search_radius_px``) still labels and re-acquires markers,
   where dropping it left the tracker without labels. Older hints are ignored and counted.
-- ``joints_2d`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): the 16 joints
+- ``joints_2d`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16 joints
   and the unclaimed blobs, with the image's stamp and frame_id.
 
 A bad image (unsupported or unexpected encoding, a size differing from camera_info or from the
@@ -114,7 +114,9 @@ class LkTracker(Node):
         self._processed = 0
 
         reliable = QoSProfile(depth=10)
-        self._pub = self.create_publisher(PointCloud2, 'joints_2d', reliable)
+        # Deep enough (~0.8 s at 120 fps) that a triangulator stalled by a re-initialisation
+        # falls behind without a reliable writer overwriting unread frames; 2 KB each.
+        self._pub = self.create_publisher(PointCloud2, 'joints_2d', QoSProfile(depth=100))
         # REP 2003: consumers of sensor data use sensor-data QoS.
         self._image_sub = self.create_subscription(
             Image, 'image_raw', self._on_image, qos_profile_sensor_data,

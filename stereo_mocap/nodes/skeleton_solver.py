@@ -6,9 +6,9 @@ bone lengths are measured from the TRACKED joints of ``bone_length_frames`` fram
 
 Topics (relative; in the default namespace they are the architecture's names):
 
-- ``skeleton/points`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): the 16
+- ``skeleton/points`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16
   joints in the world frame (the layout of ``ros.conversions``).
-- ``skeleton/joint_states`` (pub, ``sensor_msgs/JointState``, reliable, keep last 10): the 21
+- ``skeleton/joint_states`` (pub, ``sensor_msgs/JointState``, reliable, keep last 100): the 21
   DOF, names ``DOF_NAMES`` (equal to the URDF's joints), radians, the capture stamp.
 - ``skeleton/root_pose`` (pub, ``geometry_msgs/PoseStamped``, reliable, keep last 10): the
   pelvis in the points' frame.
@@ -85,12 +85,15 @@ class SkeletonSolver(Node):
         reliable = QoSProfile(depth=10)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._joint_pub = self.create_publisher(JointState, 'skeleton/joint_states', reliable)
+        # The per-frame streams are deep (~0.8 s at 120 fps, small messages), so a moment's
+        # stall here or in a subscriber delays frames instead of overwriting unread ones.
+        deep = QoSProfile(depth=100)
+        self._joint_pub = self.create_publisher(JointState, 'skeleton/joint_states', deep)
         self._root_pub = self.create_publisher(PoseStamped, 'skeleton/root_pose', reliable)
         self._marker_pub = self.create_publisher(MarkerArray, 'skeleton/markers', reliable)
         self._urdf_pub = self.create_publisher(String, 'skeleton/robot_description', latched)
         self._sub = self.create_subscription(PointCloud2, 'skeleton/points', self._on_points,
-                                             reliable)
+                                             deep)
         self._publish_urdf()
 
     def _reset(self) -> None:

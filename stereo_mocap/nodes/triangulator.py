@@ -8,13 +8,13 @@ meanwhile (``sync_buffer_size`` per camera; the overflow is counted as dropped).
 Topics (relative; in the default namespace they are the architecture's names):
 
 - ``stereo/left/joints_2d``, ``stereo/right/joints_2d`` (sub, ``sensor_msgs/PointCloud2``,
-  reliable, keep last 10): the trackers' joints, paired by exact stamp within
+  reliable, keep last 100): the trackers' joints, paired by exact stamp within
   ``sync_tolerance_s`` from a bounded buffer of ``sync_buffer_size`` frames per camera.
   Frames that find no partner (too old, evicted) are counted and reported, throttled, and so
   are the frames whose stamps are skipped between two consecutive pairs (lost upstream).
 - ``stereo/left/camera_info``, ``stereo/right/camera_info`` (sub, ``sensor_msgs/CameraInfo``,
   sensor-data QoS).
-- ``skeleton/points`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): the 16 joints
+- ``skeleton/points`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16 joints
   in ``world_frame`` with states and diagnostics, the pair's capture stamp.
 - ``stereo/left/joints_2d_hint``, ``stereo/right/joints_2d_hint`` (pub, ``PointCloud2``,
   reliable, keep last 10): labels and predictions for each tracker's next frame, with the
@@ -24,7 +24,9 @@ Parameters (read once at start-up, ranges checked by ROS, combinations by
 ``ReconstructionConfig``):
 
 - ``sync_tolerance_s`` (0-1, default 0.001): largest stamp difference of a left/right pair.
-- ``sync_buffer_size`` (1-1000, default 10): unpaired frames kept per camera.
+- ``sync_buffer_size`` (1-1000, default 10): unpaired frames kept per camera
+  (``config/stereo_mocap.yaml`` sets 60, 0.5 s at 120 fps: one tracker may fall that far
+  behind the other before frames are lost).
 - ``world_frame`` (default 'world'): frame_id of ``skeleton/points``.
 - ``world_from_left_rotation`` (9 doubles, row-major) and ``world_from_left_translation``
   (3 doubles, m): the left optical frame's pose in the world frame; default the synthetic
@@ -174,12 +176,15 @@ class Triangulator(Node):
         self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
 
         reliable = QoSProfile(depth=10)
-        self._points_pub = self.create_publisher(PointCloud2, 'skeleton/points', reliable)
+        # The per-frame streams are deep (~0.8 s at 120 fps, small messages): a node that
+        # stalls for a moment falls behind instead of having unread frames overwritten.
+        deep = QoSProfile(depth=100)
+        self._points_pub = self.create_publisher(PointCloud2, 'skeleton/points', deep)
         self._hint_pubs = {side: self.create_publisher(
             PointCloud2, f'stereo/{side}/joints_2d_hint', reliable) for side in _SIDES}
         self._joint_subs = {side: self.create_subscription(
             PointCloud2, f'stereo/{side}/joints_2d',
-            lambda msg, side=side: self._on_joints(side, msg), reliable) for side in _SIDES}
+            lambda msg, side=side: self._on_joints(side, msg), deep) for side in _SIDES}
         self._info_subs = {side: self.create_subscription(
             CameraInfo, f'stereo/{side}/camera_info',
             lambda msg, side=side: self._on_camera_info(side, msg), qos_profile_sensor_data)
