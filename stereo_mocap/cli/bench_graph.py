@@ -7,8 +7,9 @@ time of that rate, stamped on its grid; above it, every rendered frame, replayed
 which publishes the recorded bytes without rendering or deserialising, so the benchmark
 measures the trackers, triangulator, solver and the middleware between them, not the renderer.
 
-For each rate a watcher in this process receives ``/stereo/left/camera_info`` (published by
-the source just before the pair's images, same stamp) and ``/skeleton/joint_states``:
+For each rate a watcher in this process receives ``/stereo/{left,right}/camera_info``
+(published by the source just before the pair's images, same stamp), ``/skeleton/points`` and
+``/skeleton/joint_states``:
 
 - delivered: joint states received, against the frames replayed; drops are the difference,
   with the nodes' own counts of what they lost (from their logs) so none goes unexplained;
@@ -124,8 +125,9 @@ class _Watcher:
         self.first_info_s: float | None = None
         self.last_joint_s: float | None = None
         depth = QoSProfile(depth=1000)   # this process is never the bottleneck it measures
-        self.node.create_subscription(CameraInfo, '/stereo/left/camera_info', self._on_info,
-                                      depth)
+        for side in _SIDES:   # both: the source's start barrier counts this watcher on each
+            self.node.create_subscription(CameraInfo, f'/stereo/{side}/camera_info',
+                                          self._on_info, depth)
         self.node.create_subscription(JointState, '/skeleton/joint_states', self._on_joints,
                                       depth)
         self.node.create_subscription(PointCloud2, '/skeleton/points', self._on_points, depth)
@@ -211,7 +213,7 @@ def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: fl
     watcher = _Watcher(context)
     executor = make_executor(context, 'events')
     executor.add_node(watcher.node)
-    cpu_start, cpu_end, span_s, losses = {}, {}, 0.0, ''
+    cpu_start, cpu_end, span_s, losses, callbacks = {}, {}, 0.0, '', {}
     machine_start = machine_end = (0.0, 0.0, 0.0)
     try:
         with GraphProcesses(specs, log_dir, env) as graph:
@@ -236,6 +238,11 @@ def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: fl
             exited = graph.exited()
             graph.stop()
             losses = _losses(graph)
+            callbacks = {}
+            for label in graph.processes:
+                found = re.findall(r'callback CPU: ([\d.]+) ms per frame', graph.log(label))
+                if found:
+                    callbacks[label] = float(found[-1])
     finally:
         executor.shutdown()
         watcher.node.destroy_node()
@@ -266,7 +273,7 @@ def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: fl
             'other_percent': 100.0 * max(other_cpu, 0.0) / machine_s,
             'missing': _ranges(missing),
             'tracked': 100.0 * watcher.states[1] / max(watcher.states.sum(), 1.0),
-            'losses': losses, 'exited': exited}
+            'callback_ms': callbacks, 'losses': losses, 'exited': exited}
 
 
 def _ranges(indices: list[int]) -> str:
@@ -286,8 +293,12 @@ def _sustained(result: dict, backlog_ms: float) -> bool:
 
 def _row(result: dict, in_process_ms: float, backlog_ms: float) -> str:
     drops = result['expected'] - result['delivered']
-    cpu = ', '.join(f'{label} {value:.0f}% ({result["cpu_ms_per_frame"][label]:.1f})'
-                    for label, value in result['cpu_percent'].items())
+    def callbacks(label: str) -> str:
+        value = result['callback_ms'].get(label)
+        return '' if value is None else f'; callbacks {value:.1f}'
+
+    cpu = ', '.join(f'{label} {value:.0f}% ({result["cpu_ms_per_frame"][label]:.1f}'
+                    f'{callbacks(label)})' for label, value in result['cpu_percent'].items())
     cpu += (f'; watcher {result["watcher_percent"]:.0f}%, rest of the machine '
             f'{result["other_percent"]:.0f}%')
     return (f"| {result['fps']:g} | {result['rate']:.1f} | {result['delivered']} / "
@@ -377,7 +388,9 @@ def main(argv=None) -> int:
         'fixed by the least delayed camera_info received here) to its JointState received '
         'here. Joints tracked: share of the joint-frames of /skeleton/points that are '
         'TRACKED (the rest PREDICTED or LOST). CPU: % of one core while frames flow '
-        '(ms of CPU per delivered frame in brackets), then this benchmark\'s watcher and '
+        '(in brackets: ms of CPU per delivered frame, and of it the ms the node\'s callbacks '
+        'took on their own thread, as the node logs it at shutdown: the rest is the executor '
+        'and DDS), then this benchmark\'s watcher and '
         'whatever else ran on the machine meanwhile (out of 100 % x cores). Losses: what '
         'the nodes logged.', '',
         '| target fps | delivered fps | joint states / frames | drops | latency p50 (ms) | '

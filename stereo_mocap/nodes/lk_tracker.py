@@ -48,7 +48,7 @@ from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tracking.observation import MarkerHints
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
-from stereo_mocap.nodes.run import run_node
+from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 _ENCODINGS = ('mono8', 'bgr8', 'rgb8')
@@ -112,6 +112,7 @@ class LkTracker(Node):
         self._dropped = 0
         self._stale_hints = 0
         self._processed = 0
+        self._cpu = CallbackCpu()
 
         reliable = QoSProfile(depth=10)
         # Deep enough (~0.8 s at 120 fps) that a triangulator stalled by a re-initialisation
@@ -131,10 +132,20 @@ class LkTracker(Node):
         # SciPy's assignment (~0.4 s to import) loads while discovery matches this node.
         assignment.preload_in_background()
 
+    def destroy_node(self) -> None:
+        """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
+        self.get_logger().info(self._cpu.summary(self._processed))
+        super().destroy_node()
+
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        self._camera_size = (int(msg.width), int(msg.height))
+        with self._cpu:
+            self._camera_size = (int(msg.width), int(msg.height))
 
     def _on_hint(self, msg: PointCloud2) -> None:
+        with self._cpu:
+            self._take_hint(msg)
+
+    def _take_hint(self, msg: PointCloud2) -> None:
         try:
             hints = conversions.cloud_to_hints(msg)
         except StereoMocapError as error:
@@ -159,6 +170,10 @@ class LkTracker(Node):
         return hints
 
     def _on_image(self, msg: Image) -> None:
+        with self._cpu:
+            self._track(msg)
+
+    def _track(self, msg: Image) -> None:
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
         try:
             image = conversions.image_to_array(msg, _ENCODINGS, to_mono=True,

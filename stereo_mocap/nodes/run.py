@@ -9,6 +9,7 @@ the default executor (for comparison measurements).
 """
 
 import os
+import time
 
 import rclpy
 from rclpy.exceptions import ParameterException
@@ -77,3 +78,28 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+class CallbackCpu:
+    """CPU time a node's callbacks use, for the summary it logs at shutdown.
+
+    ``with meter:`` around a callback's body adds its thread CPU time (``time.thread_time``:
+    this thread only, so DDS's own threads and waiting are left out). The process's CPU minus
+    this is what the middleware and the executor cost (``make bench-graph`` reads the line).
+    """
+
+    def __init__(self):
+        self.seconds = 0.0
+        self._started = 0.0
+
+    def __enter__(self) -> 'CallbackCpu':
+        self._started = time.thread_time()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.seconds += time.thread_time() - self._started
+
+    def summary(self, frames: int) -> str:
+        """e.g. 'callback CPU: 1.92 ms per frame over 300 frames (thread time)'."""
+        per_frame = 1000.0 * self.seconds / frames if frames else float('nan')
+        return f'callback CPU: {per_frame:.2f} ms per frame over {frames} frames (thread time)'

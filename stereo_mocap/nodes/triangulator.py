@@ -57,7 +57,7 @@ from stereo_mocap.core.reconstruction import (
 )
 from stereo_mocap.core.scene.synthetic import rig_pose_in_world
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
-from stereo_mocap.nodes.run import run_node
+from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 _SIDES = ('left', 'right')
@@ -172,6 +172,7 @@ class Triangulator(Node):
         self.dropped_no_calibration = 0
         self.pairs = 0
         self.skipped = 0
+        self._cpu = CallbackCpu()
         self._last_pair_ns: int | None = None
         self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
 
@@ -236,7 +237,16 @@ class Triangulator(Node):
 
     # -- pairing ------------------------------------------------------------------------------
 
+    def destroy_node(self) -> None:
+        """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
+        self.get_logger().info(self._cpu.summary(self.pairs))
+        super().destroy_node()
+
     def _on_joints(self, side: str, msg: PointCloud2) -> None:
+        with self._cpu:
+            self._pair(side, msg)
+
+    def _pair(self, side: str, msg: PointCloud2) -> None:
         if self._reconstructor is None:
             # Keep the frame (bounded) until the calibration arrives: a tracker's first
             # joints_2d can beat the camera_info of the same pair to this node.
