@@ -119,4 +119,5 @@
     twist_min_bend_deg: 10.0
     robot_name: human
     publish_markers: true
+    markers_rate_hz: 30.0        # skeleton/markers at most this often (0: every frame), Hz
     log_throttle_s: 2.0

@@ -12,14 +12,18 @@ Topics (relative; in the default namespace they are the architecture's names):
   DOF, names ``DOF_NAMES`` (equal to the URDF's joints), radians, the capture stamp.
 - ``skeleton/root_pose`` (pub, ``geometry_msgs/PoseStamped``, reliable, keep last 10): the
   pelvis in the points' frame.
-- ``skeleton/markers`` (pub, ``visualization_msgs/MarkerArray``, reliable, keep last 10).
+- ``skeleton/markers`` (pub, ``visualization_msgs/MarkerArray``, reliable, keep last 10): at
+  most ``markers_rate_hz`` a second (by the points' stamps): building and converting the
+  ~60 nested Point and colour messages cost more than the joint angles themselves (about
+  1 ms a frame here), and a display needs no more than its own refresh rate.
 - ``skeleton/robot_description`` (pub, ``std_msgs/String``, reliable, transient local, depth
   1): the URDF (``core.body.urdf.skeleton_urdf``), sent at start-up and again once the
   person's bone lengths are measured.
 
 Parameters (read once at start-up): ``body_height_m`` (0.3-3.0 m), ``bone_length_frames``
 (1-100000), ``twist_min_bend_deg`` (0-89.9), ``robot_name`` (the URDF's robot name),
-``publish_markers`` (bool), ``log_throttle_s`` (s).
+``publish_markers`` (bool), ``markers_rate_hz`` (0-1000 Hz; 0: every frame),
+``log_throttle_s`` (s).
 
 A cloud that cannot be read is dropped with a throttled error; a stamp that goes back (a loop)
 resets the solver and the bone lengths. Single-threaded: no lock needed.
@@ -41,7 +45,7 @@ from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
-from stereo_mocap.nodes.run import run_node
+from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 
@@ -71,6 +75,9 @@ class SkeletonSolver(Node):
             'robot name in the published URDF'))
         self.declare_parameter('publish_markers', True, _descriptor(
             'publish skeleton/markers for RViz'))
+        self.declare_parameter('markers_rate_hz', 30.0, _descriptor(
+            'largest rate of skeleton/markers, Hz, by the points\' stamps (0: every frame)',
+            0.0, 1000.0))
         self.declare_parameter('log_throttle_s', 2.0, _descriptor(
             'at most one log line per condition per this many seconds', 0.0, 3600.0))
         self._default_skeleton = Skeleton.from_height(
@@ -79,8 +86,13 @@ class SkeletonSolver(Node):
         self._bone_frames = int(self.get_parameter('bone_length_frames').value)
         self._robot_name = self.get_parameter('robot_name').value
         self._publish_markers = bool(self.get_parameter('publish_markers').value)
+        rate_hz = float(self.get_parameter('markers_rate_hz').value)
+        self._markers_period_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
+        self._last_markers_ns: int | None = None
         self._throttle_s = float(self.get_parameter('log_throttle_s').value)
         self._reset()
+        self._cpu = CallbackCpu()
+        self.frames = 0
 
         reliable = QoSProfile(depth=10)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -106,7 +118,16 @@ class SkeletonSolver(Node):
         self._urdf_pub.publish(String(data=skeleton_urdf(self._solver.skeleton,
                                                          self._robot_name)))
 
+    def destroy_node(self) -> None:
+        """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
+        self.get_logger().info(self._cpu.summary(self.frames))
+        super().destroy_node()
+
     def _on_points(self, msg: PointCloud2) -> None:
+        with self._cpu:
+            self._solve(msg)
+
+    def _solve(self, msg: PointCloud2) -> None:
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
         try:
             joints = conversions.cloud_to_joints(msg)
@@ -129,16 +150,25 @@ class SkeletonSolver(Node):
                                                  msg.header.frame_id)
             markers = (conversions.skeleton_markers(joints.points, joints.states,
                                                     msg.header.stamp, msg.header.frame_id)
-                       if self._publish_markers else None)
+                       if self._markers_due(stamp_ns) else None)
         except StereoMocapError as error:
             self.get_logger().error(f'{self._sub.topic_name}: frame dropped: {error}',
                                     throttle_duration_sec=self._throttle_s)
             return
         self._last_stamp_ns = stamp_ns
+        self.frames += 1
         self._joint_pub.publish(joint_state)
         self._root_pub.publish(root)
         if markers is not None:
+            self._last_markers_ns = stamp_ns
             self._marker_pub.publish(markers)
+
+    def _markers_due(self, stamp_ns: int) -> bool:
+        if not self._publish_markers:
+            return False
+        last = self._last_markers_ns
+        # A stamp going back (a loop, a reset) starts the period again.
+        return last is None or stamp_ns < last or stamp_ns - last >= self._markers_period_ns
 
 
 def main(args: list[str] | None = None) -> int:
