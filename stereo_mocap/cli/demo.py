@@ -125,6 +125,8 @@ def main(argv=None) -> int:
     domain = None if 'ROS_DOMAIN_ID' in os.environ else random.randrange(100, 200)
     env = local_ros_environment(run_dir / 'logs', domain)
     expected_frames = int(np.ceil(args.duration * args.fps - 1e-9))
+    # This process's watcher uses the nodes' Fast DDS profile too (read at the first rclpy.init).
+    os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', env['FASTRTPS_DEFAULT_PROFILES_FILE'])
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(env.get('ROS_DOMAIN_ID', 0)))
     watcher = _Watcher(context)
