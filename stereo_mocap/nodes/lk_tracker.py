@@ -134,7 +134,7 @@ class LkTracker(Node):
 
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
-        self.get_logger().info(self._cpu.summary(self._processed))
+        self._cpu.log(self, self._processed)
         super().destroy_node()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:

@@ -70,7 +70,15 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         # spin() of these wheels' EventsExecutor never runs a callback (it busy-loops);
         # spin_once with a timeout runs every event it finds and returns to check shutdown.
         while rclpy.ok():
-            executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
+            try:
+                executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
+            except RuntimeError:
+                # The EventsExecutor may fail to hand an event to Python while SIGINT
+                # shuts the context down ("Unable to convert call argument"): that is
+                # the shutdown, not a failure of the node.
+                if rclpy.ok():
+                    raise
+                break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -103,3 +111,11 @@ class CallbackCpu:
         """e.g. 'callback CPU: 1.92 ms per frame over 300 frames (thread time)'."""
         per_frame = 1000.0 * self.seconds / frames if frames else float('nan')
         return f'callback CPU: {per_frame:.2f} ms per frame over {frames} frames (thread time)'
+
+    def log(self, node, frames: int) -> None:
+        """Log the summary under ``<node logger>.cpu``.
+
+        Not the node's own logger: at shutdown its context is gone, and a node logger would
+        also try /rosout and print a failure to publish there.
+        """
+        rclpy.logging.get_logger(f'{node.get_logger().name}.cpu').info(self.summary(frames))

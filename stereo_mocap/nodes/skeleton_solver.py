@@ -120,7 +120,7 @@ class SkeletonSolver(Node):
 
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
-        self.get_logger().info(self._cpu.summary(self.frames))
+        self._cpu.log(self, self.frames)
         super().destroy_node()
 
     def _on_points(self, msg: PointCloud2) -> None:

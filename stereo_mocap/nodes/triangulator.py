@@ -239,7 +239,7 @@ class Triangulator(Node):
 
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
-        self.get_logger().info(self._cpu.summary(self.pairs))
+        self._cpu.log(self, self.pairs)
         super().destroy_node()
 
     def _on_joints(self, side: str, msg: PointCloud2) -> None:
