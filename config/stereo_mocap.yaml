@@ -66,7 +66,7 @@
     predict_motion: true
     lk_max_iterations: 30
     lk_epsilon_px: 0.01
-    hint_max_age_frames: 3       # use hints from any of the last 3 images (late triangulator)
+    hint_max_age_s: 0.07         # use hints up to this much older than the latest image, s
     log_throttle_s: 2.0
     # REP 2003 makes the image subscription sensor-data QoS (best effort, depth 5) by default.
     # On one host, best effort loses about 10 % of the 300 KB frames between processes, so the

@@ -56,8 +56,8 @@ _BAG_EPOCH_NS = 1_767_225_600 * 1_000_000_000
 _LOSS_PATTERNS = {
     'triangulator': (r'(\d+) joints_2d frames left unpaired', r'(\d+) frames skipped between',
                      r'\((\d+) joints_2d frames dropped while waiting'),
-    'tracker_left': (r'bad image dropped \((\d+) so far', r'(\d+) hints not for the last'),
-    'tracker_right': (r'bad image dropped \((\d+) so far', r'(\d+) hints not for the last'),
+    'tracker_left': (r'bad image dropped \((\d+) so far', r'(\d+) hints older than'),
+    'tracker_right': (r'bad image dropped \((\d+) so far', r'(\d+) hints older than'),
     'solver': (r'frame dropped',),
 }
 

@@ -12,11 +12,15 @@ Topics (relative, so the namespace and remaps place them):
   used, to check the images against it.
 - ``joints_2d_hint`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): labels and
   predictions from the triangulator (the joints_2d layout of ``ros.conversions``). The newest
-  hints are used once, with the next image, if they were computed from one of the last
-  ``hint_max_age_frames`` images this node processed: at high frame rates the round trip to
-  the triangulator takes longer than one frame, and a hint one frame older (a few pixels of
-  motion at 60-120 fps, inside ``search_radius_px``) still labels and re-acquires markers,
-  where dropping it left the tracker without labels. Older hints are ignored and counted.
+  hints are used once, with the next image, if they were computed from an image this node
+  processed at most ``hint_max_age_s`` before its latest one: at high frame rates the round
+  trip to the triangulator takes longer than one frame, and when the graph is busy several.
+  A hint a few frames old (0.07 s: 2 frames at 30 fps, 8 at 120 fps; markers move a few
+  pixels a frame at 120 fps, inside ``search_radius_px``) still labels and re-acquires
+  markers. Ignoring it left the trackers without labels, so the triangulator matched the
+  unclaimed blobs in 3D every frame, fell further behind and made every hint late (measured:
+  at 90 fps p50 latency 189 ms with only hints up to 3 frames old, 31 ms with 8). Older hints
+  are ignored and counted.
 - ``joints_2d`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16 joints
   and the unclaimed blobs, with the image's stamp and frame_id.
 
@@ -28,7 +32,7 @@ Parameters (read once at start-up; ranges checked by ROS, combinations by ``Trac
 ``window_px`` (5-101, odd), ``pyramid_levels`` (1-8), ``fb_max_error_px``,
 ``snap_radius_px``, ``search_radius_px`` (px, > 0), ``predicted_timeout_frames`` (>= 0),
 ``lk_floor`` (0-254), ``predict_motion`` (bool), ``lk_max_iterations`` (1-1000),
-``lk_epsilon_px`` (> 0), ``hint_max_age_frames`` (1-100; 1 = only hints from the previous
+``lk_epsilon_px`` (> 0), ``hint_max_age_s`` (0-10 s; 0 = only hints from the previous
 image, as ``core.pipeline`` uses them), ``log_throttle_s`` (s). Meanings:
 ``core.tracking.lk_tracker``.
 
@@ -52,6 +56,7 @@ from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 _ENCODINGS = ('mono8', 'bgr8', 'rgb8')
+_RECENT_FRAMES = 64   # images whose stamps a hint may carry (beyond hint_max_age_s anyway)
 
 
 class LkTracker(Node):
@@ -92,9 +97,9 @@ class LkTracker(Node):
                 'LK iterations per pyramid level', 1, 1000)),
             'lk_epsilon_px': (defaults.lk_epsilon_px, _descriptor(
                 'LK convergence threshold, pixels', 1e-9, 10.0)),
-            'hint_max_age_frames': (3, _descriptor(
-                'use hints computed from any of this many last images (1: the previous only)',
-                1, 100)),
+            'hint_max_age_s': (0.07, _descriptor(
+                'use hints computed from an image at most this much older than the latest one, '
+                's (0: the previous image only)', 0.0, 10.0)),
             'log_throttle_s': (2.0, _descriptor(
                 'at most one log line per condition per this many seconds', 0.0, 3600.0)),
         }
@@ -102,8 +107,10 @@ class LkTracker(Node):
             self.declare_parameter(name, value, descriptor)
         value = {name: self.get_parameter(name).value for name in params}
         self._throttle_s = float(value.pop('log_throttle_s'))
-        # Stamps of the last images processed, newest last: a hint from one of them is used.
-        self._recent_stamps: deque[int] = deque(maxlen=int(value.pop('hint_max_age_frames')))
+        # Stamps of the last images processed, newest last: a hint from one of them at most
+        # hint_max_age_s older than the newest is used.
+        self._hint_max_age_ns = round(float(value.pop('hint_max_age_s')) * 1e9)
+        self._recent_stamps: deque[int] = deque(maxlen=_RECENT_FRAMES)
         self._tracker = MarkerTracker(TrackerConfig(**value))
 
         self._camera_size: tuple[int, int] | None = None
@@ -160,11 +167,12 @@ class LkTracker(Node):
             return None
         stamp_ns, hints = self._hint
         self._hint = None
-        if stamp_ns not in self._recent_stamps:
+        if (stamp_ns not in self._recent_stamps
+                or self._recent_stamps[-1] - stamp_ns > self._hint_max_age_ns):
             self._stale_hints += 1
             self.get_logger().warn(
-                f'{self._hint_sub.topic_name}: {self._stale_hints} hints not for the last '
-                f'{self._recent_stamps.maxlen} frames ignored (the triangulator is late)',
+                f'{self._hint_sub.topic_name}: {self._stale_hints} hints older than '
+                f'{self._hint_max_age_ns * 1e-9:g} s ignored (the triangulator is late)',
                 throttle_duration_sec=self._throttle_s)
             return None
         return hints
