@@ -34,6 +34,7 @@ import argparse
 import os
 import random
 import re
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -345,7 +346,10 @@ def main(argv=None) -> int:
         bag = work_dir / f'bag_{fps:g}'
         count = write_bag(bag, scene, frames, fps, args.duration)
         bag_rate = max(1.0, fps / scene.fps)
-        results[fps] = run_rate(fps, bag, count, bag_rate, scene.fps, work_dir, node_env)
+        try:
+            results[fps] = run_rate(fps, bag, count, bag_rate, scene.fps, work_dir, node_env)
+        finally:
+            shutil.rmtree(bag, ignore_errors=True)   # 50-360 MB each; the logs stay
         print(_row(results[fps], in_process_ms, args.backlog_ms), flush=True)
         return results[fps]
 
