@@ -41,8 +41,8 @@
       - /stereo/right/joints_2d_hint 1 1
       - /skeleton/points 1 1             # triangulator -> solver
       - /skeleton/joint_states 1 0       # solver
-    # Settle after the barrier, s: the other nodes matching each other (0.5 s measured enough);
-    # ros/graph.py stereo_graph sets 2 s for watchers outside the graph it cannot count.
+    # Settle after the barrier, s: the other nodes matching each other (0.5 s measured enough
+    # with the graph's Fast DDS profile, config/dds/fastdds_profiles.xml).
     start_delay_s: 0.5
     log_throttle_s: 2.0
     # Keep as many images for a slow subscriber as it keeps (see lk_tracker below).

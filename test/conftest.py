@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereo_mocap.ros.graph import FASTDDS_PROFILES_FILE
+from stereo_mocap.ros.graph import use_graph_dds_profile
 
 # rclpy writes logs under ~/.ros/log unless told otherwise; DDS stays on loopback.
 os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='stereo_mocap_ros_log_'))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 # The test process's own watcher nodes use the graph's Fast DDS profile too (Fast DDS reads it
 # once, at the first participant), so they discover restarted nodes as fast as the graph does.
-os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(FASTDDS_PROFILES_FILE))
+use_graph_dds_profile()
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / 'shared' / 'data' / 'real'

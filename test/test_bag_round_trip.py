@@ -368,15 +368,10 @@ def test_yaml_lists_every_source_parameter_and_the_graph_links(context):
 
 def test_graph_barrier_lists_every_link_and_the_recorders_subscriptions():
     from stereo_mocap.nodes.stereo_source import parse_wait_for_topics
-    from stereo_mocap.ros.graph import (
-        GRAPH_LINKS,
-        WATCHER_SETTLE_S,
-        wait_for_topics,
-    )
+    from stereo_mocap.ros.graph import GRAPH_LINKS, wait_for_topics
 
     source = stereo_graph()[-1].parameters
-    assert source['start_delay_s'] == WATCHER_SETTLE_S      # for watchers outside the graph
-    assert GRAPH_SETTLE_S < WATCHER_SETTLE_S
+    assert source['start_delay_s'] == GRAPH_SETTLE_S
     assert parse_wait_for_topics(source['wait_for_topics']) == list(GRAPH_LINKS)
     recorded = dict((t, (p, s)) for t, p, s in parse_wait_for_topics(wait_for_topics(
         ('/stereo/left/image_raw', '/skeleton/joint_states', '/skeleton/points',

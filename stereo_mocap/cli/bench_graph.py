@@ -45,7 +45,12 @@ from stereo_mocap.cli.bench_accuracy import _commit
 from stereo_mocap.core.evaluation import render_frames, run_scene
 from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
-from stereo_mocap.ros.graph import GraphProcesses, local_ros_environment, stereo_graph
+from stereo_mocap.ros.graph import (
+    GraphProcesses,
+    local_ros_environment,
+    stereo_graph,
+    use_graph_dds_profile,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 _TICKS = os.sysconf('SC_CLK_TCK')
@@ -209,6 +214,7 @@ def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: fl
     log_dir = work_dir / f'logs_{fps:g}'
     env = local_ros_environment(log_dir, domain)
     env.update(node_env)
+    use_graph_dds_profile()       # the watcher is matched as fast as the nodes
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
     watcher = _Watcher(context)

@@ -20,7 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from stereo_mocap.core.states import TrackState
-from stereo_mocap.ros.graph import GraphProcesses, local_ros_environment, stereo_graph
+from stereo_mocap.ros.graph import (
+    GraphProcesses,
+    local_ros_environment,
+    stereo_graph,
+    use_graph_dds_profile,
+)
 
 RECORDED_TOPICS = ('/stereo/left/camera_info', '/stereo/right/camera_info',
                    '/skeleton/joint_states', '/skeleton/root_pose', '/skeleton/points',
@@ -125,8 +130,7 @@ def main(argv=None) -> int:
     domain = None if 'ROS_DOMAIN_ID' in os.environ else random.randrange(100, 200)
     env = local_ros_environment(run_dir / 'logs', domain)
     expected_frames = int(np.ceil(args.duration * args.fps - 1e-9))
-    # This process's watcher uses the nodes' Fast DDS profile too (read at the first rclpy.init).
-    os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', env['FASTRTPS_DEFAULT_PROFILES_FILE'])
+    use_graph_dds_profile()       # the watcher is matched as fast as the nodes
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(env.get('ROS_DOMAIN_ID', 0)))
     watcher = _Watcher(context)

@@ -53,14 +53,11 @@ SOURCE_TOPICS = ('/stereo/left/image_raw', '/stereo/right/image_raw',
                  '/stereo/left/camera_info', '/stereo/right/camera_info')
 
 
-#: The settle after the barrier (s) that the graph's own links need (measured: no frame lost
-#: inside the graph with 0.5 s), and the one ``stereo_graph`` sets by default: a subscriber
-#: outside the graph (the demo's or a test's watcher, in a process without the graph's Fast
-#: DDS profile, so announced every 3 s) may be matched by the solver seconds after the source
-#: saw it, and the source cannot observe that. A caller that confirms its own subscriptions
-#: matched (``Subscription.get_publisher_count``) before the source starts, or whose watcher
-#: loads ``config/dds/fastdds_profiles.xml``, passes ``start_delay_s=GRAPH_SETTLE_S``.
-GRAPH_SETTLE_S, WATCHER_SETTLE_S = 0.5, 2.0
+#: The settle after the barrier (s), for the nodes to match each other (measured: no frame
+#: lost inside the graph with 0.5 s). A watcher outside the graph (the demo's, a test's, the
+#: benchmark's) is matched as fast only if its process loads the graph's Fast DDS profile too
+#: (``use_graph_dds_profile``); one announcing every 3 s may miss the first frames.
+GRAPH_SETTLE_S = 0.5
 
 
 def wait_for_topics(record_topics: tuple[str, ...] = ()) -> list[str]:
@@ -94,14 +91,13 @@ def stereo_graph(source_parameters: dict | None = None,
     # wait_for_topics, every link further down (trackers -> triangulator -> solver), then
     # after a short settle for the other nodes to match each other. Counting fewer lets the
     # scene start before the triangulator has its calibration or the solver its points,
-    # and the first frames are lost. The settle stays 2 s for watchers outside the graph
-    # (see WATCHER_SETTLE_S); the graph itself needs 0.5 s.
+    # and the first frames are lost.
     records = {kind: any(topic.endswith(kind) for topic in record_topics)
                for kind in ('image_raw', 'camera_info')}
     source = {'min_image_subscribers': 1 + records['image_raw'],
               'min_camera_info_subscribers': 2 + records['camera_info'],
               'wait_for_topics': wait_for_topics(record_topics),
-              'start_delay_s': WATCHER_SETTLE_S}
+              'start_delay_s': GRAPH_SETTLE_S}
     source.update(source_parameters or {})
     specs = []
     if record_topics:
@@ -137,6 +133,16 @@ def node_command(spec: NodeSpec, params_file: Path = DEFAULT_PARAMS_FILE) -> lis
     for name, value in spec.parameters.items():
         command += ['-p', f'{name}:={_parameter_text(value)}']
     return command
+
+
+def use_graph_dds_profile() -> None:
+    """Make this process's own ROS participants use the graph's Fast DDS profile.
+
+    For the demo's, the tests' and the benchmark's watcher nodes: Fast DDS reads the profile
+    once, when the process creates its first participant, so call this before ``rclpy.init``.
+    A profile the user chose (``FASTRTPS_DEFAULT_PROFILES_FILE``) is kept.
+    """
+    os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(FASTDDS_PROFILES_FILE))
 
 
 def local_ros_environment(log_dir: Path, domain_id: int | None = None) -> dict:
