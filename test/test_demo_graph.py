@@ -25,17 +25,40 @@ def test_graph_description_and_command_lines():
     assert stereo_graph()[-1].parameters['min_camera_info_subscribers'] == 2
 
 
-def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatch, capsys):
+def test_demo_runs_the_live_graph_and_replays_its_bag(tmp_path, monkeypatch, capsys):
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)   # the demo picks a private domain
-    code = demo.main(['--duration', '2', '--fps', '10', '--out', str(tmp_path)])
+    live_out, replay_out = tmp_path / 'live', tmp_path / 'replay'
+    code = demo.main(['--duration', '2', '--fps', '10', '--record-images',
+                      '--out', str(live_out)])
     out = capsys.readouterr().out
     assert code == 0, out
     assert 'frames delivered (100 %)' in out or 'frames delivered (9' in out, out
-    (run_dir,) = tmp_path.iterdir()
+    (run_dir,) = live_out.iterdir()
     with BagReader(run_dir / 'bag') as bag:
         counts = bag.message_counts()
     assert counts.get('/skeleton/joint_states', 0) >= 18, counts
     assert counts.get('/ground_truth/points', 0) >= 18, counts
+    pairs = min(counts.get('/stereo/left/image_raw', 0), counts.get('/stereo/right/image_raw', 0))
+    assert pairs >= 18, counts
+
+    # The recorded images through the same graph again: every recorded pair comes back.
+    code = demo.main(['--bag', str(run_dir / 'bag'), '--out', str(replay_out)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f'{pairs} of {pairs} frames delivered (100 %)' in out, out
+    assert 'mean joint error n/a' in out, out
+    (replay_dir,) = replay_out.iterdir()
+    assert replay_dir.name.endswith('-replay-bag')
+    with BagReader(replay_dir / 'bag') as bag:
+        replayed = bag.message_counts()
+    assert replayed.get('/skeleton/joint_states', 0) == pairs, replayed
+    assert '/ground_truth/points' not in replayed, replayed
+
+
+def test_demo_refuses_a_missing_bag(tmp_path, capsys):
+    code = demo.main(['--bag', str(tmp_path / 'no_such_bag'), '--out', str(tmp_path)])
+    assert code == 2
+    assert 'does not exist' in capsys.readouterr().err
 
 
 def test_launch_file_builds_the_same_graph():

@@ -7,6 +7,12 @@ describes the graph), watches ``/skeleton/joint_states`` and ``/skeleton/points`
 stamp to reception, joints tracked / predicted / lost, and the position error against the
 ground truth. It stops at the scene's end or on Ctrl-C (every process ended, the bag closed),
 then prints a summary and where the bag and the logs are.
+
+With ``--bag PATH`` the source replays a recorded bag instead (``stereo_source source:=bag``,
+e.g. the bag of an earlier ``--record-images`` run): the same graph, status and recording,
+with the latency measured from the pair's camera_info reaching this process (the recorded
+stamps are hours old), and the error against ground truth left out (the replay publishes
+none).
 """
 
 import argparse
@@ -19,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.ros.graph import (
     GraphProcesses,
@@ -38,11 +45,15 @@ IDLE_END_S = 3.0
 class _Watcher:
     """A node in this process that measures what the graph delivers."""
 
-    def __init__(self, context):
+    def __init__(self, context, latency_from_camera_info: bool = False):
         from rclpy.node import Node
-        from sensor_msgs.msg import JointState, PointCloud2
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import CameraInfo, JointState, PointCloud2
 
         self.node = Node('stereo_mocap_demo_watcher', context=context)
+        #: Receive time (ns) of a pair's first camera_info per stamp, when latency is taken from
+        #: it (a replayed bag keeps its recorded stamps, so the capture stamp is no reference).
+        self.info_received: dict[int, int] | None = {} if latency_from_camera_info else None
         self.joint_states = 0
         self.latencies_ms: list[float] = []
         self.truth: dict[int, np.ndarray] = {}
@@ -53,13 +64,28 @@ class _Watcher:
         self.node.create_subscription(JointState, '/skeleton/joint_states', self._on_joints, 50)
         self.node.create_subscription(PointCloud2, '/skeleton/points', self._on_points, 50)
         self.node.create_subscription(PointCloud2, '/ground_truth/points', self._on_truth, 50)
+        if self.info_received is not None:
+            for side in ('left', 'right'):   # both: the source's barrier counts each topic
+                self.node.create_subscription(CameraInfo, f'/stereo/{side}/camera_info',
+                                              self._on_camera_info, qos_profile_sensor_data)
+
+    def _on_camera_info(self, msg) -> None:
+        from stereo_mocap.ros.conversions import stamp_to_ns
+
+        self.info_received.setdefault(stamp_to_ns(msg.header.stamp), time.time_ns())
+        if len(self.info_received) > 300:
+            self.info_received.pop(next(iter(self.info_received)))
 
     def _on_joints(self, msg) -> None:
         from stereo_mocap.ros.conversions import stamp_to_ns
 
         now = time.time_ns()
         self.joint_states += 1
-        self.latencies_ms.append((now - stamp_to_ns(msg.header.stamp)) / 1e6)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        if self.info_received is None:
+            self.latencies_ms.append((now - stamp_ns) / 1e6)
+        elif stamp_ns in self.info_received:
+            self.latencies_ms.append((now - self.info_received[stamp_ns]) / 1e6)
         self.first_receive = self.first_receive or time.monotonic()
         self.last_receive = time.monotonic()
 
@@ -94,6 +120,22 @@ class _Watcher:
                 f'error {error:6.1f} mm')
 
 
+def _pairs_in_bag(path: Path) -> int:
+    """How many stereo pairs ``stereo_source`` will replay from the bag (its default topics).
+
+    Raises:
+        StereoMocapError: the bag cannot be read, lacks a topic, or holds no pair.
+    """
+    from stereo_mocap.nodes.stereo_source import DEFAULT_BAG_TOPICS
+    from stereo_mocap.ros.bag_replay import StereoBagReplay
+
+    replay = StereoBagReplay(path, *DEFAULT_BAG_TOPICS.values(), raw=True)
+    count = sum(1 for _ in replay)
+    if not count:
+        raise StereoMocapError(f'no stereo pair in the bag: {replay.summary()}')
+    return count
+
+
 def _parse_args(argv):
     parser = argparse.ArgumentParser(
         prog='stereo_mocap demo',
@@ -107,6 +149,11 @@ def _parse_args(argv):
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--record-images', action='store_true',
                         help='also record the image topics (about 18 MB a second)')
+    parser.add_argument('--bag', type=Path, default=None,
+                        help='replay this rosbag2 folder (its stereo images and camera_info) '
+                             'instead of the synthetic scene')
+    parser.add_argument('--rate', type=float, default=1.0,
+                        help='with --bag: replay speed factor (default 1.0, real time)')
     parser.add_argument('--out', type=Path, default=Path('runs'),
                         help='parent folder of the run folder (default runs/)')
     return parser.parse_args(argv)
@@ -118,22 +165,38 @@ def main(argv=None) -> int:
     import rclpy
     import rclpy.executors
 
-    run_dir = (args.out / f'{datetime.now():%Y%m%d-%H%M%S}-live-{args.motion}').resolve()
+    if args.bag is not None:
+        try:
+            expected_frames = _pairs_in_bag(args.bag)
+        except StereoMocapError as error:
+            print(f'--bag {args.bag}: {error}', file=sys.stderr)
+            return 2
+        name = f'replay-{args.bag.resolve().name}'
+        source_parameters = {'source': 'bag', 'bag_path': str(args.bag.resolve()),
+                             'bag_rate': args.rate}
+    else:
+        expected_frames = int(np.ceil(args.duration * args.fps - 1e-9))
+        name = f'live-{args.motion}'
+        source_parameters = {'motion': args.motion, 'duration_s': args.duration,
+                             'fps': args.fps, 'noise_sigma': args.noise,
+                             'blur_sigma_px': args.blur, 'seed': args.seed}
+    run_dir = (args.out / f'{datetime.now():%Y%m%d-%H%M%S}-{name}').resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     topics = RECORDED_TOPICS + (IMAGE_TOPICS if args.record_images else ())
-    specs = stereo_graph(
-        source_parameters={'motion': args.motion, 'duration_s': args.duration,
-                           'fps': args.fps, 'noise_sigma': args.noise,
-                           'blur_sigma_px': args.blur, 'seed': args.seed},
-        record_topics=topics, record_output=str(run_dir / 'bag'))
+    if args.bag is not None:   # a replay publishes no ground truth
+        topics = tuple(topic for topic in topics if not topic.startswith('/ground_truth/'))
+    specs = stereo_graph(source_parameters=source_parameters, record_topics=topics,
+                         record_output=str(run_dir / 'bag'))
+    if args.bag is not None:
+        # The watcher's camera_info subscription is one more the start barrier must count.
+        specs[-1].parameters['min_camera_info_subscribers'] += 1
     # A domain of its own unless the user chose one, so two demos never cross-talk.
     domain = None if 'ROS_DOMAIN_ID' in os.environ else random.randrange(100, 200)
     env = local_ros_environment(run_dir / 'logs', domain)
-    expected_frames = int(np.ceil(args.duration * args.fps - 1e-9))
     use_graph_dds_profile()       # the watcher is matched as fast as the nodes
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(env.get('ROS_DOMAIN_ID', 0)))
-    watcher = _Watcher(context)
+    watcher = _Watcher(context, latency_from_camera_info=args.bag is not None)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(watcher.node)
     print(f'Starting {len(specs)} nodes (domain {env.get("ROS_DOMAIN_ID", 0)}); logs in '
@@ -178,7 +241,8 @@ def main(argv=None) -> int:
     print(f'{"Interrupted" if interrupted else "Finished"}: {watcher.joint_states} of '
           f'{expected_frames} frames delivered ({delivered:.0f} %), latency p50 '
           f'{latency[0]:.1f} ms p95 {latency[1]:.1f} ms, mean joint error '
-          f'{np.mean(watcher.errors_mm) if watcher.errors_mm else float("nan"):.1f} mm.')
+          + (f'{np.mean(watcher.errors_mm):.1f} mm.' if watcher.errors_mm else
+             'n/a (no ground truth).'))
     print(f'Node exit codes: {codes}')
     print(f'Bag: {run_dir / "bag"} (opens in ros2 bag, Foxglove, PlotJuggler); logs: '
           f'{run_dir / "logs"}')
