@@ -62,6 +62,7 @@ Float32 keeps pixels to ~6e-5 px at 1000 px and metres to ~0.5 micrometre at 10 
 """
 
 import array
+import functools
 import math
 import numbers
 from collections.abc import Iterable
@@ -572,16 +573,23 @@ class CloudLayout:
 
     def dtype(self, big_endian: bool = False) -> np.dtype:
         """The numpy structured dtype of one point (itemsize ``point_step``)."""
-        order = '>' if big_endian else '<'
-        return np.dtype({'names': [f.name for f in self.fields],
-                         'formats': [order + _DTYPE_CODES[f.datatype] for f in self.fields],
-                         'offsets': [f.offset for f in self.fields],
-                         'itemsize': self.point_step})
+        return _layout_dtype(self, big_endian)
 
     def point_fields(self) -> list[PointField]:
         """Fresh ``PointField`` messages for this layout."""
         return [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=1)
                 for f in self.fields]
+
+
+@functools.cache
+def _layout_dtype(layout: CloudLayout, big_endian: bool) -> np.dtype:
+    # Built once per layout and byte order: building a structured dtype costs ~2 us, and every
+    # cloud packed or unpacked needs one (dtypes are immutable, so sharing them is safe).
+    order = '>' if big_endian else '<'
+    return np.dtype({'names': [f.name for f in layout.fields],
+                     'formats': [order + _DTYPE_CODES[f.datatype] for f in layout.fields],
+                     'offsets': [f.offset for f in layout.fields],
+                     'itemsize': layout.point_step})
 
 
 JOINTS_2D_LAYOUT = CloudLayout('joints_2d', (
@@ -607,6 +615,10 @@ TrackState (module doc)."""
 
 _LOST = int(TrackState.LOST)
 _VALID_STATES = np.array(sorted(int(s) for s in TrackState), dtype=np.uint8)
+# _IS_VALID_STATE[v]: whether uint8 v is a TrackState; indexing it checks the states of a cloud
+# in ~1 us where np.isin takes ~13 us (4-5 times a frame per node).
+_IS_VALID_STATE = np.isin(np.arange(256), _VALID_STATES)
+_IS_VALID_STATE.setflags(write=False)
 
 
 class JointCloud(NamedTuple):
@@ -859,6 +871,10 @@ def _joint_rows(layout: CloudLayout, points: np.ndarray,
 
 
 def _checked_states(layout: CloudLayout, states: np.ndarray) -> np.ndarray:
+    """``states`` as uint8, checked to be ``TrackState`` values (any shape)."""
+    if isinstance(states, np.ndarray) and states.dtype == np.uint8:
+        if _IS_VALID_STATE[states].all():
+            return states
     bad = ~np.isin(states, _VALID_STATES)
     if np.any(bad):
         rows = np.flatnonzero(bad)
