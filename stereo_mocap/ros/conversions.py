@@ -843,6 +843,8 @@ def _joint_rows(layout: CloudLayout, points: np.ndarray,
                 allow_blobs: bool) -> tuple[np.ndarray, np.ndarray]:
     """Row of each joint (16,) in JOINT_NAMES order, and the rows of blob points."""
     joint = points['joint']
+    if _in_published_order(joint, allow_blobs):
+        return _JOINT_ORDER, np.arange(NUM_JOINTS, joint.size)
     is_blob = joint == BLOB_JOINT_INDEX
     blob_rows = np.flatnonzero(is_blob)
     if blob_rows.size and not allow_blobs:
@@ -868,6 +870,22 @@ def _joint_rows(layout: CloudLayout, points: np.ndarray,
     order = np.empty(NUM_JOINTS, dtype=np.intp)
     order[ids] = joint_rows
     return order, blob_rows
+
+
+_JOINT_ORDER = np.arange(NUM_JOINTS, dtype=np.intp)
+_JOINT_ORDER.setflags(write=False)
+
+
+def _in_published_order(joint: np.ndarray, allow_blobs: bool) -> bool:
+    """Whether a cloud's ``joint`` column (N,) is 0..15 then only blobs, as published here.
+
+    The clouds of this package always are, and checking that (~2 us) skips the general
+    search for each joint's row (~7 us); any other order takes the general path.
+    """
+    if joint.size < NUM_JOINTS or (joint.size > NUM_JOINTS and not allow_blobs):
+        return False
+    return bool((joint[:NUM_JOINTS] == _JOINT_ORDER).all()
+                and (joint[NUM_JOINTS:] == BLOB_JOINT_INDEX).all())
 
 
 def _checked_states(layout: CloudLayout, states: np.ndarray) -> np.ndarray:
