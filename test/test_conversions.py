@@ -575,6 +575,28 @@ def test_cloud_serialisation_round_trip(rng):
     _assert_observation_equal(conv.cloud_to_observation(back), obs)
 
 
+@pytest.mark.parametrize('blobs_before', [0, 2, 5])   # fewer, as many, more points than now
+def test_refilled_clouds_are_identical_to_new_ones(rng, blobs_before):
+    # A publisher refills the cloud it published last (out=): the bytes on the wire must be
+    # those of a new message, whatever the previous cloud held.
+    obs = _observation(rng, blobs=2)
+    previous = conv.observation_to_cloud(_observation(rng, blobs_before), 5, 'old')
+    refilled = conv.observation_to_cloud(obs, STAMP, 'left_optical', out=previous)
+    assert refilled is previous
+    assert serialize_message(refilled) == serialize_message(
+        conv.observation_to_cloud(obs, STAMP, 'left_optical'))
+    hints = MarkerHints(obs.positions, obs.states)
+    previous = conv.hints_to_cloud(MarkerHints.none(), 5, 'old')
+    assert serialize_message(conv.hints_to_cloud(hints, STAMP, 'cam', out=previous)) == \
+        serialize_message(conv.hints_to_cloud(hints, STAMP, 'cam'))
+    points, states, reprojection, epipolar = _joints(rng)
+    previous = conv.joints_to_cloud(*_joints(rng), 5, 'old')
+    assert serialize_message(conv.joints_to_cloud(points, states, reprojection, epipolar,
+                                                  STAMP, 'world', out=previous)) == \
+        serialize_message(conv.joints_to_cloud(points, states, reprojection, epipolar,
+                                               STAMP, 'world'))
+
+
 # ------------------------------------------------------------------------------------------
 # PointCloud2: /skeleton/points
 # ------------------------------------------------------------------------------------------

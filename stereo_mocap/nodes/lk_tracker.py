@@ -125,6 +125,9 @@ class LkTracker(Node):
         # Deep enough (~0.8 s at 120 fps) that a triangulator stalled by a re-initialisation
         # falls behind without a reliable writer overwriting unread frames; 2 KB each.
         self._pub = self.create_publisher(PointCloud2, 'joints_2d', QoSProfile(depth=100))
+        # The joints_2d cloud published last, refilled for the next frame (publish() has
+        # serialised it by then): no new message, PointFields and buffer per frame.
+        self._joints_msg: PointCloud2 | None = None
         # REP 2003: consumers of sensor data use sensor-data QoS.
         self._image_sub = self.create_subscription(
             Image, 'image_raw', self._on_image, qos_profile_sensor_data,
@@ -206,8 +209,9 @@ class LkTracker(Node):
         self._last_stamp_ns = stamp_ns
         self._recent_stamps.append(stamp_ns)
         self._processed += 1
-        self._pub.publish(conversions.observation_to_cloud(
-            observation, msg.header.stamp, msg.header.frame_id))
+        self._joints_msg = conversions.observation_to_cloud(
+            observation, msg.header.stamp, msg.header.frame_id, out=self._joints_msg)
+        self._pub.publish(self._joints_msg)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -181,6 +181,10 @@ class Triangulator(Node):
         # stalls for a moment falls behind instead of having unread frames overwritten.
         deep = QoSProfile(depth=100)
         self._points_pub = self.create_publisher(PointCloud2, 'skeleton/points', deep)
+        # The clouds published last, refilled for the next pair (publish() has serialised
+        # them by then): no new messages, PointFields and buffers per frame.
+        self._points_msg: PointCloud2 | None = None
+        self._hint_msgs: dict[str, PointCloud2 | None] = dict.fromkeys(_SIDES)
         self._hint_pubs = {side: self.create_publisher(
             PointCloud2, f'stereo/{side}/joints_2d_hint', reliable) for side in _SIDES}
         self._joint_subs = {side: self.create_subscription(
@@ -311,13 +315,16 @@ class Triangulator(Node):
         for warning in result.warnings:
             self.get_logger().warn(f'reconstruction: {warning}',
                                    throttle_duration_sec=self._throttle_s)
-        self._hint_pubs['left'].publish(conversions.hints_to_cloud(
-            result.hints_left, stamp, left_msg.header.frame_id))
-        self._hint_pubs['right'].publish(conversions.hints_to_cloud(
-            result.hints_right, stamp, right_msg.header.frame_id))
-        self._points_pub.publish(conversions.joints_to_cloud(
+        for side, hints, frame_id in (
+                ('left', result.hints_left, left_msg.header.frame_id),
+                ('right', result.hints_right, right_msg.header.frame_id)):
+            self._hint_msgs[side] = conversions.hints_to_cloud(
+                hints, stamp, frame_id, out=self._hint_msgs[side])
+            self._hint_pubs[side].publish(self._hint_msgs[side])
+        self._points_msg = conversions.joints_to_cloud(
             result.points_world, result.states, result.reprojection_error_px,
-            result.epipolar_residual_px, stamp, self._world_frame))
+            result.epipolar_residual_px, stamp, self._world_frame, out=self._points_msg)
+        self._points_pub.publish(self._points_msg)
 
 
     def _note_skipped_frames(self, stamp_ns: int) -> None:

@@ -637,13 +637,16 @@ class JointCloud(NamedTuple):
     epipolar_residual: np.ndarray
 
 
-def observation_to_cloud(obs: ViewObservation, stamp: Time | int, frame_id: str) -> PointCloud2:
+def observation_to_cloud(obs: ViewObservation, stamp: Time | int, frame_id: str, *,
+                         out: PointCloud2 | None = None) -> PointCloud2:
     """Pack one camera's tracked joints and unclaimed blobs (the joints_2d layout).
 
     Args:
         obs: positions (16, 2) pixels, states (16,), errors (16,) pixels, blobs (M, 2) pixels.
         stamp: capture stamp of the image (Time or int nanoseconds).
         frame_id: the camera's optical frame.
+        out: a cloud this function returned before, to refill and return (see
+            :func:`_pack_cloud`); None for a new message.
 
     Returns:
         16 + M points: the joints in ``JOINT_NAMES`` order (x, y NaN where LOST), then the
@@ -665,7 +668,7 @@ def observation_to_cloud(obs: ViewObservation, stamp: Time | int, frame_id: str)
     rest['error'] = np.nan
     rest['joint'] = BLOB_JOINT_INDEX
     rest['state'] = _LOST
-    return _pack_cloud(JOINTS_2D_LAYOUT, points, stamp, frame_id)
+    return _pack_cloud(JOINTS_2D_LAYOUT, points, stamp, frame_id, out)
 
 
 def cloud_to_observation(msg: PointCloud2) -> ViewObservation:
@@ -691,13 +694,16 @@ def cloud_to_observation(msg: PointCloud2) -> ViewObservation:
                            np.stack([blobs['x'], blobs['y']], axis=1).astype(np.float64))
 
 
-def hints_to_cloud(hints: MarkerHints, stamp: Time | int, frame_id: str) -> PointCloud2:
+def hints_to_cloud(hints: MarkerHints, stamp: Time | int, frame_id: str, *,
+                   out: PointCloud2 | None = None) -> PointCloud2:
     """Pack the hints for one camera (the joints_2d layout, 16 points, ``error`` NaN).
 
     Args:
         hints: positions (16, 2) pixels in that camera's raw image; states (16,).
         stamp: capture stamp of the frame the hints were computed from.
         frame_id: that camera's optical frame.
+        out: a cloud this function returned before, to refill and return (see
+            :func:`_pack_cloud`); None for a new message.
 
     Returns:
         16 points in ``JOINT_NAMES`` order; x, y NaN where the state is LOST (no hint).
@@ -712,7 +718,7 @@ def hints_to_cloud(hints: MarkerHints, stamp: Time | int, frame_id: str) -> Poin
     points['error'] = np.nan
     points['joint'] = np.arange(NUM_JOINTS)
     points['state'] = _checked_states(JOINTS_2D_LAYOUT, hints.states)
-    return _pack_cloud(JOINTS_2D_LAYOUT, points, stamp, frame_id)
+    return _pack_cloud(JOINTS_2D_LAYOUT, points, stamp, frame_id, out)
 
 
 def cloud_to_hints(msg: PointCloud2) -> MarkerHints:
@@ -731,8 +737,8 @@ def cloud_to_hints(msg: PointCloud2) -> MarkerHints:
 
 
 def joints_to_cloud(points: np.ndarray, states: np.ndarray, reprojection_error: np.ndarray,
-                    epipolar_residual: np.ndarray, stamp: Time | int,
-                    frame_id: str) -> PointCloud2:
+                    epipolar_residual: np.ndarray, stamp: Time | int, frame_id: str, *,
+                    out: PointCloud2 | None = None) -> PointCloud2:
     """Pack the 16 triangulated joints (the /skeleton/points layout).
 
     Args:
@@ -743,6 +749,8 @@ def joints_to_cloud(points: np.ndarray, states: np.ndarray, reprojection_error: 
         epipolar_residual: (16,) pixels, NaN where not seen in both views.
         stamp: capture stamp of the image pair.
         frame_id: the frame of ``points``.
+        out: a cloud this function returned before, to refill and return (see
+            :func:`_pack_cloud`); None for a new message.
 
     Returns:
         16 points in ``JOINT_NAMES`` order.
@@ -752,15 +760,17 @@ def joints_to_cloud(points: np.ndarray, states: np.ndarray, reprojection_error: 
     """
     points = _shaped('points', points, (NUM_JOINTS, 3))
     states = _checked_states(SKELETON_POINTS_LAYOUT, _shaped('states', states, (NUM_JOINTS,)))
-    out = np.zeros(NUM_JOINTS, dtype=SKELETON_POINTS_LAYOUT.dtype())
+    packed = np.zeros(NUM_JOINTS, dtype=SKELETON_POINTS_LAYOUT.dtype())
     lost = states == _LOST
     for axis, name in enumerate('xyz'):
-        out[name] = np.where(lost, np.nan, points[:, axis])
-    out['reprojection_error'] = _shaped('reprojection_error', reprojection_error, (NUM_JOINTS,))
-    out['epipolar_residual'] = _shaped('epipolar_residual', epipolar_residual, (NUM_JOINTS,))
-    out['joint'] = np.arange(NUM_JOINTS)
-    out['state'] = states
-    return _pack_cloud(SKELETON_POINTS_LAYOUT, out, stamp, frame_id)
+        packed[name] = np.where(lost, np.nan, points[:, axis])
+    packed['reprojection_error'] = _shaped('reprojection_error', reprojection_error,
+                                           (NUM_JOINTS,))
+    packed['epipolar_residual'] = _shaped('epipolar_residual', epipolar_residual,
+                                          (NUM_JOINTS,))
+    packed['joint'] = np.arange(NUM_JOINTS)
+    packed['state'] = states
+    return _pack_cloud(SKELETON_POINTS_LAYOUT, packed, stamp, frame_id, out)
 
 
 def cloud_to_joints(msg: PointCloud2) -> JointCloud:
@@ -792,16 +802,30 @@ def _shaped(name: str, values, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _pack_cloud(layout: CloudLayout, points: np.ndarray, stamp: Time | int,
-                frame_id: str) -> PointCloud2:
-    msg = PointCloud2()
+                frame_id: str, out: PointCloud2 | None = None) -> PointCloud2:
+    """A cloud of ``points`` ((N,) of ``layout.dtype()``), or ``out`` refilled with them.
+
+    A publisher may pass the cloud it published last as ``out``: rclpy's ``publish``
+    serialises synchronously, so the message is free again once published (provided nothing
+    else kept it). Refilling skips building the message and its PointFields (~6 us) and,
+    when the point count is the same, writes into the existing data buffer. ``out`` must
+    come from the same function (its fields are taken as they are).
+    """
+    if out is None:
+        msg = PointCloud2()
+        msg.fields = layout.point_fields()
+        msg.is_bigendian = False
+        msg.point_step = layout.point_step
+        msg.is_dense = False
+    else:
+        msg = out
     msg.header = make_header(stamp, frame_id)
     msg.height, msg.width = 1, points.shape[0]
-    msg.fields = layout.point_fields()
-    msg.is_bigendian = False
-    msg.point_step = layout.point_step
     msg.row_step = layout.point_step * points.shape[0]
-    msg.is_dense = False
-    msg.data = _bytes_array(points)
+    if out is not None and len(out.data) == points.nbytes:
+        np.frombuffer(out.data, dtype=np.uint8)[:] = points.view(np.uint8)
+    else:
+        msg.data = _bytes_array(points)
     return msg
 
 
