@@ -576,25 +576,24 @@ def test_cloud_serialisation_round_trip(rng):
 
 
 @pytest.mark.parametrize('blobs_before', [0, 2, 5])   # fewer, as many, more points than now
-def test_refilled_clouds_are_identical_to_new_ones(rng, blobs_before):
-    # A publisher refills the cloud it published last (out=): the bytes on the wire must be
-    # those of a new message, whatever the previous cloud held.
+def test_refilled_clouds_equal_new_ones(rng, blobs_before):
+    # A publisher refills the cloud it published last (out=): every field, the data bytes
+    # included, must be those of a new message, whatever the previous cloud held. (Compared
+    # as messages: the serialised bytes' alignment padding is not initialised.)
     obs = _observation(rng, blobs=2)
     previous = conv.observation_to_cloud(_observation(rng, blobs_before), 5, 'old')
     refilled = conv.observation_to_cloud(obs, STAMP, 'left_optical', out=previous)
     assert refilled is previous
-    assert serialize_message(refilled) == serialize_message(
-        conv.observation_to_cloud(obs, STAMP, 'left_optical'))
+    assert refilled == conv.observation_to_cloud(obs, STAMP, 'left_optical')
     hints = MarkerHints(obs.positions, obs.states)
     previous = conv.hints_to_cloud(MarkerHints.none(), 5, 'old')
-    assert serialize_message(conv.hints_to_cloud(hints, STAMP, 'cam', out=previous)) == \
-        serialize_message(conv.hints_to_cloud(hints, STAMP, 'cam'))
+    assert (conv.hints_to_cloud(hints, STAMP, 'cam', out=previous)
+            == conv.hints_to_cloud(hints, STAMP, 'cam'))
     points, states, reprojection, epipolar = _joints(rng)
     previous = conv.joints_to_cloud(*_joints(rng), 5, 'old')
-    assert serialize_message(conv.joints_to_cloud(points, states, reprojection, epipolar,
-                                                  STAMP, 'world', out=previous)) == \
-        serialize_message(conv.joints_to_cloud(points, states, reprojection, epipolar,
-                                               STAMP, 'world'))
+    assert (conv.joints_to_cloud(points, states, reprojection, epipolar, STAMP, 'world',
+                                 out=previous)
+            == conv.joints_to_cloud(points, states, reprojection, epipolar, STAMP, 'world'))
 
 
 # ------------------------------------------------------------------------------------------
@@ -825,6 +824,16 @@ def test_root_pose_rejects_nan(rng):
     pose = dataclasses.replace(_pose(rng), root_position=np.array([np.nan, 0.0, 0.0]))
     with pytest.raises(StereoMocapError, match='root pose: expected a finite'):
         conv.pose_to_root_pose(pose, STAMP)
+
+
+def test_refilled_joint_state_and_root_pose_equal_new_ones(rng):
+    pose = _pose(rng)
+    previous_state = conv.pose_to_joint_state(_pose(rng), 5)
+    previous_root = conv.pose_to_root_pose(_pose(rng), 5, 'old')
+    assert (conv.pose_to_joint_state(pose, STAMP, out=previous_state)
+            == conv.pose_to_joint_state(pose, STAMP))
+    assert (conv.pose_to_root_pose(pose, STAMP, 'world', out=previous_root)
+            == conv.pose_to_root_pose(pose, STAMP, 'world'))
 
 
 def _marker_values(marker_array):

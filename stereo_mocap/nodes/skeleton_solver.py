@@ -104,6 +104,10 @@ class SkeletonSolver(Node):
         self._root_pub = self.create_publisher(PoseStamped, 'skeleton/root_pose', reliable)
         self._marker_pub = self.create_publisher(MarkerArray, 'skeleton/markers', reliable)
         self._urdf_pub = self.create_publisher(String, 'skeleton/robot_description', latched)
+        # The messages published last, refilled for the next frame (publish() has serialised
+        # them by then): no new messages per frame.
+        self._joint_state: JointState | None = None
+        self._root_pose: PoseStamped | None = None
         self._sub = self.create_subscription(PointCloud2, 'skeleton/points', self._on_points,
                                              deep)
         self._publish_urdf()
@@ -137,17 +141,20 @@ class SkeletonSolver(Node):
                     throttle_duration_sec=self._throttle_s)
                 self._reset()
                 self._publish_urdf()
-            self._bones.update(joints.points, joints.states)
-            if not self._person_skeleton_set and self._bones.is_ready:
-                # Once this person's bones are measured, the solver uses them (held from then).
-                self._solver.skeleton = self._bones.skeleton(self._default_skeleton)
-                self._person_skeleton_set = True
-                self._publish_urdf()
-                self.get_logger().info('bone lengths measured: robot_description updated')
+            if not self._person_skeleton_set:
+                # Once this person's bones are measured, the solver uses them (held from then
+                # on, until a reset), so later frames need no bone samples.
+                self._bones.update(joints.points, joints.states)
+                if self._bones.is_ready:
+                    self._solver.skeleton = self._bones.skeleton(self._default_skeleton)
+                    self._person_skeleton_set = True
+                    self._publish_urdf()
+                    self.get_logger().info('bone lengths measured: robot_description updated')
             pose = self._solver.solve(joints.points, joints.states)
-            joint_state = conversions.pose_to_joint_state(pose, msg.header.stamp)
-            root = conversions.pose_to_root_pose(pose, msg.header.stamp,
-                                                 msg.header.frame_id)
+            joint_state = conversions.pose_to_joint_state(pose, msg.header.stamp,
+                                                          out=self._joint_state)
+            root = conversions.pose_to_root_pose(pose, msg.header.stamp, msg.header.frame_id,
+                                                 out=self._root_pose)
             markers = (conversions.skeleton_markers(joints.points, joints.states,
                                                     msg.header.stamp, msg.header.frame_id)
                        if self._markers_due(stamp_ns) else None)
@@ -157,6 +164,7 @@ class SkeletonSolver(Node):
             return
         self._last_stamp_ns = stamp_ns
         self.frames += 1
+        self._joint_state, self._root_pose = joint_state, root
         self._joint_pub.publish(joint_state)
         self._root_pub.publish(root)
         if markers is not None:

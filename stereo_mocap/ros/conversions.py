@@ -939,12 +939,17 @@ _PREDICTED_COLOUR = (1.0, 0.7, 0.0, 1.0)   # amber
 _JOINTS_ID, _BONES_ID = 0, 1
 
 
-def pose_to_joint_state(pose: SkeletonPose, stamp: Time | int) -> JointState:
+def pose_to_joint_state(pose: SkeletonPose, stamp: Time | int, *,
+                        out: JointState | None = None) -> JointState:
     """The /skeleton/joint_states message of one solved frame.
 
     Args:
         pose: the solver's output; ``dof_positions`` (21,) radians in ``DOF_NAMES`` order.
         stamp: capture stamp of the image pair.
+        out: a message this function returned before, to refill and return (its names are
+            kept: they never change); None for a new message. As for the clouds, a
+            publisher may pass the message it published last (``publish`` serialises it at
+            once).
 
     Returns:
         ``name`` = ``DOF_NAMES`` (always the same 21 names), ``position`` 1:1 with it,
@@ -958,15 +963,18 @@ def pose_to_joint_state(pose: SkeletonPose, stamp: Time | int) -> JointState:
         raise StereoMocapError(
             f'dof_positions: expected ({len(JOINT_STATE_NAMES)},) finite radians, got '
             f'shape {positions.shape}')
-    msg = JointState()
+    if out is None:
+        msg = JointState()
+        msg.name = list(JOINT_STATE_NAMES)
+    else:
+        msg = out
     msg.header = make_header(stamp, '')
-    msg.name = list(JOINT_STATE_NAMES)
     msg.position = array.array('d', positions.tobytes())
     return msg
 
 
-def pose_to_root_pose(pose: SkeletonPose, stamp: Time | int,
-                      frame_id: str = 'world') -> PoseStamped:
+def pose_to_root_pose(pose: SkeletonPose, stamp: Time | int, frame_id: str = 'world', *,
+                      out: PoseStamped | None = None) -> PoseStamped:
     """The /skeleton/root_pose message: the pelvis frame in the world frame.
 
     Args:
@@ -974,6 +982,8 @@ def pose_to_root_pose(pose: SkeletonPose, stamp: Time | int,
             (x, y, z, w), both in the world frame (z up).
         stamp: capture stamp of the image pair.
         frame_id: the world frame's name.
+        out: a message this function returned before, to refill and return (every field is
+            written); None for a new message.
 
     Raises:
         StereoMocapError: the root position or orientation is not finite or mis-shaped.
@@ -985,7 +995,7 @@ def pose_to_root_pose(pose: SkeletonPose, stamp: Time | int,
         raise StereoMocapError(
             f'root pose: expected a finite (3,) position and (4,) quaternion, got '
             f'{position.tolist()} and {quaternion.tolist()}')
-    msg = PoseStamped()
+    msg = PoseStamped() if out is None else out
     msg.header = make_header(stamp, frame_id)
     msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = map(float, position)
     orientation = msg.pose.orientation
@@ -1031,16 +1041,23 @@ def skeleton_markers(points_world: np.ndarray, states: np.ndarray, stamp: Time |
     colour = {True: _colour(_TRACKED_COLOUR), False: _colour(_PREDICTED_COLOUR)}
     header = make_header(stamp, frame_id)
 
+    # One Point per visible joint, shared by the sphere list and the bones that end there (as
+    # the colours are): building the ~45 Point messages was most of this function's cost.
+    # Python floats from tolist() are the same values as float() of each numpy element.
+    shown = {j: Point(x=x, y=y, z=z) for j, (x, y, z) in enumerate(points.tolist())
+             if visible[j]}
+    is_tracked = tracked.tolist()
+
     joints = _marker(header, namespace, _JOINTS_ID, Marker.SPHERE_LIST, joint_diameter_m,
                      lifetime_s)
-    for j in np.flatnonzero(visible):
-        joints.points.append(_point(points[j]))
-        joints.colors.append(colour[bool(tracked[j])])
+    for j, point in shown.items():
+        joints.points.append(point)
+        joints.colors.append(colour[is_tracked[j]])
     bones = _marker(header, namespace, _BONES_ID, Marker.LINE_LIST, bone_width_m, lifetime_s)
     for parent, child in SEGMENTS:
-        if visible[parent] and visible[child]:
-            bone_colour = colour[bool(tracked[parent] and tracked[child])]
-            bones.points.extend((_point(points[parent]), _point(points[child])))
+        if parent in shown and child in shown:
+            bone_colour = colour[is_tracked[parent] and is_tracked[child]]
+            bones.points.extend((shown[parent], shown[child]))
             bones.colors.extend((bone_colour, bone_colour))
     out = MarkerArray()
     for marker in (joints, bones):
@@ -1061,10 +1078,6 @@ def _marker(header: Header, namespace: str, marker_id: int, marker_type: int, si
     marker.color = _colour(_TRACKED_COLOUR)  # per-point colours override it
     marker.lifetime = _duration(lifetime_s)
     return marker
-
-
-def _point(xyz: np.ndarray) -> Point:
-    return Point(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]))
 
 
 def _colour(rgba: tuple[float, float, float, float]) -> ColorRGBA:
