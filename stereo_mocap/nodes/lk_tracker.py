@@ -47,7 +47,6 @@ from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from stereo_mocap.core import assignment
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tracking.observation import MarkerHints
@@ -139,8 +138,6 @@ class LkTracker(Node):
         self.get_logger().info(
             f'tracking markers in {self._image_sub.topic_name}, publishing '
             f'{self._pub.topic_name}')
-        # SciPy's assignment (~0.4 s to import) loads while discovery matches this node.
-        assignment.preload_in_background()
 
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""

@@ -48,7 +48,6 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
-from stereo_mocap.core import assignment
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.reconstruction import (
     PREDICTOR_CHOICES,
@@ -196,8 +195,6 @@ class Triangulator(Node):
             for side in _SIDES}
         self._wait_timer = self.create_timer(1.0, self._report_waiting)
         self._report_waiting()
-        # SciPy's assignment (~0.4 s to import) loads while discovery matches this node.
-        assignment.preload_in_background()
 
     # -- calibration --------------------------------------------------------------------------
 
