@@ -9,6 +9,8 @@ the default executor (for comparison measurements).
 """
 
 import os
+import signal
+import threading
 import time
 
 import rclpy
@@ -65,6 +67,7 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         rclpy.logging.get_logger(name).fatal(f'invalid parameters: {error}')
         rclpy.try_shutdown()
         return 1
+    stop_requested = _remember_sigint()
     try:
         executor.add_node(node)
         # spin() of these wheels' EventsExecutor never runs a callback (it busy-loops);
@@ -73,10 +76,10 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
             try:
                 executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
             except RuntimeError:
-                # The EventsExecutor may fail to hand an event to Python while SIGINT
-                # shuts the context down ("Unable to convert call argument"): that is
-                # the shutdown, not a failure of the node.
-                if rclpy.ok():
+                # When Ctrl-C's KeyboardInterrupt is raised while the EventsExecutor hands
+                # an event to Python, it surfaces as "Unable to convert call argument"
+                # instead (seen about once in thirty graph runs): that is the shutdown.
+                if rclpy.ok() and not stop_requested.is_set():
                     raise
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -86,6 +89,24 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _remember_sigint() -> threading.Event:
+    """Make SIGINT set the returned event, then raise KeyboardInterrupt as Python does.
+
+    A Python-level handler, so the main loop can tell a Ctrl-C that the EventsExecutor
+    reported as another error from a real failure. Our loop never blocks longer than
+    ``_SPIN_TIMEOUT_S``, so it does not need rclpy's own SIGINT handler (which this replaces)
+    to wake it.
+    """
+    requested = threading.Event()
+
+    def on_sigint(signum, frame):
+        requested.set()
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)
+    return requested
 
 
 class CallbackCpu:
