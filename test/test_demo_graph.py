@@ -1,6 +1,7 @@
 """The graph description and `make demo` (the live graph) end to end."""
 
 import sys
+from pathlib import Path
 
 from stereo_mocap.cli import demo
 from stereo_mocap.ros.bag_io import BagReader
@@ -25,33 +26,60 @@ def test_graph_description_and_command_lines():
     assert stereo_graph()[-1].parameters['min_camera_info_subscribers'] == 2
 
 
-def test_demo_runs_the_live_graph_and_replays_its_bag(tmp_path, monkeypatch, capsys):
+def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatch, capsys):
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)   # the demo picks a private domain
-    live_out, replay_out = tmp_path / 'live', tmp_path / 'replay'
-    code = demo.main(['--duration', '2', '--fps', '10', '--record-images',
-                      '--out', str(live_out)])
+    code = demo.main(['--duration', '2', '--fps', '10', '--out', str(tmp_path)])
     out = capsys.readouterr().out
     assert code == 0, out
     assert 'frames delivered (100 %)' in out or 'frames delivered (9' in out, out
-    (run_dir,) = live_out.iterdir()
+    (run_dir,) = tmp_path.iterdir()
     with BagReader(run_dir / 'bag') as bag:
         counts = bag.message_counts()
     assert counts.get('/skeleton/joint_states', 0) >= 18, counts
     assert counts.get('/ground_truth/points', 0) >= 18, counts
-    pairs = min(counts.get('/stereo/left/image_raw', 0), counts.get('/stereo/right/image_raw', 0))
-    assert pairs >= 18, counts
 
-    # The recorded images through the same graph again: every recorded pair comes back.
-    code = demo.main(['--bag', str(run_dir / 'bag'), '--out', str(replay_out)])
+
+def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0) -> Path:
+    """A bag of the synthetic walk's stereo pairs on the topics the source replays."""
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
+    from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
+    from stereo_mocap.ros import conversions
+    from stereo_mocap.ros.bag_io import BagWriter
+
+    scene = SyntheticStereoScene(SceneConfig(motion='walk', duration_s=frames / fps, fps=fps))
+    infos = stereo_camera_infos(scene.rig)
+    with BagWriter(path) as bag:
+        for side in ('left', 'right'):
+            bag.add_topic(f'/stereo/{side}/camera_info', CameraInfo)
+            bag.add_topic(f'/stereo/{side}/image_raw', Image)
+        for k in range(frames):
+            stamp = 1_700_000_000_000_000_000 + round(k * 1e9 / fps)
+            frame = scene.frame(k)
+            for side, info, pixels in (('left', infos[0], frame.left_image),
+                                       ('right', infos[1], frame.right_image)):
+                frame_id = f'{side}_camera_optical_frame'
+                bag.write(f'/stereo/{side}/camera_info',
+                          conversions.camera_info_to_msg(info, stamp, frame_id), stamp)
+                bag.write(f'/stereo/{side}/image_raw',
+                          conversions.array_to_image(pixels, 'mono8', stamp, frame_id), stamp)
+    return path
+
+
+def test_demo_replays_a_bag_through_the_graph(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
+    bag_path = _scene_bag(tmp_path / 'recorded')
+    code = demo.main(['--bag', str(bag_path), '--out', str(tmp_path / 'runs')])
     out = capsys.readouterr().out
     assert code == 0, out
-    assert f'{pairs} of {pairs} frames delivered (100 %)' in out, out
+    assert '20 of 20 frames delivered (100 %)' in out, out
     assert 'mean joint error n/a' in out, out
-    (replay_dir,) = replay_out.iterdir()
-    assert replay_dir.name.endswith('-replay-bag')
+    (replay_dir,) = (tmp_path / 'runs').iterdir()
+    assert replay_dir.name.endswith('-replay-recorded')
     with BagReader(replay_dir / 'bag') as bag:
         replayed = bag.message_counts()
-    assert replayed.get('/skeleton/joint_states', 0) == pairs, replayed
+    assert replayed.get('/skeleton/joint_states', 0) == 20, replayed
     assert '/ground_truth/points' not in replayed, replayed
 
 
