@@ -671,6 +671,25 @@ def observation_to_cloud(obs: ViewObservation, stamp: Time | int, frame_id: str,
     return _pack_cloud(JOINTS_2D_LAYOUT, points, stamp, frame_id, out)
 
 
+def _joints_2d_pixels(msg: PointCloud2):
+    """The joints of a joints_2d / joints_2d_hint cloud, in ``JOINT_NAMES`` order.
+
+    Returns:
+        (all points, the 16 joint rows, their states (16,), pixel positions (16, 2) NaN where
+        LOST, the blob rows' indices).
+
+    Raises:
+        CloudConversionError: the layout, sizes, joint indices or states are wrong.
+    """
+    points = _unpack_cloud(JOINTS_2D_LAYOUT, msg)
+    order, blob_rows = _joint_rows(JOINTS_2D_LAYOUT, points, allow_blobs=True)
+    joints = points[order]
+    states = _checked_states(JOINTS_2D_LAYOUT, joints['state'])
+    positions = np.stack([joints['x'], joints['y']], axis=1).astype(np.float64)
+    positions[states == _LOST] = np.nan
+    return points, joints, states, positions, blob_rows
+
+
 def cloud_to_observation(msg: PointCloud2) -> ViewObservation:
     """Unpack a joints_2d cloud (see the module docstring for the layout).
 
@@ -683,12 +702,7 @@ def cloud_to_observation(msg: PointCloud2) -> ViewObservation:
     Raises:
         CloudConversionError: the layout, sizes, joint indices or states are wrong.
     """
-    points = _unpack_cloud(JOINTS_2D_LAYOUT, msg)
-    order, blob_rows = _joint_rows(JOINTS_2D_LAYOUT, points, allow_blobs=True)
-    joints = points[order]
-    states = _checked_states(JOINTS_2D_LAYOUT, joints['state'])
-    positions = np.stack([joints['x'], joints['y']], axis=1).astype(np.float64)
-    positions[states == _LOST] = np.nan
+    points, joints, states, positions, blob_rows = _joints_2d_pixels(msg)
     blobs = points[blob_rows]
     return ViewObservation(positions, states, joints['error'].astype(np.float64),
                            np.stack([blobs['x'], blobs['y']], axis=1).astype(np.float64))
@@ -727,12 +741,7 @@ def cloud_to_hints(msg: PointCloud2) -> MarkerHints:
     Raises:
         CloudConversionError: the layout, sizes, joint indices or states are wrong.
     """
-    points = _unpack_cloud(JOINTS_2D_LAYOUT, msg)
-    order, _ = _joint_rows(JOINTS_2D_LAYOUT, points, allow_blobs=True)
-    joints = points[order]
-    states = _checked_states(JOINTS_2D_LAYOUT, joints['state'])
-    positions = np.stack([joints['x'], joints['y']], axis=1).astype(np.float64)
-    positions[states == _LOST] = np.nan
+    _, _, states, positions, _ = _joints_2d_pixels(msg)
     return MarkerHints(positions, states)
 
 
