@@ -91,7 +91,6 @@ def test_demo_refuses_a_missing_bag(tmp_path, capsys):
 
 def test_launch_file_builds_the_same_graph():
     import importlib.util
-    from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / 'launch' / 'stereo_mocap.launch.py'
     spec = importlib.util.spec_from_file_location('stereo_mocap_launch', path)

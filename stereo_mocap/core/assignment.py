@@ -11,12 +11,10 @@ SciPy by ``test/test_assignment.py``), so that extension is loaded on its own, i
 
 import importlib.machinery
 import importlib.util
-import threading
 from pathlib import Path
 
 import numpy as np
 
-_lock = threading.Lock()
 _function = None
 
 
@@ -39,15 +37,13 @@ def _compiled_lsap():
 
 def _load():
     global _function
-    with _lock:
-        if _function is None:
-            try:
-                _function = _compiled_lsap()
-            except (ImportError, OSError):
-                _function = None
-            if _function is None:
-                from scipy.optimize import linear_sum_assignment
-                _function = linear_sum_assignment
+    try:
+        _function = _compiled_lsap()
+    except (ImportError, OSError):
+        _function = None
+    if _function is None:
+        from scipy.optimize import linear_sum_assignment
+        _function = linear_sum_assignment
     return _function
 
 
