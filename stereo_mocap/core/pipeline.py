@@ -19,6 +19,7 @@ from stereo_mocap.core.reconstruction import (
     ReconstructionResult,
     StereoReconstructor,
 )
+from stereo_mocap.core.skeleton.tracker import SkeletonTracker, SkeletonTrackerConfig
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
@@ -29,10 +30,14 @@ class PipelineConfig:
 
     Attributes:
         tracker: both trackers' configuration.
-        reconstruction: the reconstruction's configuration.
+        model: 'skeleton' (the skeleton tracker) or 'points' (per-joint reconstruction).
+        skeleton: the skeleton tracker's configuration.
+        reconstruction: the per-joint reconstruction's configuration.
     """
 
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    model: str = 'skeleton'
+    skeleton: SkeletonTrackerConfig = field(default_factory=SkeletonTrackerConfig)
     reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
 
 
@@ -71,8 +76,11 @@ class StereoPipeline:
         self.config = config or PipelineConfig()
         self.rig = rig
         self.trackers = (MarkerTracker(self.config.tracker), MarkerTracker(self.config.tracker))
-        self.reconstructor = StereoReconstructor(rig, world_from_left,
-                                                 self.config.reconstruction)
+        if self.config.model == 'skeleton':
+            self.reconstructor = SkeletonTracker(rig, world_from_left, self.config.skeleton)
+        else:
+            self.reconstructor = StereoReconstructor(rig, world_from_left,
+                                                     self.config.reconstruction)
         self._default_skeleton = skeleton or Skeleton.from_height(
             self.config.reconstruction.body_height_m)
         self.solver = JointAngleSolver(self._default_skeleton)
@@ -104,7 +112,12 @@ class StereoPipeline:
         right = self.trackers[1].update(right_image, self._hints[1])
         reconstruction = self.reconstructor.update(stamp_s, left, right)
         self._hints = (reconstruction.hints_left, reconstruction.hints_right)
-        if not self._person_skeleton_set and self.reconstructor.bone_lengths_ready:
+        if isinstance(self.reconstructor, SkeletonTracker):
+            # One owner of the person's geometry: the solver measures angles on the
+            # skeleton the tracker fits.
+            if self.solver.skeleton is not self.reconstructor.skeleton:
+                self.solver.skeleton = self.reconstructor.skeleton
+        elif not self._person_skeleton_set and self.reconstructor.bone_lengths_ready:
             # Once this person's bones are measured, the solver uses them (held from then on).
             self.solver.skeleton = self.reconstructor.person_skeleton(self._default_skeleton)
             self._person_skeleton_set = True

@@ -1,0 +1,282 @@
+"""Fit the body pose to labelled 2D markers in every view: robust Gauss-Newton in image space.
+
+Cost, for pose x (root pose + 21 angles; ``kinematics`` module):
+
+    sum_v sum_j  w_vj * rho(|pi_v(p_j(x)) - m_vj|)  +  |x - x_prior|^2_Sigma
+
+- ``m_vj`` the marker of joint j measured in view v (ideal, undistorted pixels), ``w_vj`` its
+  weight (0 when unassigned: a marker seen in one view only still gives two equations);
+- ``rho`` the Cauchy loss of scale ``robust_scale_px`` (a wrong blob pulls little), solved by
+  iteratively reweighted least squares;
+- the prior is the motion model's prediction with per-parameter standard deviations: it keeps
+  unobserved angles (a twist about a straight limb, a limb hidden in both views) where the
+  motion model puts them;
+- joint limits are a box on the angles (hinges bend one way), enforced by projection after
+  each step.
+
+Each step solves the 27 x 27 normal equations (Levenberg-Marquardt damping); the Jacobian is
+analytic (``BodyKinematics.forward``), the pinhole projection's derivative closed-form.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.geometry.camera import PinholeCamera
+from stereo_mocap.core.geometry.stereo import StereoRig
+from stereo_mocap.core.skeleton.kinematics import (
+    DOFS,
+    NUM_PARAMS,
+    ROOT_POS,
+    ROOT_ROT,
+    BodyKinematics,
+    rotation_from_vector,
+    rotation_vector,
+)
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Tunables of the pose fit.
+
+    Attributes:
+        pixel_sigma_px: standard deviation of a marker centroid, pixels.
+        robust_scale_px: Cauchy scale: a residual this large gets half the weight, pixels.
+        iterations: Gauss-Newton steps per frame (the prediction starts close).
+        damping: Levenberg-Marquardt damping, relative to the normal matrix's diagonal.
+        min_depth_m: a joint closer to a camera than this is not used in that view, metres.
+    """
+
+    pixel_sigma_px: float = 1.0
+    robust_scale_px: float = 4.0
+    iterations: int = 4
+    damping: float = 1e-4
+    min_depth_m: float = 0.2
+
+    def __post_init__(self):
+        for name in ('pixel_sigma_px', 'robust_scale_px', 'min_depth_m'):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise StereoMocapError(f'fit parameter {name} must be positive, got {value!r}')
+        if int(self.iterations) != self.iterations or self.iterations < 1:
+            raise StereoMocapError(f'fit iterations must be a positive integer, got '
+                                   f'{self.iterations!r}')
+
+
+@dataclass(frozen=True)
+class BodyPose:
+    """A pose of the body.
+
+    Attributes:
+        root_position: (3,) metres, world frame.
+        root_rotation: (3, 3) the pelvis frame in the world.
+        dofs: (21,) radians, ``DOF_NAMES`` order.
+    """
+
+    root_position: np.ndarray
+    root_rotation: np.ndarray
+    dofs: np.ndarray
+
+    def moved(self, delta: np.ndarray) -> 'BodyPose':
+        """This pose changed by a (27,) parameter step (``kinematics`` layout)."""
+        return BodyPose(self.root_position + delta[ROOT_POS],
+                        rotation_from_vector(delta[ROOT_ROT]) @ self.root_rotation,
+                        self.dofs + delta[DOFS])
+
+    def difference(self, other: 'BodyPose') -> np.ndarray:
+        """(27,) the step that takes ``other`` to this pose (to first order)."""
+        out = np.empty(NUM_PARAMS)
+        out[ROOT_POS] = self.root_position - other.root_position
+        out[ROOT_ROT] = rotation_vector(self.root_rotation @ other.root_rotation.T)
+        out[DOFS] = self.dofs - other.dofs
+        return out
+
+
+class CameraViews:
+    """V calibrated cameras in the world frame, for projecting the model and its Jacobian.
+
+    Measurements are compared in ideal (undistorted) pixels: ``ideal_pixels`` removes each
+    camera's distortion once per frame, so the fit's projection is a plain pinhole.
+
+    Args:
+        cameras: V cameras (intrinsics and distortion).
+        rotations: (V, 3, 3) camera-from-world rotations (``x_cam = R x_world + t``).
+        translations: (V, 3) metres.
+    """
+
+    def __init__(self, cameras: list[PinholeCamera], rotations: np.ndarray,
+                 translations: np.ndarray):
+        self.cameras = tuple(cameras)
+        self.rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+        self.translations = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
+        if not len(self.cameras) == len(self.rotations) == len(self.translations) >= 1:
+            raise StereoMocapError('CameraViews needs one rotation and translation per camera')
+        k = np.array([c.camera_matrix for c in self.cameras])
+        self.focal = np.stack([k[:, 0, 0], k[:, 1, 1]], axis=1)      # (V, 2)
+        self.centre = np.stack([k[:, 0, 2], k[:, 1, 2]], axis=1)     # (V, 2)
+        self.skew = k[:, 0, 1]
+
+    @classmethod
+    def from_stereo(cls, rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray]
+                    ) -> 'CameraViews':
+        """The two cameras of a rig whose left optical frame sits at ``world_from_left``."""
+        rotation, position = (np.asarray(a, dtype=np.float64) for a in world_from_left)
+        left_r = rotation.T
+        left_t = -left_r @ position
+        right_r = rig.rotation @ left_r
+        right_t = rig.rotation @ left_t + rig.translation
+        return cls([rig.left, rig.right], np.stack([left_r, right_r]),
+                   np.stack([left_t, right_t]))
+
+    @property
+    def num_views(self) -> int:
+        """Number of cameras."""
+        return len(self.cameras)
+
+    def ideal_pixels(self, view: int, pixels: np.ndarray) -> np.ndarray:
+        """(N, 2) raw (distorted) pixels of one view -> ideal pinhole pixels (NaN stays NaN)."""
+        camera = self.cameras[view]
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        if not camera.has_distortion or pixels.shape[0] == 0:
+            return pixels.copy()
+        out = np.full_like(pixels, np.nan)
+        finite = np.all(np.isfinite(pixels), axis=1)
+        if np.any(finite):
+            normalised = camera.undistort_pixels(pixels[finite])
+            out[finite] = self._from_normalised(view, normalised)
+        return out
+
+    def raw_pixels(self, view: int, ideal: np.ndarray) -> np.ndarray:
+        """(N, 2) ideal pinhole pixels -> the camera's raw (distorted) pixels."""
+        camera = self.cameras[view]
+        ideal = np.asarray(ideal, dtype=np.float64).reshape(-1, 2)
+        if not camera.has_distortion:
+            return ideal.copy()
+        y = (ideal[:, 1] - self.centre[view, 1]) / self.focal[view, 1]
+        x = (ideal[:, 0] - self.centre[view, 0] - self.skew[view] * y) / self.focal[view, 0]
+        return camera.distort_normalized(np.stack([x, y], axis=1))
+
+    def _from_normalised(self, view: int, xy: np.ndarray) -> np.ndarray:
+        return np.stack([self.focal[view, 0] * xy[:, 0] + self.skew[view] * xy[:, 1]
+                         + self.centre[view, 0],
+                         self.focal[view, 1] * xy[:, 1] + self.centre[view, 1]], axis=1)
+
+    def to_cameras(self, points_world: np.ndarray) -> np.ndarray:
+        """(V, N, 3) points (N, 3, world, metres) in every camera's optical frame."""
+        return (np.einsum('vij,nj->vni', self.rotations, points_world)
+                + self.translations[:, None, :])
+
+    def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ideal pixels (V, N, 2) and depths (V, N) of world points (N, 3)."""
+        cam = self.to_cameras(points_world)
+        z = cam[..., 2]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            x, y = cam[..., 0] / z, cam[..., 1] / z
+        u = self.focal[:, None, 0] * x + self.skew[:, None] * y + self.centre[:, None, 0]
+        v = self.focal[:, None, 1] * y + self.centre[:, None, 1]
+        pixels = np.stack([u, v], axis=-1)
+        pixels[z <= 1e-9] = np.nan
+        return pixels, z
+
+    def project_with_jacobian(self, points_world: np.ndarray, point_jacobian: np.ndarray):
+        """Ideal pixels (V, N, 2), depths (V, N) and d pixels / d params (V, N, 2, P).
+
+        Args:
+            points_world: (N, 3) metres.
+            point_jacobian: (N, 3, P) d points / d params.
+        """
+        cam = self.to_cameras(points_world)
+        z = cam[..., 2]
+        safe_z = np.where(z > 1e-9, z, 1e-9)
+        x, y = cam[..., 0] / safe_z, cam[..., 1] / safe_z
+        fx, fy = self.focal[:, None, 0], self.focal[:, None, 1]
+        s = self.skew[:, None]
+        pixels = np.stack([fx * x + s * y + self.centre[:, None, 0],
+                           fy * y + self.centre[:, None, 1]], axis=-1)
+        # d(u, v) / d(camera point): (V, N, 2, 3).
+        d = np.zeros(z.shape + (2, 3))
+        d[..., 0, 0] = fx / safe_z
+        d[..., 0, 1] = s / safe_z
+        d[..., 0, 2] = -(fx * x + s * y) / safe_z
+        d[..., 1, 1] = fy / safe_z
+        d[..., 1, 2] = -fy * y / safe_z
+        d_world = d @ self.rotations[:, None, :, :]                         # (V, N, 2, 3)
+        jac = np.einsum('vnab,nbp->vnap', d_world, point_jacobian)
+        return pixels, z, jac
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The fitted pose of one frame.
+
+    Attributes:
+        pose: the fitted pose.
+        positions: (16, 3) the fitted joints, metres, world frame.
+        residuals_px: (V, 16) distance of each used marker from the fitted joint's
+            projection, ideal pixels (NaN where the joint had no marker in that view).
+        pixels: (V, 16, 2) the fitted joints' projections, ideal pixels.
+        cost: the final robust cost (data + prior), in units of pixel_sigma^2.
+    """
+
+    pose: BodyPose
+    positions: np.ndarray
+    residuals_px: np.ndarray
+    pixels: np.ndarray
+    cost: float
+
+
+def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarray,
+             weights: np.ndarray, start: BodyPose, prior: BodyPose, prior_sigma: np.ndarray,
+             limits: np.ndarray, config: FitConfig) -> FitResult:
+    """Robust Gauss-Newton fit of the pose to labelled markers (module docstring).
+
+    Args:
+        kinematics: the person's forward kinematics.
+        views: the cameras.
+        measured: (V, 16, 2) ideal pixels of each joint's marker per view (NaN: none).
+        weights: (V, 16) >= 0, confidence of each marker (0: not used).
+        start: the first linearisation point (usually the prediction).
+        prior: the prior mean (the motion model's prediction).
+        prior_sigma: (27,) standard deviation of each parameter about the prior.
+        limits: (21, 2) lower and upper bound of each joint angle, radians.
+        config: tunables.
+    """
+    usable = (weights > 0) & np.all(np.isfinite(measured), axis=-1)
+    base_weight = np.where(usable, weights, 0.0) / config.pixel_sigma_px ** 2
+    measured = np.where(usable[..., None], measured, 0.0)
+    prior_info = 1.0 / np.square(prior_sigma)
+    c2 = config.robust_scale_px ** 2
+    pose = start
+    for iteration in range(config.iterations + 1):
+        positions, _, jac = kinematics.forward(pose.root_position, pose.root_rotation,
+                                               pose.dofs, jacobian=True)
+        pixels, depth, pix_jac = views.project_with_jacobian(positions, jac)
+        residual = pixels - measured                                     # (V, 16, 2)
+        squared = np.sum(residual ** 2, axis=-1)
+        in_front = depth > config.min_depth_m
+        w = np.where(in_front, base_weight, 0.0)
+        # Cauchy IRLS weight, and the robust cost it minimises.
+        w_robust = w / (1.0 + squared / c2)
+        prior_residual = pose.difference(prior)
+        cost = (float(np.sum(w * c2 * np.log1p(squared / c2)))
+                + float(prior_residual ** 2 @ prior_info))
+        if iteration == config.iterations:
+            break
+        flat_jac = pix_jac.reshape(-1, NUM_PARAMS)
+        flat_w = np.repeat(w_robust.reshape(-1), 2)
+        flat_r = residual.reshape(-1)
+        weighted = flat_jac * flat_w[:, None]
+        normal = flat_jac.T @ weighted
+        gradient = weighted.T @ flat_r
+        normal[np.diag_indices(NUM_PARAMS)] += prior_info
+        gradient += prior_info * prior_residual
+        diagonal = np.diag(normal).copy()
+        normal[np.diag_indices(NUM_PARAMS)] += config.damping * diagonal + 1e-9
+        step = np.linalg.solve(normal, -gradient)
+        pose = pose.moved(step)
+        clipped = np.clip(pose.dofs, limits[:, 0], limits[:, 1])
+        if not np.array_equal(clipped, pose.dofs):
+            pose = BodyPose(pose.root_position, pose.root_rotation, clipped)
+    residual_px = np.where(usable & in_front, np.sqrt(squared), np.nan)
+    return FitResult(pose, positions, residual_px, pixels, cost)

@@ -1,0 +1,124 @@
+"""The person model: this person's skeleton, calibrated in the start pose and then held.
+
+One owner for the person's geometry: the skeleton tracker fits with it, the joint-angle solver
+measures angles against it, and the node graph publishes it once (latched).
+
+Calibration. While the person holds the start pose, every frame whose joints are measured in
+both views gives one sample of each segment: for the torso (the pelvis's children: chest and
+hips; the chest's: neck and shoulders) the full offset vector in the parent's fitted frame,
+because real torsos differ from the default proportions in shape, not just in size; for the
+head and the limbs the length only (their direction is what the joint angles move). Until a
+segment has ``frames`` samples the skeleton is provisional: the trimmed mean of the samples so
+far (``trim`` of them cut at each end, per component), recomputed every frame, so the fit uses
+this person's size from the first labelled frame on. Then the value is held for the session.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS, Skeleton
+from stereo_mocap.core.errors import StereoMocapError
+
+J = JOINT_INDEX
+# Segments whose whole offset vector is calibrated (rigid torso), the rest by length only.
+TORSO_SEGMENTS = frozenset(J[n] for n in ('chest', 'r_hip', 'l_hip', 'neck', 'r_shoulder',
+                                          'l_shoulder'))
+
+
+@dataclass(frozen=True)
+class PersonCalibrationConfig:
+    """Tunables of the start-pose calibration.
+
+    Attributes:
+        frames: samples per segment before its value is fixed.
+        trim: share of the samples cut at each end before averaging (0.2 = 20 %).
+        max_relative_change: a calibrated length differing from the prior by more than this
+            share is refused (a mislabelled marker, not a person): the prior is kept.
+    """
+
+    frames: int = 20
+    trim: float = 0.2
+    max_relative_change: float = 0.4
+
+    def __post_init__(self):
+        if int(self.frames) != self.frames or self.frames < 1:
+            raise StereoMocapError(f'calibration frames must be >= 1, got {self.frames!r}')
+        if not 0.0 <= self.trim < 0.5:
+            raise StereoMocapError(f'calibration trim must be in [0, 0.5), got {self.trim!r}')
+
+
+def trimmed_mean(samples: np.ndarray, trim: float) -> np.ndarray:
+    """Mean of (N, ...) samples over axis 0 after cutting ``trim`` of them at each end."""
+    ordered = np.sort(samples, axis=0)
+    cut = int(np.floor(trim * ordered.shape[0]))
+    kept = ordered[cut:ordered.shape[0] - cut] if ordered.shape[0] > 2 * cut else ordered
+    return kept.mean(axis=0)
+
+
+class PersonModel:
+    """The person's skeleton: a prior until calibrated in the start pose, then held.
+
+    Args:
+        prior: the skeleton to start from (default proportions at a body height).
+        config: calibration tunables.
+    """
+
+    def __init__(self, prior: Skeleton, config: PersonCalibrationConfig | None = None):
+        self.prior = prior
+        self.config = config or PersonCalibrationConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the calibration: back to the prior."""
+        self.skeleton = self.prior
+        self._samples: list[list[np.ndarray]] = [[] for _ in range(NUM_JOINTS)]
+        self._fixed = np.zeros(NUM_JOINTS, dtype=bool)
+        self._fixed[0] = True
+        self.version = 0   # increments whenever ``skeleton`` changes
+
+    @property
+    def calibrated(self) -> bool:
+        """Whether every segment's value is fixed."""
+        return bool(np.all(self._fixed))
+
+    def add_frame(self, points: np.ndarray, measured: np.ndarray, frames: np.ndarray) -> None:
+        """Add one frame of measured joints.
+
+        Args:
+            points: (16, 3) joints triangulated from both views, metres, world frame.
+            measured: (16,) bool, which rows are measured.
+            frames: (16, 3, 3) the fitted joint frames in the world (for torso offsets).
+        """
+        if self.calibrated:
+            return
+        for j in range(1, NUM_JOINTS):
+            parent = PARENTS[j]
+            if self._fixed[j] or not (measured[j] and measured[parent]):
+                continue
+            vector = points[j] - points[parent]
+            sample = (frames[parent].T @ vector if j in TORSO_SEGMENTS
+                      else np.array([np.linalg.norm(vector)]))
+            self._samples[j].append(sample)
+            if len(self._samples[j]) >= self.config.frames:
+                self._fixed[j] = True
+        self.skeleton = self._calibrated_skeleton()
+        self.version += 1
+
+    def _calibrated_skeleton(self) -> Skeleton:
+        offsets = np.array(self.prior.offsets)
+        for j in range(1, NUM_JOINTS):
+            if not self._samples[j]:
+                continue
+            value = trimmed_mean(np.array(self._samples[j]), self.config.trim)
+            prior = offsets[j]
+            prior_length = float(np.linalg.norm(prior))
+            candidate = value if j in TORSO_SEGMENTS else prior / prior_length * value[0]
+            length = float(np.linalg.norm(candidate))
+            if abs(length - prior_length) <= self.config.max_relative_change * prior_length:
+                offsets[j] = candidate
+        pelvis_height = self.prior.pelvis_height * (
+            float(np.sum(np.linalg.norm(offsets[[J['r_hip'], J['r_knee'], J['r_ankle']]],
+                                        axis=1)))
+            / float(np.sum(self.prior.bone_lengths[[J['r_hip'], J['r_knee'], J['r_ankle']]])))
+        return Skeleton(offsets=offsets, pelvis_height=pelvis_height)

@@ -1,0 +1,380 @@
+"""The skeleton tracker: one stereo frame in, the fitted body and its 16 labelled joints out.
+
+Per frame (``SkeletonTracker.update``):
+
+1. **Predict** the pose with constant velocity (``motion``) and project its joints into both
+   views.
+2. **Assign** each view's blobs to the joints, with an "occluded" option and gates about the
+   predictions (``assignment``); a joint assigned in both views must satisfy the epipolar
+   constraint.
+3. **Fit** the pose to the assigned markers in image space (``fit``: robust Gauss-Newton,
+   analytic Jacobian, joint limits, the prediction as prior). A marker far off the fitted
+   joint afterwards is an outlier: it is dropped and the pose refitted.
+4. **States**: a joint with a marker in at least one view is TRACKED; one hidden in both is
+   PREDICTED (placed by the chain and the motion model) until ``predicted_timeout_s``, then
+   LOST.
+5. **Hints** for the trackers' next images (``hints``), the person model's calibration in the
+   first frames (``person``), the motion model's velocity.
+
+Tracking starts (and restarts after it was lost: too few markers assigned for a while) by
+labelling the blobs in the start pose (``initialise``).
+
+Frames: observations are raw pixels; the fit works in ideal (undistorted) pixels and the world
+frame (z up); results are given in the world and the left optical frame.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import NUM_JOINTS, Skeleton
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.geometry.stereo import StereoRig
+from stereo_mocap.core.reconstruction import ReconstructionResult
+from stereo_mocap.core.skeleton.assignment import (
+    AssignmentConfig,
+    assign_view,
+    gate_radii,
+    symmetric_epipolar_distance,
+)
+from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
+from stereo_mocap.core.skeleton.hints import view_hints
+from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
+from stereo_mocap.core.skeleton.kinematics import PARAM_MOVES_JOINT, BodyKinematics
+from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
+from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
+from stereo_mocap.core.states import TrackState
+from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
+
+_VIEWS = ('left', 'right')
+
+
+@dataclass(frozen=True)
+class SkeletonTrackerConfig:
+    """Tunables of the skeleton tracker.
+
+    Attributes:
+        fit, motion, assignment, initialise, person: the parts' tunables.
+        body_height_m: prior body height before labelling measures the person, metres.
+        max_residual_px: a marker farther than this from its fitted joint is an outlier.
+        predicted_timeout_s: a joint hidden in both views longer than this is LOST.
+        lost_min_joints: tracking is lost when fewer joints than this have a marker ...
+        lost_after_frames: ... for this many consecutive frames (then re-initialise).
+        start_prior_factor: the prior's sigmas are this much wider on the first frame.
+    """
+
+    fit: FitConfig = field(default_factory=FitConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    assignment: AssignmentConfig = field(default_factory=AssignmentConfig)
+    initialise: InitialiseConfig = field(default_factory=InitialiseConfig)
+    person: PersonCalibrationConfig = field(default_factory=PersonCalibrationConfig)
+    body_height_m: float = 1.75
+    max_residual_px: float = 8.0
+    predicted_timeout_s: float = 1.0
+    lost_min_joints: int = 5
+    lost_after_frames: int = 8
+    start_prior_factor: float = 4.0
+
+    def __post_init__(self):
+        if not self.max_residual_px > 0 or not self.predicted_timeout_s > 0:
+            raise StereoMocapError('max_residual_px and predicted_timeout_s must be positive')
+        if not 1 <= self.lost_min_joints <= NUM_JOINTS or self.lost_after_frames < 1:
+            raise StereoMocapError('lost_min_joints must be 1-16, lost_after_frames >= 1')
+
+
+@dataclass(frozen=True)
+class _ViewData:
+    """One view's candidates this frame: raw and ideal pixels, and the tracker's labels."""
+
+    raw: np.ndarray        # (M, 2) raw pixels
+    ideal: np.ndarray      # (M, 2) ideal pixels
+    lk_joint: np.ndarray   # (M,) joint the tracker followed onto it, -1 for none
+    lk_tracked: np.ndarray  # (16,) bool
+
+
+class SkeletonTracker:
+    """Stateful per-frame skeleton tracking of one person seen by a stereo rig.
+
+    Args:
+        rig: the calibrated stereo pair.
+        world_from_left: (3, 3) rotation and (3,) position (m) of the left optical frame in
+            the world frame (z up).
+        config: tunables.
+    """
+
+    def __init__(self, rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
+                 config: SkeletonTrackerConfig | None = None):
+        self.rig = rig
+        self.config = config or SkeletonTrackerConfig()
+        rotation, position = (np.asarray(a, dtype=np.float64) for a in world_from_left)
+        if rotation.shape != (3, 3) or position.shape != (3,):
+            raise StereoMocapError('world_from_left must be a (3, 3) rotation and a (3,) '
+                                   'position in metres')
+        self._world = (rotation, position)
+        self.views = CameraViews.from_stereo(rig, self._world)
+        # F for ideal pixels of both views (the cameras' own K, distortion removed).
+        self._fundamental = rig.fundamental_matrix
+        self.person = PersonModel(Skeleton.from_height(self.config.body_height_m),
+                                  self.config.person)
+        self.motion = MotionModel(self.config.motion)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the person, the pose and the labels."""
+        self.person.reset()
+        self.motion.reset()
+        self._kinematics = BodyKinematics(self.person.skeleton)
+        self._kinematics_version = -1
+        self.pose: BodyPose | None = None
+        self._fitted_pixels = None            # (2, 16, 2) ideal pixels of the last fit
+        self._last_stamp: float | None = None
+        self._last_seen = np.full((2, NUM_JOINTS), -np.inf)   # per view, stamp
+        self._last_any = np.full(NUM_JOINTS, -np.inf)
+        self._weak_frames = 0
+
+    @property
+    def initialised(self) -> bool:
+        """Whether a pose is being tracked."""
+        return self.pose is not None
+
+    @property
+    def skeleton(self) -> Skeleton:
+        """The person's skeleton as fitted now (the prior until calibrated)."""
+        return self._kinematics.skeleton
+
+    def to_left(self, points_world: np.ndarray) -> np.ndarray:
+        """(N, 3) world frame -> left optical frame, metres."""
+        rotation, position = self._world
+        return (np.asarray(points_world) - position) @ rotation
+
+    # -- the frame update ---------------------------------------------------------------------
+
+    def update(self, stamp_s: float, left: ViewObservation,
+               right: ViewObservation) -> ReconstructionResult:
+        """Track one stereo frame.
+
+        Args:
+            stamp_s: the pair's capture stamp, seconds (a stamp that is not after the
+                previous one resets the tracker: a bag loop).
+            left, right: the two trackers' observations of this pair.
+
+        Returns:
+            The frame's joints, states, diagnostics and the hints for the next frame.
+        """
+        stamp_s = float(stamp_s)
+        warnings: list[str] = []
+        if self._last_stamp is not None and stamp_s <= self._last_stamp:
+            warnings.append(f'stamp {stamp_s:.6f} s is not after the previous '
+                            f'{self._last_stamp:.6f} s: tracker reset (a bag loop?)')
+            self.reset()
+        dt = (stamp_s - self._last_stamp) if self._last_stamp is not None else 1.0 / 30.0
+        self._last_stamp = stamp_s
+        data = [self._view_data(v, obs, warnings) for v, obs in enumerate((left, right))]
+        if self.pose is None:
+            return self._start(stamp_s, data, warnings)
+        return self._track(stamp_s, dt, data, warnings)
+
+    def _view_data(self, view: int, observation: ViewObservation,
+                   warnings: list[str]) -> _ViewData:
+        tracked = observation.tracked & np.all(np.isfinite(observation.positions), axis=1)
+        if np.any(observation.tracked & ~tracked):
+            warnings.append(f'{_VIEWS[view]} observation has tracked joints with NaN/inf '
+                            f'pixels: ignored (check the {_VIEWS[view]} tracker)')
+        blobs = observation.blobs[np.all(np.isfinite(observation.blobs), axis=1)]
+        joints = np.flatnonzero(tracked)
+        raw = np.concatenate([observation.positions[joints], blobs])
+        lk_joint = np.concatenate([joints, np.full(len(blobs), -1)]).astype(np.intp)
+        return _ViewData(raw, self.views.ideal_pixels(view, raw), lk_joint, tracked)
+
+    def _start(self, stamp_s: float, data: list[_ViewData],
+               warnings: list[str]) -> ReconstructionResult:
+        config = self.config
+        start = initialise(self.rig, self._world, data[0].raw, data[1].raw,
+                           self.person.skeleton, not self.person.calibrated, config.initialise)
+        if not start.ok:
+            warnings.append('cannot initialise: ' + '; '.join(start.problems))
+            return self._lost_result(stamp_s, warnings)
+        if not self.person.calibrated and start.skeleton is not None:
+            # The labelled frame is the calibration's first sample.
+            self.person.prior = start.skeleton
+            self.person.reset()
+            _, frames = BodyKinematics(start.skeleton).forward(
+                start.pose.root_position, start.pose.root_rotation, start.pose.dofs)
+            labelled = np.all(np.isfinite(start.points), axis=1)
+            self.person.add_frame(start.points, labelled, frames)
+        self._refresh_kinematics()
+        assigned = np.stack([start.left_index, start.right_index])
+        sigma = self.motion.prior_sigma(1.0 / 30.0) * config.start_prior_factor
+        self.motion.reset()
+        result = self._fit_and_publish(stamp_s, 1.0 / 30.0, data, assigned, start.pose,
+                                       start.pose, sigma, warnings, first=True)
+        self._weak_frames = 0
+        return result
+
+    def _track(self, stamp_s: float, dt: float, data: list[_ViewData],
+               warnings: list[str]) -> ReconstructionResult:
+        config = self.config
+        self._refresh_kinematics()
+        predicted = self.motion.predict(self.pose, dt)
+        positions, _ = self._kinematics.forward(predicted.root_position,
+                                                predicted.root_rotation, predicted.dofs)
+        pixels, depth = self.views.project(positions)
+        assigned = np.full((2, NUM_JOINTS), -1, dtype=np.intp)
+        costs = np.full((2, NUM_JOINTS), np.inf)
+        for v in range(2):
+            motion = np.linalg.norm(pixels[v] - self._fitted_pixels[v], axis=1)
+            gates = gate_radii(motion, stamp_s - self._last_seen[v], config.assignment)
+            usable = depth[v] > config.fit.min_depth_m
+            result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint, usable,
+                                 config.assignment)
+            assigned[v], costs[v] = result.candidate, result.cost
+        self._check_epipolar(data, assigned, costs)
+        sigma = self.motion.prior_sigma(dt)
+        return self._fit_and_publish(stamp_s, dt, data, assigned, predicted, predicted, sigma,
+                                     warnings)
+
+    def _check_epipolar(self, data, assigned, costs) -> None:
+        """A joint assigned in both views must be on its epipolar lines; else the worse view
+        gives it up."""
+        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        if both.size == 0:
+            return
+        left = data[0].ideal[assigned[0, both]]
+        right = data[1].ideal[assigned[1, both]]
+        residual = symmetric_epipolar_distance(self._ideal_fundamental(), left, right)
+        bad = both[~(residual <= self.config.assignment.epipolar_tolerance_px)]
+        for j in bad:
+            worse = 0 if costs[0, j] >= costs[1, j] else 1
+            assigned[worse, j] = -1
+
+    def _ideal_fundamental(self) -> np.ndarray:
+        # rig.fundamental_matrix is for undistorted pixels with each camera's own K: the
+        # ideal pixels used here.
+        return self._fundamental
+
+    def _fit_and_publish(self, stamp_s, dt, data, assigned, start, prior, sigma, warnings,
+                         first: bool = False) -> ReconstructionResult:
+        config = self.config
+        measured = np.full((2, NUM_JOINTS, 2), np.nan)
+        for v in range(2):
+            rows = assigned[v] >= 0
+            measured[v, rows] = data[v].ideal[assigned[v, rows]]
+        weights = (assigned >= 0).astype(np.float64)
+        limits = self.motion.limits
+        fit = fit_pose(self._kinematics, self.views, measured, weights, start, prior, sigma,
+                       limits, config.fit)
+        outliers = fit.residuals_px > config.max_residual_px
+        if np.any(outliers):
+            assigned = np.where(outliers, -1, assigned)
+            weights = np.where(outliers, 0.0, weights)
+            fit = fit_pose(self._kinematics, self.views, measured, weights, fit.pose, prior,
+                           sigma, limits, config.fit)
+        seen = assigned >= 0
+        self._last_seen[seen] = stamp_s
+        any_view = np.any(seen, axis=0)
+        self._last_any[any_view] = stamp_s
+
+        states = np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8)
+        states[any_view] = TrackState.TRACKED
+        hidden_for = stamp_s - self._last_any
+        states[~any_view & (hidden_for <= config.predicted_timeout_s)] = TrackState.PREDICTED
+
+        # Velocity from the fitted poses; parameters no marker moved decay.
+        if not first:
+            observed = np.any(PARAM_MOVES_JOINT[any_view], axis=0)
+            self.motion.update(self.pose, fit.pose, dt, observed)
+        self._calibrate(data, assigned, fit)
+        self.pose = fit.pose
+        self._fitted_pixels = fit.pixels
+
+        count = int(np.count_nonzero(any_view))
+        self._weak_frames = self._weak_frames + 1 if count < config.lost_min_joints else 0
+        lost = self._weak_frames >= config.lost_after_frames
+        if lost:
+            warnings.append(f'only {count} joints had a marker for {self._weak_frames} '
+                            f'frames: tracking lost, re-initialising from the blobs')
+        hints = self._hints(dt, data, assigned, fit.pixels)
+        result = self._result(stamp_s, fit.positions, states, fit.residuals_px, data,
+                              assigned, hints, warnings)
+        if lost:
+            self.pose = None
+            self.motion.reset()
+            self._weak_frames = 0
+        return result
+
+    def _calibrate(self, data, assigned, fit) -> None:
+        """Feed the person model joints measured in both views (triangulated)."""
+        if self.person.calibrated:
+            return
+        both = (assigned[0] >= 0) & (assigned[1] >= 0)
+        if np.count_nonzero(both) < 4:
+            return
+        points = np.full((NUM_JOINTS, 3), np.nan)
+        rows = np.flatnonzero(both)
+        points[rows] = self._triangulate(data[0].ideal[assigned[0, rows]],
+                                         data[1].ideal[assigned[1, rows]])
+        _, frames = self._kinematics.forward(fit.pose.root_position, fit.pose.root_rotation,
+                                             fit.pose.dofs)
+        self.person.add_frame(points, both & np.all(np.isfinite(points), axis=1), frames)
+
+    def _triangulate(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """(N, 3) world points from ideal pixel pairs (linear, two views)."""
+        out = np.empty((left.shape[0], 3))
+        projections = [np.hstack([self.views.rotations[v], self.views.translations[v][:, None]])
+                       for v in range(2)]
+        k = [self.views.cameras[v].camera_matrix for v in range(2)]
+        for i in range(left.shape[0]):
+            rows = []
+            for v, pixel in enumerate((left[i], right[i])):
+                p = k[v] @ projections[v]
+                rows.append(pixel[0] * p[2] - p[0])
+                rows.append(pixel[1] * p[2] - p[1])
+            _, _, vt = np.linalg.svd(np.array(rows))
+            out[i] = vt[-1, :3] / vt[-1, 3]
+        return out
+
+    def _refresh_kinematics(self) -> None:
+        if self._kinematics_version != self.person.version:
+            self._kinematics = BodyKinematics(self.person.skeleton)
+            self._kinematics_version = self.person.version
+
+    def _hints(self, dt, data, assigned, fitted_pixels) -> tuple[MarkerHints, MarkerHints]:
+        upcoming = self.motion.predict(self.pose, dt)
+        positions, _ = self._kinematics.forward(upcoming.root_position,
+                                                upcoming.root_rotation, upcoming.dofs)
+        next_ideal, _ = self.views.project(positions)
+        out = []
+        for v in range(2):
+            out.append(view_hints(self.views.raw_pixels(v, next_ideal[v]),
+                                  self.views.raw_pixels(v, fitted_pixels[v]), data[v].raw,
+                                  assigned[v], data[v].lk_joint, data[v].lk_tracked))
+        return out[0], out[1]
+
+    def _result(self, stamp_s, positions, states, residuals, data, assigned, hints,
+                warnings) -> ReconstructionResult:
+        points_world = np.where((states == TrackState.LOST)[:, None], np.nan, positions)
+        with np.errstate(invalid='ignore'):
+            reprojection = np.nanmean(np.where(np.isfinite(residuals), residuals, np.nan),
+                                      axis=0) if np.any(np.isfinite(residuals)) else \
+                np.full(NUM_JOINTS, np.nan)
+        epipolar = np.full(NUM_JOINTS, np.nan)
+        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        if both.size:
+            epipolar[both] = symmetric_epipolar_distance(
+                self._ideal_fundamental(), data[0].ideal[assigned[0, both]],
+                data[1].ideal[assigned[1, both]])
+        return ReconstructionResult(
+            stamp_s=stamp_s, points_left=self.to_left(points_world), points_world=points_world,
+            states=states, reprojection_error_px=reprojection, epipolar_residual_px=epipolar,
+            hints_left=hints[0], hints_right=hints[1], initialised=self.pose is not None,
+            warnings=tuple(warnings))
+
+    def _lost_result(self, stamp_s, warnings) -> ReconstructionResult:
+        nan3 = np.full((NUM_JOINTS, 3), np.nan)
+        nan = np.full(NUM_JOINTS, np.nan)
+        return ReconstructionResult(
+            stamp_s=stamp_s, points_left=nan3, points_world=nan3.copy(),
+            states=np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8),
+            reprojection_error_px=nan, epipolar_residual_px=nan.copy(),
+            hints_left=MarkerHints.none(), hints_right=MarkerHints.none(), initialised=False,
+            warnings=tuple(warnings))
