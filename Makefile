@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Keep DDS traffic on this machine unless the user already chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: demo preview test lint venv clean bench-accuracy bench-graph
+.PHONY: demo preview test lint venv clean bench-accuracy bench-graph bench-pose2sim
 
 venv: $(STAMP)
 
@@ -36,3 +36,6 @@ bench-accuracy: $(STAMP)
 
 bench-graph: $(STAMP)
 	$(PY) -m stereo_mocap.cli.bench_graph $(ARGS)
+
+bench-pose2sim: $(STAMP)
+	$(PY) -m stereo_mocap.cli.bench_pose2sim $(ARGS)

@@ -11,3 +11,7 @@ class CalibrationError(StereoMocapError):
 
 class BvhError(StereoMocapError):
     """A BVH file cannot be parsed, or its joints cannot be mapped onto the skeleton."""
+
+
+class PoseDataError(StereoMocapError):
+    """A file of detected keypoints or 3D markers (OpenPose JSON, TRC) is missing or malformed."""
