@@ -12,13 +12,16 @@ from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.metrics import (
     NON_LEAF_JOINTS,
     count_swaps,
+    coverage_pct,
+    longest_all_lost_run,
+    mean_error_mm,
     observable_rotation_errors_deg,
     position_errors_mm,
     reacquisition_delays,
     state_shares,
 )
 from stereo_mocap.core.pipeline import PipelineConfig, StereoPipeline
-from stereo_mocap.core.scene.synthetic import StereoFrame, SyntheticStereoScene
+from stereo_mocap.core.scene.synthetic import GroundTruth, StereoFrame, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
 
 # A marker counts as (re)appeared once this share of its blob is seen in both views: the
@@ -41,6 +44,8 @@ class SequenceRun:
         seconds_per_frame: (F,) pipeline time per stereo pair (rendering excluded).
         warnings: every warning the reconstruction raised, with its frame index.
         skeleton: the true skeleton (for the observable-rotation metric).
+        fps: the scene's frame rate, frames per second (None if unknown: durations in
+            seconds are then NaN).
     """
 
     truth_points: np.ndarray
@@ -53,6 +58,7 @@ class SequenceRun:
     seconds_per_frame: np.ndarray
     warnings: tuple[tuple[int, str], ...]
     skeleton: Skeleton
+    fps: float | None = None
 
 
 @dataclass(frozen=True)
@@ -62,17 +68,24 @@ class Scores:
     Attributes:
         mpjpe_mean_mm, mpjpe_p95_mm: joint position error over joint-frames with an estimate
             (TRACKED or PREDICTED), millimetres.
+        mpjpe_tracked_mm, mpjpe_predicted_mm: mean joint position error of the TRACKED and of
+            the PREDICTED joint-frames alone, millimetres (NaN when there are none).
         angle_rmse_deg: RMS error of the local rotations of the non-leaf joints (the pelvis
             orientation included), degrees, over joint-frames with an estimate; a twist that
             point markers cannot observe (about a straight limb, or the neck) is left out
             (``metrics.observable_rotation_errors_deg``).
         tracked_pct, predicted_pct, lost_pct: shares of joint-frames per state.
+        coverage_pct: share of joint-frames with an estimate (TRACKED or PREDICTED), percent.
         swaps: left/right swap events.
         reacquisition_mean_frames, reacquisition_max_frames: frames from a marker's
             reappearance (fully visible in both views again) to TRACKED; NaN when nothing
             reappeared.
         reappearances: number of reappearance events.
         ms_per_frame: mean pipeline time per stereo pair, milliseconds.
+        longest_all_lost_frames: the longest run of frames with all 16 joints LOST.
+        longest_all_lost_s: the same in seconds (NaN when the run's frame rate is unknown).
+        ms_per_frame_median, ms_per_frame_p99: median and 99th percentile of the pipeline
+            time per stereo pair, milliseconds.
     """
 
     mpjpe_mean_mm: float
@@ -86,12 +99,25 @@ class Scores:
     reacquisition_max_frames: float
     reappearances: int
     ms_per_frame: float
+    coverage_pct: float = float('nan')
+    mpjpe_tracked_mm: float = float('nan')
+    mpjpe_predicted_mm: float = float('nan')
+    longest_all_lost_frames: int = 0
+    longest_all_lost_s: float = float('nan')
+    ms_per_frame_median: float = float('nan')
+    ms_per_frame_p99: float = float('nan')
 
 
 def render_frames(scene: SyntheticStereoScene, frames=None) -> list[StereoFrame]:
     """Render a scene's frames (all, or the given indices) once, to run several configs on."""
     indices = range(scene.num_frames) if frames is None else frames
     return [scene.frame(index) for index in indices]
+
+
+def fully_visible_in_both(truth: GroundTruth) -> np.ndarray:
+    """(16,) bool: each marker at least ``FULLY_VISIBLE`` seen in both views."""
+    return ((truth.visible_fraction_left >= FULLY_VISIBLE)
+            & (truth.visible_fraction_right >= FULLY_VISIBLE))
 
 
 def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
@@ -107,8 +133,7 @@ def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
         seconds.append(time.perf_counter() - started)
         truth_points.append(frame.truth.joints_world)
         truth_rotations.append(frame.truth.local_rotations)
-        truth_visible.append((frame.truth.visible_fraction_left >= FULLY_VISIBLE)
-                             & (frame.truth.visible_fraction_right >= FULLY_VISIBLE))
+        truth_visible.append(fully_visible_in_both(frame.truth))
         points.append(result.reconstruction.points_world)
         states.append(result.reconstruction.states)
         rotations.append(result.pose.local_rotations)
@@ -118,7 +143,7 @@ def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
     return SequenceRun(np.stack(truth_points), np.stack(truth_rotations),
                        np.stack(truth_visible), np.stack(points), np.stack(states),
                        np.stack(rotations), np.stack(dofs), np.asarray(seconds),
-                       tuple(warnings), scene.skeleton)
+                       tuple(warnings), scene.skeleton, fps=scene.fps)
 
 
 def score(run: SequenceRun) -> Scores:
@@ -132,6 +157,8 @@ def score(run: SequenceRun) -> Scores:
     angles = angle_errors[:, non_leaf][estimated[:, non_leaf]]
     shares = state_shares(run.states)
     delays = reacquisition_delays(run.truth_visible, run.states)
+    all_lost = longest_all_lost_run(run.states)
+    milliseconds = 1000.0 * np.asarray(run.seconds_per_frame, dtype=np.float64)
     nan = float('nan')
     return Scores(
         mpjpe_mean_mm=float(np.mean(joint_errors)) if joint_errors.size else nan,
@@ -142,4 +169,11 @@ def score(run: SequenceRun) -> Scores:
         reacquisition_mean_frames=float(delays.mean()) if delays.size else nan,
         reacquisition_max_frames=float(delays.max()) if delays.size else nan,
         reappearances=int(delays.size),
-        ms_per_frame=1000.0 * float(np.mean(run.seconds_per_frame)))
+        ms_per_frame=float(np.mean(milliseconds)) if milliseconds.size else nan,
+        coverage_pct=coverage_pct(run.points, run.states),
+        mpjpe_tracked_mm=mean_error_mm(errors, run.states, TrackState.TRACKED),
+        mpjpe_predicted_mm=mean_error_mm(errors, run.states, TrackState.PREDICTED),
+        longest_all_lost_frames=all_lost,
+        longest_all_lost_s=all_lost / run.fps if run.fps else nan,
+        ms_per_frame_median=float(np.median(milliseconds)) if milliseconds.size else nan,
+        ms_per_frame_p99=float(np.percentile(milliseconds, 99)) if milliseconds.size else nan)

@@ -1,7 +1,7 @@
 """Accuracy metrics against ground truth.
 
-Joint position error, joint-angle error, tracking states, left/right swaps and
-re-acquisition latency.
+Joint position error, joint-angle error, tracking states, coverage, left/right swaps,
+re-acquisition latency and the longest stretch of frames with everything lost.
 
 Arrays follow ``JOINT_NAMES`` order; F is the number of frames.
 """
@@ -167,3 +167,51 @@ def state_shares(states: np.ndarray) -> StateShares:
         predicted=100.0 * np.count_nonzero(states == TrackState.PREDICTED) / total,
         lost=100.0 * np.count_nonzero(states == TrackState.LOST) / total)
 
+
+
+def coverage_pct(points: np.ndarray, states: np.ndarray) -> float:
+    """Share of joint-frames with an estimate (TRACKED or PREDICTED, finite), percent.
+
+    Args:
+        points: (F, 16, 3) estimated joint positions, metres (NaN where there is none).
+        states: (F, 16) ``TrackState`` values.
+    """
+    states = np.asarray(states)
+    estimated = (states != TrackState.LOST) & np.all(np.isfinite(points), axis=-1)
+    return 100.0 * np.count_nonzero(estimated) / max(states.size, 1)
+
+
+def mean_error_mm(errors_mm: np.ndarray, states: np.ndarray, state: TrackState) -> float:
+    """Mean of the finite joint position errors of the joint-frames in one state, mm.
+
+    Args:
+        errors_mm: (F, 16) position errors, millimetres (``position_errors_mm``).
+        states: (F, 16) ``TrackState`` values.
+        state: which joint-frames to average (e.g. TRACKED or PREDICTED).
+
+    Returns:
+        The mean, or NaN when no joint-frame is in that state with a finite error.
+    """
+    errors_mm = np.asarray(errors_mm)
+    chosen = errors_mm[(np.asarray(states) == state) & np.isfinite(errors_mm)]
+    return float(chosen.mean()) if chosen.size else float('nan')
+
+
+def longest_run(flags: np.ndarray) -> int:
+    """Length of the longest run of consecutive True values in a (F,) bool array."""
+    flags = np.asarray(flags, dtype=bool)
+    if not flags.any():
+        return 0
+    # Run boundaries from the differences of the padded 0/1 sequence.
+    edges = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
+    return int(np.max(np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)))
+
+
+def longest_all_lost_run(states: np.ndarray) -> int:
+    """Longest run of frames in which all 16 joints are LOST, frames.
+
+    Args:
+        states: (F, 16) ``TrackState`` values.
+    """
+    states = np.asarray(states)
+    return longest_run(np.all(states == TrackState.LOST, axis=1)) if states.size else 0

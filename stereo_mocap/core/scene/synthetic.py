@@ -9,6 +9,11 @@ facing +x. The rig stands ``distance_m`` away on the +x axis, looking back along
 ``camera_height_m``; the left camera is on the viewer's left (world -y), the right camera
 ``baseline_m`` to its right. So a person facing the rig shows their left side on the image's
 right, as a real camera sees them.
+
+A realistic session (``SceneConfig.realistic``, ``scene.session``) changes three things: the
+person keeps their real travel (``bvh_placement='travel'``), one fixed rig is placed once
+from the whole clip so that it stays in view (``rig_placement='fit'``), and the clip starts
+with a calibration A-pose (``calibration_hold_s``, ``calibration_blend_s``).
 """
 
 from collections.abc import Iterator
@@ -23,6 +28,23 @@ from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.scene.motions import MOTIONS, MotionClip, make_motion
 from stereo_mocap.core.scene.renderer import RenderOptions, ViewRenderer, segment_radii
+from stereo_mocap.core.scene.session import (
+    REALISTIC_BASELINE_M,
+    REALISTIC_BLEND_S,
+    REALISTIC_FOCAL_PX,
+    REALISTIC_HEIGHT,
+    REALISTIC_HOLD_S,
+    REALISTIC_RENDER,
+    REALISTIC_WIDTH,
+    CalibrationStart,
+    RigPlacement,
+    calibration_start_frames,
+    describe_rig,
+    fit_rig,
+    place_travel,
+    transform_clip,
+    with_calibration_start,
+)
 
 DEFAULT_DURATION_S = 10.0
 # A marker counts as visible when more than this share of its blob is seen.
@@ -40,8 +62,11 @@ class SceneConfig:
             face the rig in its first frame, its horizontal travel removed (a treadmill), so
             any clip stays 2.5-3.5 m away and starts in the pose automatic labelling expects.
             ``'across'``: its travel turned to run across the view, centred on the origin
-            (a walk is then seen side-on).
-        duration_s: clip length, s; None plays 10 s of a procedural motion or a whole BVH.
+            (a walk is then seen side-on). ``'travel'``: its real travel kept (turned so
+            the first frame faces +x, shifted so it starts at the origin); the rig is then
+            fitted to the whole clip (``rig_placement``).
+        duration_s: the motion's length, s (the calibration start comes on top); None
+            plays 10 s of a procedural motion or a whole BVH.
         fps: camera frame rate, frames per second.
         body_height_m: the person's height (procedural motions; a BVH brings its own).
         seed: seeds the motion's variations and the pixel noise.
@@ -50,9 +75,21 @@ class SceneConfig:
         baseline_m: distance between the optical centres, metres.
         vergence_deg: 0 for the paper's parallel axes; > 0 turns the cameras towards
             each other by this much in total (a converged rig).
-        distance_m: from the rig to the person's starting point, metres.
-        camera_height_m: optical centres' height above the floor, metres.
+        distance_m: from the rig to the person's starting point, metres (fixed rig only).
+        camera_height_m: optical centres' height above the floor, metres (fixed rig only).
         render: appearance: marker size, noise, blur, grey levels.
+        calibration_hold_s: seconds of a static A-pose before the motion (arms 45 deg from
+            the body, legs straight, standing where the motion starts and facing as its
+            first frame); 0 for none (and then no blend either).
+        calibration_blend_s: seconds of blending from the A-pose into the motion's first
+            frame after the hold (slerped local rotations, lerped root position).
+        rig_placement: ``'fixed'``: ``distance_m`` / ``camera_height_m`` on +x as above;
+            ``'fit'``: one rig pose fitted to every joint of every frame
+            (``session.fit_rig``: inside both images by ``rig_margin_px``, no joint nearer
+            than ``rig_min_distance_m``). None: ``'fit'`` for ``bvh_placement='travel'``
+            clips, ``'fixed'`` otherwise.
+        rig_margin_px: least distance of any joint from the image border, pixels ('fit').
+        rig_min_distance_m: least depth of any joint in front of the rig, metres ('fit').
     """
 
     motion: str = 'walk'
@@ -70,6 +107,41 @@ class SceneConfig:
     distance_m: float = 3.0
     camera_height_m: float = 1.1
     render: RenderOptions = field(default_factory=RenderOptions)
+    calibration_hold_s: float = 0.0
+    calibration_blend_s: float = 0.5
+    rig_placement: str | None = None
+    rig_margin_px: float = 20.0
+    rig_min_distance_m: float = 2.0
+
+    @classmethod
+    def realistic(cls, source: str | Path, duration_s: float | None = None,
+                  **overrides) -> 'SceneConfig':
+        """A user's session: real travel, one fitted rig, an A-pose start, realistic images.
+
+        640 x 480 px, f = 600 px, B = 0.3 m, 2 cm markers, blur sigma 0.8 px, noise sigma 3
+        grey levels (``session.REALISTIC_*``), a 1 s A-pose hold and a 0.5 s blend, the rig
+        fitted to the whole clip (20 px margin, no joint nearer than 2 m).
+
+        Args:
+            source: a BVH file (a path ending in ``.bvh``, played with
+                ``bvh_placement='travel'``) or a procedural motion name (see ``MOTIONS``).
+            duration_s: the motion's length, s (None: the whole BVH, or 10 s).
+            **overrides: any other ``SceneConfig`` field, e.g. ``seed`` or ``render``.
+
+        Example:
+            >>> config = SceneConfig.realistic('02_01_walk.bvh')  # doctest: +SKIP
+        """
+        fields = dict(width=REALISTIC_WIDTH, height=REALISTIC_HEIGHT,
+                      focal_px=REALISTIC_FOCAL_PX, baseline_m=REALISTIC_BASELINE_M,
+                      render=REALISTIC_RENDER, calibration_hold_s=REALISTIC_HOLD_S,
+                      calibration_blend_s=REALISTIC_BLEND_S, rig_placement='fit',
+                      duration_s=duration_s)
+        if str(source).lower().endswith('.bvh'):
+            fields.update(bvh_path=str(source), bvh_placement='travel')
+        else:
+            fields.update(motion=str(source))
+        fields.update(overrides)
+        return cls(**fields)
 
 
 @dataclass(frozen=True)
@@ -130,7 +202,8 @@ def rig_pose_in_world(distance_m: float, camera_height_m: float, baseline_m: flo
     return rotation, position
 
 
-BVH_PLACEMENTS = ('in_place', 'across')
+BVH_PLACEMENTS = ('in_place', 'across', 'travel')
+RIG_PLACEMENTS = ('fixed', 'fit')
 
 
 def _initial_yaw_to_face_rig(clip: MotionClip) -> float:
@@ -143,6 +216,8 @@ def _initial_yaw_to_face_rig(clip: MotionClip) -> float:
 
 def _place_bvh_clip(clip: MotionClip, placement: str) -> MotionClip:
     """Move a BVH clip into the scene (see ``SceneConfig.bvh_placement``)."""
+    if placement == 'travel':
+        return place_travel(clip)
     root_xy = clip.root_positions[:, :2]
     travel = root_xy[-1] - root_xy[0]
     if placement == 'across' and np.linalg.norm(travel) > 0.5:
@@ -157,23 +232,28 @@ def _place_bvh_clip(clip: MotionClip, placement: str) -> MotionClip:
         shift[:, :2] = -turned_xy
     else:
         shift[:, :2] = -0.5 * (turned_xy.min(axis=0) + turned_xy.max(axis=0))
-    rotations = clip.local_rotations.copy()
-    rotations[:, 0] = turn @ rotations[:, 0]
-    return MotionClip(clip.skeleton, clip.fps, clip.root_positions @ turn.T + shift, rotations,
-                      clip.joint_positions @ turn.T + shift[:, None, :])
+    return transform_clip(clip, yaw, shift)
 
 
-def _bvh_clip(path: str, fps: float, duration_s: float | None) -> MotionClip:
-    """Play a BVH file back at the scene's frame rate (nearest BVH frame at or before t)."""
+def _bvh_clip(path: str, fps: float) -> MotionClip:
+    """Play a whole BVH file back at the scene's frame rate (nearest BVH frame at or before t)."""
     from stereo_mocap.core.body.bvh import BvhMotion
 
     motion = BvhMotion.from_file(path)
-    length = motion.duration_s if duration_s is None else min(duration_s, motion.duration_s)
-    num_frames = max(1, int(np.floor(length * fps + 1e-9)))
+    num_frames = max(1, int(np.floor(motion.duration_s * fps + 1e-9)))
     source = np.minimum(np.floor(np.arange(num_frames) / fps * motion.fps + 1e-9).astype(int),
                         motion.num_frames - 1)
     return MotionClip(motion.skeleton, fps, motion.root_positions[source],
                       motion.local_rotations[source], motion.joint_positions[source])
+
+
+def _first_frames(clip: MotionClip, duration_s: float | None) -> MotionClip:
+    """The clip's first ``duration_s`` seconds (at least one frame; None: all of it)."""
+    if duration_s is None:
+        return clip
+    count = min(clip.num_frames, max(1, int(np.floor(duration_s * clip.fps + 1e-9))))
+    return MotionClip(clip.skeleton, clip.fps, clip.root_positions[:count],
+                      clip.local_rotations[:count], clip.joint_positions[:count])
 
 
 class SyntheticStereoScene:
@@ -196,21 +276,54 @@ class SyntheticStereoScene:
             if config.bvh_placement not in BVH_PLACEMENTS:
                 raise StereoMocapError(f'bvh_placement {config.bvh_placement!r} is not one of '
                                        f'{", ".join(BVH_PLACEMENTS)}')
-            self.clip = _place_bvh_clip(
-                _bvh_clip(config.bvh_path, config.fps, config.duration_s), config.bvh_placement)
+            whole = _bvh_clip(config.bvh_path, config.fps)
+            if config.bvh_placement == 'travel':
+                # A session's rig is set up before it starts: fitted to the whole clip even
+                # when duration_s plays only its beginning (same rig for any duration).
+                whole = place_travel(whole)
+                self.clip = _first_frames(whole, config.duration_s)
+            else:
+                # These placements depend on the played part's travel: place what is played.
+                whole = self.clip = _place_bvh_clip(_first_frames(whole, config.duration_s),
+                                                    config.bvh_placement)
         else:
             if config.motion not in MOTIONS:
                 raise StereoMocapError(
                     f'unknown motion {config.motion!r}: choose one of '
                     f'{", ".join(sorted(MOTIONS))}, or set bvh_path')
             duration = DEFAULT_DURATION_S if config.duration_s is None else config.duration_s
-            self.clip = make_motion(config.motion, Skeleton.from_height(config.body_height_m),
-                                    config.fps, duration, config.seed)
+            whole = self.clip = make_motion(
+                config.motion, Skeleton.from_height(config.body_height_m), config.fps,
+                duration, config.seed)
+        #: Frames of the calibration A-pose hold and blend before the motion's first frame.
+        self.calibration: CalibrationStart = calibration_start_frames(
+            config.fps, config.calibration_hold_s, config.calibration_blend_s)
+        played = self.clip
+        self.clip = with_calibration_start(played, self.calibration)
+        # Every joint the rig must keep in view (the whole clip, calibration start included).
+        in_view = (self.clip if whole is played
+                   else with_calibration_start(whole, self.calibration)).joint_positions
         self.skeleton = self.clip.skeleton
         self.rig = StereoRig.converged(config.width, config.height, config.focal_px,
                                        config.baseline_m, config.vergence_deg)
-        self.world_from_left, self.left_position = rig_pose_in_world(
-            config.distance_m, config.camera_height_m, config.baseline_m, config.vergence_deg)
+        rig_placement = config.rig_placement
+        if rig_placement is None:
+            travel = config.bvh_path is not None and config.bvh_placement == 'travel'
+            rig_placement = 'fit' if travel else 'fixed'
+        if rig_placement not in RIG_PLACEMENTS:
+            raise StereoMocapError(f'rig_placement {config.rig_placement!r} is not one of '
+                                   f'{", ".join(RIG_PLACEMENTS)} (or None)')
+        if rig_placement == 'fit':
+            placement = fit_rig(in_view, self.rig, config.rig_margin_px,
+                                config.rig_min_distance_m)
+        else:
+            placement = describe_rig(*rig_pose_in_world(
+                config.distance_m, config.camera_height_m, config.baseline_m,
+                config.vergence_deg), self.rig, in_view)
+        #: The rig's pose and the nearest / farthest joint depths over the whole clip.
+        self.placement: RigPlacement = placement
+        self.world_from_left = placement.world_from_left
+        self.left_position = placement.left_position
         radii = segment_radii(self.skeleton, config.render.body_scale)
         self._views = (ViewRenderer(self.rig.left, radii, config.render),
                        ViewRenderer(self.rig.right, radii, config.render))
