@@ -443,6 +443,17 @@ class JointAngleSolver:
         self._root_position = np.array([0.0, 0.0, self.skeleton.pelvis_height])
         self._root_rotation = np.eye(3)
 
+    def hold(self, dof_positions: np.ndarray) -> None:
+        """Set the values held for DOF whose points are missing (e.g. a prediction).
+
+        Args:
+            dof_positions: (21,) radians, ``DOF_NAMES`` order.
+        """
+        dofs = np.asarray(dof_positions, dtype=np.float64)
+        if dofs.shape != (NUM_DOFS,) or not np.all(np.isfinite(dofs)):
+            raise StereoMocapError(f'hold needs {NUM_DOFS} finite DOF values, got {dofs.shape}')
+        self._dofs = dofs.copy()
+
     def _fit_rigid(self, j: int, pos: np.ndarray, state: np.ndarray
                    ) -> tuple[np.ndarray | None, int]:
         """Frame of rigid body j from its available members; fills in the missing ones.

@@ -6,8 +6,11 @@ candidate. A joint may take a blob inside its gate, a circle about its predictio
 grows with the joint's image speed and the time since it was last seen; the joint-to-blob
 costs are the squared distances in gate radii, and each joint also has a null column, the
 "occluded" option, at cost ``null_cost``: a blob at the edge of the gate is worth no more
-than declaring the marker hidden. A blob the view's LK tracker followed as that joint costs
-less (LK saw it move there) and may sit in a wider gate. The minimum-cost assignment
+than declaring the marker hidden. A blob the view's LK tracker followed as that joint is
+strong evidence (pyramidal LK follows a fast limb that a constant-velocity prediction misses,
+and its forward-backward check refuses slides): it may lie up to ``lk_gate_px`` from the
+prediction and costs a fraction of a gate-edge blob, so a fast wrist keeps its own blob rather
+than taking its elbow's. A wrong LK track is caught after the fit, as an outlier. The minimum-cost assignment
 (Hungarian, ``core.assignment``) then labels the view.
 
 Across the two views, a joint assigned in both must satisfy the epipolar constraint; when it
@@ -35,8 +38,9 @@ class AssignmentConfig:
         speed_gate_factor: the gate grows by this share of the joint's predicted image
             motion over the frame (the prediction's error grows with speed).
         unseen_gate_px_per_s: the gate grows this much per second the joint went unseen.
-        lk_cost_factor: cost multiplier of a blob the view's LK tracker followed as the joint.
-        lk_gate_factor: such a blob may lie this many gate radii away.
+        lk_cost_factor: cost of a blob the view's LK tracker followed as the joint, at the
+            edge of the joint's normal gate (in units of a gate-edge blob's cost).
+        lk_gate_px: such a blob may lie this far from the prediction, pixels.
         null_cost: cost of declaring a joint's marker hidden in a view (1 = a blob on the
             gate's edge).
         epipolar_tolerance_px: largest symmetric epipolar distance of a joint's two blobs.
@@ -46,13 +50,13 @@ class AssignmentConfig:
     max_gate_px: float = 60.0
     speed_gate_factor: float = 0.5
     unseen_gate_px_per_s: float = 60.0
-    lk_cost_factor: float = 0.3
-    lk_gate_factor: float = 2.0
+    lk_cost_factor: float = 0.2
+    lk_gate_px: float = 80.0
     null_cost: float = 1.0
     epipolar_tolerance_px: float = 3.0
 
     def __post_init__(self):
-        for name in ('min_gate_px', 'max_gate_px', 'lk_cost_factor', 'lk_gate_factor',
+        for name in ('min_gate_px', 'max_gate_px', 'lk_cost_factor', 'lk_gate_px',
                      'null_cost', 'epipolar_tolerance_px'):
             if not getattr(self, name) > 0:
                 raise StereoMocapError(f'assignment parameter {name} must be positive')
@@ -109,9 +113,9 @@ def assign_view(predicted: np.ndarray, gates: np.ndarray, candidates: np.ndarray
     distance = np.linalg.norm(predicted[rows, None, :] - candidates[None, :, :], axis=2)
     normalised = np.square(distance / gates[rows, None])
     by_lk = lk_joint[None, :] == rows[:, None]
-    limit = np.where(by_lk, config.lk_gate_factor ** 2, 1.0)
-    cost = np.where(by_lk, normalised * config.lk_cost_factor, normalised)
-    cost = np.where(normalised <= limit, cost, _BIG)
+    inside = np.where(by_lk, distance <= config.lk_gate_px, normalised <= 1.0)
+    lk_cost = config.lk_cost_factor * np.minimum(normalised, 1.0 / config.lk_cost_factor)
+    cost = np.where(inside, np.where(by_lk, lk_cost, normalised), _BIG)
     # Null columns: joint r may take "hidden" (its own column) at null_cost.
     null = np.full((rows.size, rows.size), _BIG)
     null[np.diag_indices(rows.size)] = config.null_cost

@@ -43,15 +43,16 @@ class FitConfig:
     Attributes:
         pixel_sigma_px: standard deviation of a marker centroid, pixels.
         robust_scale_px: Cauchy scale: a residual this large gets half the weight, pixels.
-        iterations: Gauss-Newton steps per frame (the prediction starts close).
-        damping: Levenberg-Marquardt damping, relative to the normal matrix's diagonal.
+        iterations: most accepted Levenberg-Marquardt steps per fit.
+        damping: initial Levenberg-Marquardt damping, relative to the normal matrix's
+            diagonal.
         min_depth_m: a joint closer to a camera than this is not used in that view, metres.
     """
 
     pixel_sigma_px: float = 1.0
     robust_scale_px: float = 4.0
-    iterations: int = 4
-    damping: float = 1e-4
+    iterations: int = 10
+    damping: float = 1e-3
     min_depth_m: float = 0.2
 
     def __post_init__(self):
@@ -229,7 +230,12 @@ class FitResult:
 def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarray,
              weights: np.ndarray, start: BodyPose, prior: BodyPose, prior_sigma: np.ndarray,
              limits: np.ndarray, config: FitConfig) -> FitResult:
-    """Robust Gauss-Newton fit of the pose to labelled markers (module docstring).
+    """Robust Levenberg-Marquardt fit of the pose to labelled markers (module docstring).
+
+    A step that does not lower the cost is refused and the damping raised; the fit stops
+    after ``config.iterations`` accepted steps, a tiny step, or damping out of range. Depth is
+    weak in two nearly parallel views (at 3 m a 0.3 m baseline turns 30 cm of depth into
+    about 3 px per view), so the fit runs to convergence rather than a fixed step count.
 
     Args:
         kinematics: the person's forward kinematics.
@@ -247,36 +253,50 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
     measured = np.where(usable[..., None], measured, 0.0)
     prior_info = 1.0 / np.square(prior_sigma)
     c2 = config.robust_scale_px ** 2
-    pose = start
-    for iteration in range(config.iterations + 1):
+
+    def evaluate(pose: BodyPose):
         positions, _, jac = kinematics.forward(pose.root_position, pose.root_rotation,
                                                pose.dofs, jacobian=True)
         pixels, depth, pix_jac = views.project_with_jacobian(positions, jac)
         residual = pixels - measured                                     # (V, 16, 2)
         squared = np.sum(residual ** 2, axis=-1)
-        in_front = depth > config.min_depth_m
-        w = np.where(in_front, base_weight, 0.0)
-        # Cauchy IRLS weight, and the robust cost it minimises.
-        w_robust = w / (1.0 + squared / c2)
+        w = np.where(depth > config.min_depth_m, base_weight, 0.0)
         prior_residual = pose.difference(prior)
         cost = (float(np.sum(w * c2 * np.log1p(squared / c2)))
                 + float(prior_residual ** 2 @ prior_info))
-        if iteration == config.iterations:
-            break
+        return cost, (positions, pixels, pix_jac, residual, squared, w, prior_residual)
+
+    pose = start
+    cost, state = evaluate(pose)
+    damping = config.damping
+    accepted = 0
+    for _ in range(4 * config.iterations):
+        positions, pixels, pix_jac, residual, squared, w, prior_residual = state
+        # Cauchy IRLS weights at the current point.
+        w_robust = np.repeat((w / (1.0 + squared / c2)).reshape(-1), 2)
         flat_jac = pix_jac.reshape(-1, NUM_PARAMS)
-        flat_w = np.repeat(w_robust.reshape(-1), 2)
-        flat_r = residual.reshape(-1)
-        weighted = flat_jac * flat_w[:, None]
+        weighted = flat_jac * w_robust[:, None]
         normal = flat_jac.T @ weighted
-        gradient = weighted.T @ flat_r
+        gradient = weighted.T @ residual.reshape(-1)
         normal[np.diag_indices(NUM_PARAMS)] += prior_info
         gradient += prior_info * prior_residual
         diagonal = np.diag(normal).copy()
-        normal[np.diag_indices(NUM_PARAMS)] += config.damping * diagonal + 1e-9
+        normal[np.diag_indices(NUM_PARAMS)] += damping * diagonal + 1e-9
         step = np.linalg.solve(normal, -gradient)
-        pose = pose.moved(step)
-        clipped = np.clip(pose.dofs, limits[:, 0], limits[:, 1])
-        if not np.array_equal(clipped, pose.dofs):
-            pose = BodyPose(pose.root_position, pose.root_rotation, clipped)
-    residual_px = np.where(usable & in_front, np.sqrt(squared), np.nan)
+        trial = pose.moved(step)
+        trial = BodyPose(trial.root_position, trial.root_rotation,
+                         np.clip(trial.dofs, limits[:, 0], limits[:, 1]))
+        trial_cost, trial_state = evaluate(trial)
+        if trial_cost < cost:
+            pose, cost, state = trial, trial_cost, trial_state
+            damping = max(damping / 10.0, 1e-7)
+            accepted += 1
+            if accepted >= config.iterations or np.max(np.abs(step)) < 1e-5:
+                break
+        else:
+            damping *= 10.0
+            if damping > 1e3:
+                break
+    positions, pixels, _, _, squared, w, _ = state
+    residual_px = np.where(usable & (w > 0), np.sqrt(squared), np.nan)
     return FitResult(pose, positions, residual_px, pixels, cost)

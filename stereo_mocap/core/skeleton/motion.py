@@ -61,9 +61,9 @@ class MotionConfig:
 
     velocity_smoothing: float = 0.7
     hidden_velocity_decay: float = 0.6
-    position_sigma_m: float = 0.05
-    rotation_sigma_rad: float = 0.15
-    angle_sigma_rad: float = 0.35
+    position_sigma_m: float = 0.15
+    rotation_sigma_rad: float = 0.5
+    angle_sigma_rad: float = 1.0
     nominal_dt_s: float = 1.0 / 30.0
     max_speed: tuple[float, float] = (6.0, 25.0)
 

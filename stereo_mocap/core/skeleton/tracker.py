@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stereo_mocap.core.body.skeleton import NUM_JOINTS, Skeleton
+from stereo_mocap.core.body.joint_angles import DOF_NAMES, JointAngleSolver
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.reconstruction import ReconstructionResult
@@ -39,14 +40,28 @@ from stereo_mocap.core.skeleton.assignment import (
 )
 from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
 from stereo_mocap.core.skeleton.hints import view_hints
-from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
-from stereo_mocap.core.skeleton.kinematics import PARAM_MOVES_JOINT, BodyKinematics
+from stereo_mocap.core.skeleton.initialise import (
+    InitialiseConfig,
+    initialise,
+    one_to_one_pairs,
+)
+from stereo_mocap.core.skeleton.kinematics import DOF_MOVES, PARAM_MOVES_JOINT, BodyKinematics
 from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
 from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
+from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
 _VIEWS = ('left', 'right')
+# The limbs' joints and angles (shoulders, elbows, hips, knees, and what they move).
+_LIMB_JOINTS = np.array([JOINT_INDEX[f'{side}_{name}'] for side in 'rl'
+                         for name in ('elbow', 'wrist', 'knee', 'ankle')])
+_LIMB_DOFS = np.array([i for i, name in enumerate(DOF_NAMES)
+                       if name.split('_')[1] in ('shoulder', 'elbow', 'hip', 'knee')])
+# (21, 16) bool: DOF j moves joint m, or is joint m's own (what a re-acquired joint frees).
+_DOF_MOVES_LIMB_JOINT = DOF_MOVES
+# A triangulated seed closer than this to the prediction (every angle) is not worth a fit.
+_SEED_MIN_CHANGE_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -54,7 +69,7 @@ class SkeletonTrackerConfig:
     """Tunables of the skeleton tracker.
 
     Attributes:
-        fit, motion, assignment, initialise, person: the parts' tunables.
+        fit, motion, assignment, initialise, person, reacquire: the parts' tunables.
         body_height_m: prior body height before labelling measures the person, metres.
         max_residual_px: a marker farther than this from its fitted joint is an outlier.
         predicted_timeout_s: a joint hidden in both views longer than this is LOST.
@@ -68,6 +83,7 @@ class SkeletonTrackerConfig:
     assignment: AssignmentConfig = field(default_factory=AssignmentConfig)
     initialise: InitialiseConfig = field(default_factory=InitialiseConfig)
     person: PersonCalibrationConfig = field(default_factory=PersonCalibrationConfig)
+    reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
     body_height_m: float = 1.75
     max_residual_px: float = 8.0
     predicted_timeout_s: float = 1.0
@@ -230,8 +246,76 @@ class SkeletonTracker:
             assigned[v], costs[v] = result.candidate, result.cost
         self._check_epipolar(data, assigned, costs)
         sigma = self.motion.prior_sigma(dt)
+        changed = self._reacquire(data, assigned, positions)
+        if changed:
+            # A re-acquired limb may be far from its prediction: let the markers move it.
+            sigma = sigma.copy()
+            sigma[6:][np.any(_DOF_MOVES_LIMB_JOINT[:, changed], axis=1)] *= 5.0
+        seed = self._triangulated_seed(data, assigned, predicted, positions)
         return self._fit_and_publish(stamp_s, dt, data, assigned, predicted, predicted, sigma,
-                                     warnings)
+                                     warnings, seed=seed)
+
+    def _reacquire(self, data, assigned, root_points) -> list[int]:
+        """Re-label limbs from blobs no joint took (``reacquire``); returns changed joints."""
+        free = [np.setdiff1d(np.arange(len(data[v].raw)), assigned[v][assigned[v] >= 0])
+                for v in range(2)]
+        if free[0].size == 0 or free[1].size == 0:
+            return []
+        pairs = one_to_one_pairs(self.rig, data[0].raw[free[0]], data[1].raw[free[1]],
+                                 self.config.initialise)
+        if len(pairs) == 0:
+            return []
+        free_points = BlobPoints(
+            self._triangulate(data[0].ideal[free[0][pairs[:, 0]]],
+                              data[1].ideal[free[1][pairs[:, 1]]]),
+            free[0][pairs[:, 0]], free[1][pairs[:, 1]])
+        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        labelled = BlobPoints(
+            self._triangulate(data[0].ideal[assigned[0, both]],
+                              data[1].ideal[assigned[1, both]]),
+            assigned[0, both], assigned[1, both])
+        current = {int(j): row for row, j in enumerate(both)}
+        changes = reacquire_limbs(root_points, current, labelled, free_points,
+                                  self.skeleton.bone_lengths, self.config.reacquire)
+        offset = len(both)
+        for joint, row in changes.items():
+            assigned[:, joint] = -1
+        for joint, row in changes.items():
+            if row is None:
+                continue
+            source, k = (labelled, row) if row < offset else (free_points, row - offset)
+            assigned[0, joint], assigned[1, joint] = source.left[k], source.right[k]
+        return sorted(changes)
+
+    def _triangulated_seed(self, data, assigned, predicted: BodyPose,
+                           predicted_positions: np.ndarray) -> BodyPose | None:
+        """A second start for the fit: the limbs posed on the joints seen in both views.
+
+        A limb swinging towards or away from the cameras moves its markers mostly in depth,
+        where the forward and the backward swing look alike in each image and the fit from
+        the prediction may settle on the mirror one; the triangulated points tell them apart.
+        Root and chest stay predicted; the limbs' angles come from the joint-angle solver on
+        the triangulated joints (the predicted angles held where a limb has none).
+        """
+        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        if both.size == 0:
+            return None
+        points = predicted_positions.copy()
+        states = np.full(NUM_JOINTS, TrackState.PREDICTED, dtype=np.uint8)
+        points[both] = self._triangulate(data[0].ideal[assigned[0, both]],
+                                         data[1].ideal[assigned[1, both]])
+        states[both] = TrackState.TRACKED
+        limbs_seen = np.isin(both, _LIMB_JOINTS)
+        if not np.any(limbs_seen):
+            return None
+        self._seed_solver.hold(predicted.dofs)
+        pose = self._seed_solver.solve(points, states)
+        dofs = predicted.dofs.copy()
+        dofs[_LIMB_DOFS] = np.asarray(pose.dof_positions)[_LIMB_DOFS]
+        dofs = np.clip(dofs, self.motion.limits[:, 0], self.motion.limits[:, 1])
+        if np.max(np.abs(dofs - predicted.dofs)) < _SEED_MIN_CHANGE_RAD:
+            return None
+        return BodyPose(predicted.root_position, predicted.root_rotation, dofs)
 
     def _check_epipolar(self, data, assigned, costs) -> None:
         """A joint assigned in both views must be on its epipolar lines; else the worse view
@@ -253,7 +337,8 @@ class SkeletonTracker:
         return self._fundamental
 
     def _fit_and_publish(self, stamp_s, dt, data, assigned, start, prior, sigma, warnings,
-                         first: bool = False) -> ReconstructionResult:
+                         first: bool = False, seed: BodyPose | None = None
+                         ) -> ReconstructionResult:
         config = self.config
         measured = np.full((2, NUM_JOINTS, 2), np.nan)
         for v in range(2):
@@ -263,6 +348,11 @@ class SkeletonTracker:
         limits = self.motion.limits
         fit = fit_pose(self._kinematics, self.views, measured, weights, start, prior, sigma,
                        limits, config.fit)
+        if seed is not None:
+            other = fit_pose(self._kinematics, self.views, measured, weights, seed, prior,
+                             sigma, limits, config.fit)
+            if other.cost < fit.cost:
+                fit = other
         outliers = fit.residuals_px > config.max_residual_px
         if np.any(outliers):
             assigned = np.where(outliers, -1, assigned)
@@ -294,13 +384,42 @@ class SkeletonTracker:
             warnings.append(f'only {count} joints had a marker for {self._weak_frames} '
                             f'frames: tracking lost, re-initialising from the blobs')
         hints = self._hints(dt, data, assigned, fit.pixels)
-        result = self._result(stamp_s, fit.positions, states, fit.residuals_px, data,
-                              assigned, hints, warnings)
+        result = self._result(stamp_s, self._measured_positions(fit, data, assigned), states,
+                              fit.residuals_px, data, assigned, hints, warnings)
         if lost:
             self.pose = None
             self.motion.reset()
             self._weak_frames = 0
         return result
+
+    def _measured_positions(self, fit, data, assigned) -> np.ndarray:
+        """(16, 3) the published joints: the markers where measured, the model elsewhere.
+
+        A joint with a marker in both views is its triangulated marker: two views fix its
+        depth to a few millimetres, while the body fit's depth is only as good as the model
+        matches this person (a spine that bends where the model has two rigid bodies shifts
+        the fit in depth at little pixel cost). A joint seen in one view is the model's
+        point moved onto that view's ray (exact in the image, depth from the chain); a hidden
+        joint is the model's.
+        """
+        out = np.array(fit.positions)
+        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        if both.size:
+            out[both] = self._triangulate(data[0].ideal[assigned[0, both]],
+                                          data[1].ideal[assigned[1, both]])
+        for v in range(2):
+            one = np.flatnonzero((assigned[v] >= 0) & (assigned[1 - v] < 0))
+            if one.size == 0:
+                continue
+            pixels = data[v].ideal[assigned[v, one]]
+            k_inv = np.linalg.inv(self.views.cameras[v].camera_matrix)
+            rays_cam = np.concatenate([pixels, np.ones((one.size, 1))], axis=1) @ k_inv.T
+            rays = rays_cam @ self.views.rotations[v]          # R^T d, row-wise
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            centre = -self.views.rotations[v].T @ self.views.translations[v]
+            along = np.sum((out[one] - centre) * rays, axis=1)
+            out[one] = centre + along[:, None] * rays
+        return out
 
     def _calibrate(self, data, assigned, fit) -> None:
         """Feed the person model joints measured in both views (triangulated)."""
@@ -336,6 +455,7 @@ class SkeletonTracker:
     def _refresh_kinematics(self) -> None:
         if self._kinematics_version != self.person.version:
             self._kinematics = BodyKinematics(self.person.skeleton)
+            self._seed_solver = JointAngleSolver(self.person.skeleton)
             self._kinematics_version = self.person.version
 
     def _hints(self, dt, data, assigned, fitted_pixels) -> tuple[MarkerHints, MarkerHints]:

@@ -1,0 +1,122 @@
+"""Re-acquisition of a limb from blobs nobody took: the paper's "match predicted and newly
+reconstructed points", done with the skeleton.
+
+Gating only finds a marker near where the model expects it. When a limb went wrong (a fast
+swing the prediction missed, a forearm folded the mirror way in depth, a wrist that took its
+elbow's blob), its markers sit outside the gates, unclaimed in both views. So, each frame, the
+blobs no joint took are paired between the views under the epipolar constraint and
+triangulated; then for every limb (shoulder or hip, elbow or knee, wrist or ankle) whose
+middle or end joint lacks a two-view marker, every way of giving the middle and end joints
+either their current two-view marker or one of these free points is scored by the limb's bone
+lengths from its root. The best choice that explains more of the limb than the current labels,
+within ``bone_tolerance``, replaces them.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import JOINT_INDEX
+
+J = JOINT_INDEX
+# (root, middle, end) of each limb.
+LIMBS = tuple((J[f'{s}_{a}'], J[f'{s}_{b}'], J[f'{s}_{c}'])
+              for s in 'rl' for a, b, c in (('shoulder', 'elbow', 'wrist'),
+                                            ('hip', 'knee', 'ankle')))
+
+
+@dataclass(frozen=True)
+class ReacquireConfig:
+    """Tunables of re-acquisition.
+
+    Attributes:
+        bone_tolerance: largest relative bone-length error of an accepted choice.
+        max_root_distance_m: free points farther than this from every limb root are no
+            candidates (ghosts, another person), metres.
+    """
+
+    bone_tolerance: float = 0.1
+    max_root_distance_m: float = 1.2
+
+
+@dataclass(frozen=True)
+class BlobPoints:
+    """Triangulated pairs of blobs (one blob of each view).
+
+    Attributes:
+        points: (K, 3) metres, world frame.
+        left, right: (K,) candidate index of each point's blob in each view.
+    """
+
+    points: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+
+
+def _limb_error(origin, mid, tip, lengths) -> tuple[int, float]:
+    """(joints explained, worst relative bone error) of a limb's middle and end points."""
+    errors = []
+    if mid is not None:
+        errors.append(abs(np.linalg.norm(mid - origin) - lengths[0]) / lengths[0])
+        if tip is not None:
+            errors.append(abs(np.linalg.norm(tip - mid) - lengths[1]) / lengths[1])
+    return len(errors), (max(errors) if errors else 0.0)
+
+
+def reacquire_limbs(root_points: np.ndarray, current: dict[int, int], labelled: BlobPoints,
+                    free: BlobPoints, bone_lengths: np.ndarray,
+                    config: ReacquireConfig) -> dict[int, int | None]:
+    """Choose two-view markers for the limbs' middle and end joints.
+
+    Args:
+        root_points: (16, 3) where each limb root is (fitted or predicted), metres, world.
+        current: joint -> row of ``labelled``, the joints that have a two-view marker now.
+        labelled: the two-view markers of the labelled joints, triangulated.
+        free: the free blob pairs, triangulated.
+        bone_lengths: (16,) the person's segment lengths, metres (entry j: parent to j).
+        config: tunables.
+
+    Returns:
+        joint -> row of ``free`` (offset by ``len(labelled.points)``) or of ``labelled``, or
+        None (the joint gives up its marker), for every joint whose labels change.
+    """
+    changes: dict[int, int | None] = {}
+    pool = np.concatenate([labelled.points, free.points])
+    offset = labelled.points.shape[0]
+    used = set()
+    for root, middle, end in LIMBS:
+        origin = root_points[root]
+        if not np.all(np.isfinite(origin)):
+            continue
+        lengths = (bone_lengths[middle], bone_lengths[end])
+        mine = [current[j] for j in (middle, end) if j in current]
+        now_mid = current.get(middle)
+        now_end = current.get(end)
+        now = _limb_error(origin, None if now_mid is None else pool[now_mid],
+                          None if now_end is None or now_mid is None else pool[now_end], lengths)
+        if now[0] == 2 and now[1] <= config.bone_tolerance:
+            continue      # the limb is whole and right
+        near = np.linalg.norm(free.points - origin, axis=1) <= config.max_root_distance_m
+        options = mine + [offset + k for k in np.flatnonzero(near) if offset + k not in used]
+        best = None
+        for a in options:
+            for b in [None] + options:
+                if b == a:
+                    continue
+                explained, error = _limb_error(origin, pool[a], None if b is None else pool[b],
+                                               lengths)
+                if error > config.bone_tolerance:
+                    continue
+                better = (explained > now[0]
+                          or (explained == now[0] and now[1] > config.bone_tolerance))
+                if better and (best is None or (explained, -error) > best[0]):
+                    best = ((explained, -error), a, b)
+        if best is None:
+            continue
+        _, a, b = best
+        for joint, row in ((middle, a), (end, b)):
+            if current.get(joint) != row:
+                changes[joint] = row
+            if row is not None:
+                used.add(row)
+    return changes
