@@ -284,6 +284,11 @@ def _description() -> list[str]:
         'counts frames from a marker being fully visible in both views again to TRACKED; '
         'ms/frame is the pipeline (or oracle) time per stereo pair, measured on 2 cores '
         'shared with other jobs (an upper bound).',
+        '',
+        'On the CMU clips the true local rotations are themselves fitted to the BVH (our torso '
+        'is two rigid bodies where CMU\'s spine bends, `core/body/bvh.py`), and a joint '
+        'without an estimate holds its angles, so even the oracle\'s angle RMSE is large '
+        'there: read the angle column by its ratio to the oracle\'s.',
     ]
 
 
