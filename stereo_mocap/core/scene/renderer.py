@@ -16,23 +16,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from stereo_mocap.core.body.skeleton import (
-    DEFAULT_BODY_HEIGHT_M,
-    JOINT_NAMES,
-    NUM_JOINTS,
-    SEGMENTS,
-    Skeleton,
-)
+from stereo_mocap.core.body.capsules import segment_radii  # noqa: F401 (re-exported)
+from stereo_mocap.core.body.skeleton import NUM_JOINTS, SEGMENTS
 from stereo_mocap.core.geometry.camera import PinholeCamera
 
-# Capsule radius (m, for a 1.75 m person) of the segment ending at each joint.
-_SEGMENT_RADIUS_M = {
-    'chest': 0.085, 'neck': 0.09, 'head': 0.085,
-    'r_shoulder': 0.05, 'r_elbow': 0.042, 'r_wrist': 0.035,
-    'l_shoulder': 0.05, 'l_elbow': 0.042, 'l_wrist': 0.035,
-    'r_hip': 0.07, 'r_knee': 0.065, 'r_ankle': 0.048,
-    'l_hip': 0.07, 'l_knee': 0.065, 'l_ankle': 0.048,
-}
 _NO_HIT = np.inf
 
 
@@ -72,17 +59,6 @@ class ViewRender:
     image: np.ndarray
     pixels: np.ndarray
     visible_fraction: np.ndarray
-
-
-def segment_radii(skeleton: Skeleton, scale: float = 1.0) -> np.ndarray:
-    """(15,) capsule radii in metres, in ``SEGMENTS`` order, for this person's size.
-
-    The defaults are for a 1.75 m person; they scale with the skeleton's total bone length.
-    """
-    default = Skeleton.from_height(DEFAULT_BODY_HEIGHT_M)
-    size = skeleton.bone_lengths.sum() / default.bone_lengths.sum()
-    return np.array([_SEGMENT_RADIUS_M[JOINT_NAMES[child]] * scale * size
-                     for _, child in SEGMENTS])
 
 
 def _ray_spheres(rays: np.ndarray, centres: np.ndarray, radii) -> np.ndarray:

@@ -10,8 +10,8 @@ than declaring the marker hidden. A blob the view's LK tracker followed as that 
 strong evidence (pyramidal LK follows a fast limb that a constant-velocity prediction misses,
 and its forward-backward check refuses slides): it may lie up to ``lk_gate_px`` from the
 prediction and costs a fraction of a gate-edge blob, so a fast wrist keeps its own blob rather
-than taking its elbow's. A wrong LK track is caught after the fit, as an outlier. The minimum-cost assignment
-(Hungarian, ``core.assignment``) then labels the view.
+than taking its elbow's. A wrong LK track is caught after the fit, as an outlier. The
+minimum-cost assignment (Hungarian, ``core.assignment``) then labels the view.
 
 Across the two views, a joint assigned in both must satisfy the epipolar constraint; when it
 does not, the view whose blob is farther from the prediction (in gate radii) gives it up.
@@ -43,6 +43,9 @@ class AssignmentConfig:
         lk_gate_px: such a blob may lie this far from the prediction, pixels.
         null_cost: cost of declaring a joint's marker hidden in a view (1 = a blob on the
             gate's edge).
+        occluded_null_cost: the same for a joint the body's capsules are predicted to hide
+            in that view: a hidden joint's prediction often lies on a visible marker in
+            front of it (an arm behind the body), which it must not take.
         epipolar_tolerance_px: largest symmetric epipolar distance of a joint's two blobs.
     """
 
@@ -53,6 +56,7 @@ class AssignmentConfig:
     lk_cost_factor: float = 0.2
     lk_gate_px: float = 80.0
     null_cost: float = 1.0
+    occluded_null_cost: float = 0.05
     epipolar_tolerance_px: float = 3.0
 
     def __post_init__(self):
@@ -92,7 +96,7 @@ class ViewAssignment:
 
 
 def assign_view(predicted: np.ndarray, gates: np.ndarray, candidates: np.ndarray,
-                lk_joint: np.ndarray, usable: np.ndarray,
+                lk_joint: np.ndarray, usable: np.ndarray, occluded: np.ndarray,
                 config: AssignmentConfig) -> ViewAssignment:
     """Label one view's candidates with the joints, or declare joints hidden.
 
@@ -102,6 +106,7 @@ def assign_view(predicted: np.ndarray, gates: np.ndarray, candidates: np.ndarray
         candidates: (M, 2) the view's blobs, pixels.
         lk_joint: (M,) the joint the view's LK tracker followed onto each blob, -1 for none.
         usable: (16,) bool, joints that may be assigned at all.
+        occluded: (16,) bool, joints the body is predicted to hide in this view.
         config: tunables.
     """
     m = candidates.shape[0]
@@ -118,13 +123,14 @@ def assign_view(predicted: np.ndarray, gates: np.ndarray, candidates: np.ndarray
     cost = np.where(inside, np.where(by_lk, lk_cost, normalised), _BIG)
     # Null columns: joint r may take "hidden" (its own column) at null_cost.
     null = np.full((rows.size, rows.size), _BIG)
-    null[np.diag_indices(rows.size)] = config.null_cost
+    null[np.diag_indices(rows.size)] = np.where(occluded[rows], config.occluded_null_cost,
+                                                config.null_cost)
     full = np.concatenate([cost, null], axis=1)
     r, c = linear_sum_assignment(full)
     for row, col in zip(r, c, strict=True):
         if col < m and full[row, col] < _BIG:
             candidate[rows[row]] = col
-            cost_out[rows[row]] = full[row, col]
+        cost_out[rows[row]] = min(full[row, col], config.null_cost)
     return ViewAssignment(candidate, cost_out)
 
 
@@ -134,7 +140,8 @@ def symmetric_epipolar_distance(fundamental: np.ndarray, left: np.ndarray,
 
     Args:
         fundamental: (3, 3) F with ``p_r^T F p_l = 0`` for ideal pixels.
-        left, right: (N, 2) ideal pixels.
+        left: (N, 2) left ideal pixels.
+        right: (N, 2) right ideal pixels, row i paired with ``left`` row i.
     """
     ones = np.ones((left.shape[0], 1))
     pl = np.concatenate([left, ones], axis=1)

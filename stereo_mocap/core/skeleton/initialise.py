@@ -15,13 +15,17 @@ import numpy as np
 
 from stereo_mocap.core.assignment import linear_sum_assignment
 from stereo_mocap.core.body.joint_angles import JointAngleSolver
-from stereo_mocap.core.body.skeleton import NUM_JOINTS, Skeleton
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
 from stereo_mocap.core.geometry.epipolar import match_candidates
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.geometry.triangulation import triangulate
 from stereo_mocap.core.labelling import label_candidates
 from stereo_mocap.core.skeleton.fit import BodyPose
 from stereo_mocap.core.states import TrackState
+
+# Where a head marker may sit relative to the neck marker: height range and sideways reach, m.
+_HEAD_ABOVE_NECK_M = (0.04, 0.3)
+_HEAD_SIDEWAYS_M = 0.15
 
 
 @dataclass(frozen=True)
@@ -97,7 +101,8 @@ def initialise(rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
         rig: the stereo pair.
         world_from_left: rotation (3, 3) and position (3,) of the left optical frame in the
             world (z up).
-        left_blobs, right_blobs: (N, 2), (M, 2) every blob of each view, raw pixels.
+        left_blobs: (N, 2) every blob of the left view, raw pixels.
+        right_blobs: (M, 2) every blob of the right view, raw pixels.
         skeleton: the person (or the prior) to label against.
         fit_scale: let the labelling estimate the body's size (no calibration yet).
         config: tunables.
@@ -121,10 +126,11 @@ def initialise(rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
                  else label_candidates(world, view, skeleton=skeleton))
     if not labelling.ok:
         return Initialisation(False, None, empty, none, none, list(labelling.problems))
-    assigned = labelling.candidate_index >= 0
-    chosen = rows[labelling.candidate_index[assigned]]
+    labels = _with_head(labelling.candidate_index, world)
+    assigned = labels >= 0
+    chosen = rows[labels[assigned]]
     points = empty.copy()
-    points[assigned] = world[labelling.candidate_index[assigned]]
+    points[assigned] = world[labels[assigned]]
     left_index, right_index = none.copy(), none.copy()
     left_index[assigned] = pairs[chosen, 0]
     right_index[assigned] = pairs[chosen, 1]
@@ -137,6 +143,28 @@ def initialise(rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
                                          np.array(pose.local_rotations[0]),
                                          np.array(pose.dof_positions)),
                           points, left_index, right_index, list(labelling.problems), scaled)
+
+
+def _with_head(labels: np.ndarray, world: np.ndarray) -> np.ndarray:
+    """Labels with the head added from the spare candidates when labelling left it out.
+
+    Head markers sit anywhere from the base of the skull (the CMU skeletons' Head joint, 9 cm
+    above their neck) to the crown (20 cm above ours), so the labelling's template, built for
+    a head centre, can miss a low one. A spare candidate above the neck, within a head's reach
+    of it, is the head: the highest such one.
+    """
+    head, neck = JOINT_INDEX['head'], JOINT_INDEX['neck']
+    if labels[head] >= 0 or labels[neck] < 0:
+        return labels
+    spare = np.setdiff1d(np.arange(len(world)), labels[labels >= 0])
+    offset = world[spare] - world[labels[neck]]
+    above = ((offset[:, 2] >= _HEAD_ABOVE_NECK_M[0]) & (offset[:, 2] <= _HEAD_ABOVE_NECK_M[1])
+             & (np.linalg.norm(offset[:, :2], axis=1) <= _HEAD_SIDEWAYS_M))
+    if not np.any(above):
+        return labels
+    out = labels.copy()
+    out[head] = spare[above][np.argmax(offset[above, 2])]
+    return out
 
 
 def _default_height(skeleton: Skeleton) -> float:

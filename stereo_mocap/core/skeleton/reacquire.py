@@ -1,6 +1,6 @@
-"""Re-acquisition of a limb from blobs nobody took: the paper's "match predicted and newly
-reconstructed points", done with the skeleton.
+"""Re-acquisition of a limb from blobs nobody took, checked by its bone lengths.
 
+This is the paper's "match predicted and newly reconstructed points", done with the skeleton.
 Gating only finds a marker near where the model expects it. When a limb went wrong (a fast
 swing the prediction missed, a forearm folded the mirror way in depth, a wrist that took its
 elbow's blob), its markers sit outside the gates, unclaimed in both views. So, each frame, the
@@ -90,11 +90,12 @@ def reacquire_limbs(root_points: np.ndarray, current: dict[int, int], labelled: 
             continue
         lengths = (bone_lengths[middle], bone_lengths[end])
         mine = [current[j] for j in (middle, end) if j in current]
-        now_mid = current.get(middle)
-        now_end = current.get(end)
-        now = _limb_error(origin, None if now_mid is None else pool[now_mid],
-                          None if now_end is None or now_mid is None else pool[now_end], lengths)
-        if now[0] == 2 and now[1] <= config.bone_tolerance:
+        now_mid, now_end = current.get(middle), current.get(end)
+        checked, now_error = _limb_error(
+            origin, None if now_mid is None else pool[now_mid],
+            None if now_end is None or now_mid is None else pool[now_end], lengths)
+        wrong_now = checked > 0 and now_error > config.bone_tolerance
+        if len(mine) == 2 and not wrong_now:
             continue      # the limb is whole and right
         near = np.linalg.norm(free.points - origin, axis=1) <= config.max_root_distance_m
         options = mine + [offset + k for k in np.flatnonzero(near) if offset + k not in used]
@@ -103,14 +104,16 @@ def reacquire_limbs(root_points: np.ndarray, current: dict[int, int], labelled: 
             for b in [None] + options:
                 if b == a:
                     continue
-                explained, error = _limb_error(origin, pool[a], None if b is None else pool[b],
-                                               lengths)
+                count = 1 + (b is not None)
+                # More of the limb labelled, or as much but with the right bone lengths.
+                if count < len(mine) or (count == len(mine) and not wrong_now):
+                    continue
+                _, error = _limb_error(origin, pool[a], None if b is None else pool[b],
+                                       lengths)
                 if error > config.bone_tolerance:
                     continue
-                better = (explained > now[0]
-                          or (explained == now[0] and now[1] > config.bone_tolerance))
-                if better and (best is None or (explained, -error) > best[0]):
-                    best = ((explained, -error), a, b)
+                if best is None or (count, -error) > best[0]:
+                    best = ((count, -error), a, b)
         if best is None:
             continue
         _, a, b = best

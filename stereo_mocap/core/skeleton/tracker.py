@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stereo_mocap.core.body.capsules import hidden_by_body, segment_radii
 from stereo_mocap.core.body.joint_angles import DOF_NAMES, JointAngleSolver
 from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
@@ -128,6 +129,8 @@ class SkeletonTracker:
                                    'position in metres')
         self._world = (rotation, position)
         self.views = CameraViews.from_stereo(rig, self._world)
+        self._camera_centres = [-r.T @ t for r, t in zip(self.views.rotations,
+                                                        self.views.translations, strict=True)]
         # F for ideal pixels of both views (the cameras' own K, distortion removed).
         self._fundamental = rig.fundamental_matrix
         self.person = PersonModel(Skeleton.from_height(self.config.body_height_m),
@@ -172,7 +175,8 @@ class SkeletonTracker:
         Args:
             stamp_s: the pair's capture stamp, seconds (a stamp that is not after the
                 previous one resets the tracker: a bag loop).
-            left, right: the two trackers' observations of this pair.
+            left: the left tracker's observation of this pair.
+            right: the right tracker's observation of this pair.
 
         Returns:
             The frame's joints, states, diagnostics and the hints for the next frame.
@@ -241,8 +245,9 @@ class SkeletonTracker:
             motion = np.linalg.norm(pixels[v] - self._fitted_pixels[v], axis=1)
             gates = gate_radii(motion, stamp_s - self._last_seen[v], config.assignment)
             usable = depth[v] > config.fit.min_depth_m
+            occluded = hidden_by_body(self._camera_centres[v], positions, self._radii)
             result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint, usable,
-                                 config.assignment)
+                                 occluded, config.assignment)
             assigned[v], costs[v] = result.candidate, result.cost
         self._check_epipolar(data, assigned, costs)
         sigma = self.motion.prior_sigma(dt)
@@ -259,10 +264,10 @@ class SkeletonTracker:
         """Re-label limbs from blobs no joint took (``reacquire``); returns changed joints."""
         free = [np.setdiff1d(np.arange(len(data[v].raw)), assigned[v][assigned[v] >= 0])
                 for v in range(2)]
-        if free[0].size == 0 or free[1].size == 0:
-            return []
-        pairs = one_to_one_pairs(self.rig, data[0].raw[free[0]], data[1].raw[free[1]],
-                                 self.config.initialise)
+        pairs = np.zeros((0, 2), dtype=int)
+        if free[0].size and free[1].size:
+            pairs = one_to_one_pairs(self.rig, data[0].raw[free[0]], data[1].raw[free[1]],
+                                     self.config.initialise)
         if len(pairs) == 0:
             return []
         free_points = BlobPoints(
@@ -278,7 +283,7 @@ class SkeletonTracker:
         changes = reacquire_limbs(root_points, current, labelled, free_points,
                                   self.skeleton.bone_lengths, self.config.reacquire)
         offset = len(both)
-        for joint, row in changes.items():
+        for joint in changes:
             assigned[:, joint] = -1
         for joint, row in changes.items():
             if row is None:
@@ -318,8 +323,7 @@ class SkeletonTracker:
         return BodyPose(predicted.root_position, predicted.root_rotation, dofs)
 
     def _check_epipolar(self, data, assigned, costs) -> None:
-        """A joint assigned in both views must be on its epipolar lines; else the worse view
-        gives it up."""
+        """Drop the worse view of a joint whose two blobs are off their epipolar lines."""
         both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
         if both.size == 0:
             return
@@ -364,10 +368,12 @@ class SkeletonTracker:
         any_view = np.any(seen, axis=0)
         self._last_any[any_view] = stamp_s
 
+        # TRACKED: measured, i.e. triangulated from both views. A joint seen in one view is
+        # placed on its ray at the model's depth: an estimate, PREDICTED like a hidden one.
         states = np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8)
-        states[any_view] = TrackState.TRACKED
         hidden_for = stamp_s - self._last_any
-        states[~any_view & (hidden_for <= config.predicted_timeout_s)] = TrackState.PREDICTED
+        states[any_view | (hidden_for <= config.predicted_timeout_s)] = TrackState.PREDICTED
+        states[np.all(seen, axis=0)] = TrackState.TRACKED
 
         # Velocity from the fitted poses; parameters no marker moved decay.
         if not first:
@@ -456,6 +462,7 @@ class SkeletonTracker:
         if self._kinematics_version != self.person.version:
             self._kinematics = BodyKinematics(self.person.skeleton)
             self._seed_solver = JointAngleSolver(self.person.skeleton)
+            self._radii = segment_radii(self.person.skeleton)
             self._kinematics_version = self.person.version
 
     def _hints(self, dt, data, assigned, fitted_pixels) -> tuple[MarkerHints, MarkerHints]:

@@ -67,6 +67,12 @@ class DetectorConfig:
             better treated as not seeing the marker. (Measured on the synthetic scene with
             noise 5 and blur 1: fully visible markers have roundness >= 0.90 in 99 % of
             cases; markers 70-90 % visible <= 0.88, with a median of 0.77.)
+        small_area_px: blobs with fewer thresholded pixels than this are held to
+            ``min_roundness_small`` instead: on a few pixels the pixel grid alone makes a whole
+            disc look elongated (2 cm markers at 5.6 m with f = 600 px, blur 0.8: 13-17 px,
+            roundness 0.75-0.98 for 98 % of fully seen ones; the partly seen ones it lets through
+            are off by 0.2 px median).
+        min_roundness_small: the roundness threshold of such small blobs, 0-1.
         pre_blur_sigma_px: Gaussian blur applied before thresholding only (not before the
             centroid), pixels; 0 for none. Helps segmentation at high noise.
         centroid_margin_px: the centroid window's radius beyond the blob's equivalent radius,
@@ -81,6 +87,8 @@ class DetectorConfig:
     min_area_px: float = 6.0
     max_area_px: float = 600.0
     min_roundness: float = 0.86
+    small_area_px: float = 30.0
+    min_roundness_small: float = 0.75
     pre_blur_sigma_px: float = 0.0
     centroid_margin_px: float = 2.5
 
@@ -98,6 +106,8 @@ class DetectorConfig:
         _check_range('max_area_px', self.max_area_px, self.min_area_px, 1e6,
                      upper_text='1e6 and at least min_area_px')
         _check_range('min_roundness', self.min_roundness, 0.0, 1.0)
+        _check_range('small_area_px', self.small_area_px, 0.0, 1e6)
+        _check_range('min_roundness_small', self.min_roundness_small, 0.0, 1.0)
         _check_range('pre_blur_sigma_px', self.pre_blur_sigma_px, 0.0, 10.0)
         _check_range('centroid_margin_px', self.centroid_margin_px, 0.5, 20.0)
 
@@ -269,7 +279,8 @@ def detect_markers(image: np.ndarray, config: DetectorConfig | None = None) -> D
     spread = np.sqrt(0.25 * (sxx - syy) ** 2 + sxy ** 2)
     roundness = np.sqrt(np.maximum(mean_var - spread, 0.0) / (mean_var + spread))
     accept = ((areas >= config.min_area_px) & (areas <= config.max_area_px)
-              & (roundness >= config.min_roundness))
+              & (roundness >= np.where(areas < config.small_area_px,
+                                       config.min_roundness_small, config.min_roundness)))
     ids = np.flatnonzero(accept)
     if ids.size == 0:
         return Detections.empty()
