@@ -41,6 +41,12 @@ from stereo_mocap.core.skeleton.assignment import (
 )
 from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
 from stereo_mocap.core.skeleton.hints import view_hints
+from stereo_mocap.core.skeleton.hypotheses import (
+    PAIRS,
+    HypothesesConfig,
+    LimbSwapMonitor,
+    swap_labels,
+)
 from stereo_mocap.core.skeleton.initialise import (
     InitialiseConfig,
     initialise,
@@ -70,7 +76,8 @@ class SkeletonTrackerConfig:
     """Tunables of the skeleton tracker.
 
     Attributes:
-        fit, motion, assignment, initialise, person, reacquire: the parts' tunables.
+        fit, motion, assignment, initialise, person, reacquire, hypotheses: the parts'
+            tunables.
         body_height_m: prior body height before labelling measures the person, metres.
         max_residual_px: a marker farther than this from its fitted joint is an outlier.
         predicted_timeout_s: a joint hidden in both views longer than this is LOST.
@@ -85,6 +92,7 @@ class SkeletonTrackerConfig:
     initialise: InitialiseConfig = field(default_factory=InitialiseConfig)
     person: PersonCalibrationConfig = field(default_factory=PersonCalibrationConfig)
     reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
+    hypotheses: HypothesesConfig = field(default_factory=HypothesesConfig)
     body_height_m: float = 1.75
     max_residual_px: float = 8.0
     predicted_timeout_s: float = 1.0
@@ -129,6 +137,9 @@ class SkeletonTracker:
                                    'position in metres')
         self._world = (rotation, position)
         self.views = CameraViews.from_stereo(rig, self._world)
+        # (3, 4) K [R | t] of each camera, for linear triangulation of ideal pixels.
+        self._projections = [self.views.cameras[v].camera_matrix @ np.hstack(
+            [self.views.rotations[v], self.views.translations[v][:, None]]) for v in range(2)]
         self._camera_centres = [-r.T @ t for r, t in zip(self.views.rotations,
                                                         self.views.translations, strict=True)]
         # F for ideal pixels of both views (the cameras' own K, distortion removed).
@@ -136,12 +147,14 @@ class SkeletonTracker:
         self.person = PersonModel(Skeleton.from_height(self.config.body_height_m),
                                   self.config.person)
         self.motion = MotionModel(self.config.motion)
+        self._swaps = LimbSwapMonitor(self.config.hypotheses)
         self.reset()
 
     def reset(self) -> None:
         """Forget the person, the pose and the labels."""
         self.person.reset()
         self.motion.reset()
+        self._swaps.reset()
         self._kinematics = BodyKinematics(self.person.skeleton)
         self._kinematics_version = -1
         self.pose: BodyPose | None = None
@@ -252,6 +265,7 @@ class SkeletonTracker:
         self._check_epipolar(data, assigned, costs)
         sigma = self.motion.prior_sigma(dt)
         changed = self._reacquire(data, assigned, positions)
+        changed += self._decide_left_right(data, assigned, positions, warnings)
         if changed:
             # A re-acquired limb may be far from its prediction: let the markers move it.
             sigma = sigma.copy()
@@ -261,9 +275,14 @@ class SkeletonTracker:
                                      warnings, seed=seed)
 
     def _reacquire(self, data, assigned, root_points) -> list[int]:
-        """Re-label limbs from blobs no joint took (``reacquire``); returns changed joints."""
-        free = [np.setdiff1d(np.arange(len(data[v].raw)), assigned[v][assigned[v] >= 0])
-                for v in range(2)]
+        """Re-label limbs from blobs no joint took (``reacquire``); returns changed joints.
+
+        "Free" here means not part of a two-view marker: the blob of a joint seen in one view
+        only is offered too (a limb drifting in depth keeps its blob in one view and loses
+        the other view's, which the wrong depth projects away from).
+        """
+        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        free = [np.setdiff1d(np.arange(len(data[v].raw)), assigned[v, both]) for v in range(2)]
         pairs = np.zeros((0, 2), dtype=int)
         if free[0].size and free[1].size:
             pairs = one_to_one_pairs(self.rig, data[0].raw[free[0]], data[1].raw[free[1]],
@@ -274,7 +293,6 @@ class SkeletonTracker:
             self._triangulate(data[0].ideal[free[0][pairs[:, 0]]],
                               data[1].ideal[free[1][pairs[:, 1]]]),
             free[0][pairs[:, 0]], free[1][pairs[:, 1]])
-        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
         labelled = BlobPoints(
             self._triangulate(data[0].ideal[assigned[0, both]],
                               data[1].ideal[assigned[1, both]]),
@@ -289,8 +307,25 @@ class SkeletonTracker:
             if row is None:
                 continue
             source, k = (labelled, row) if row < offset else (free_points, row - offset)
-            assigned[0, joint], assigned[1, joint] = source.left[k], source.right[k]
+            for v, blob in enumerate((source.left[k], source.right[k])):
+                assigned[v][assigned[v] == blob] = -1      # a one-view joint gives it up
+                assigned[v, joint] = blob
         return sorted(changes)
+
+    def _decide_left_right(self, data, assigned, predicted_positions, warnings) -> list[int]:
+        """Swap the arms' or the legs' labels when the evidence says so (``hypotheses``)."""
+        measured = np.full((NUM_JOINTS, 3), np.nan)
+        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        measured[both] = self._triangulate(data[0].ideal[assigned[0, both]],
+                                           data[1].ideal[assigned[1, both]])
+        roots = np.where(np.isfinite(measured), measured, predicted_positions)
+        changed = []
+        for pair in self._swaps.update(roots, measured, self.skeleton.bone_lengths):
+            swap_labels(assigned, pair)
+            changed += list(PAIRS[pair][1:3] + PAIRS[pair][4:6])   # middles and ends
+            warnings.append(f'left and right {pair} were labelled the wrong way round: '
+                            f'labels swapped')
+        return changed
 
     def _triangulated_seed(self, data, assigned, predicted: BodyPose,
                            predicted_positions: np.ndarray) -> BodyPose | None:
@@ -444,19 +479,15 @@ class SkeletonTracker:
 
     def _triangulate(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(N, 3) world points from ideal pixel pairs (linear, two views)."""
-        out = np.empty((left.shape[0], 3))
-        projections = [np.hstack([self.views.rotations[v], self.views.translations[v][:, None]])
-                       for v in range(2)]
-        k = [self.views.cameras[v].camera_matrix for v in range(2)]
-        for i in range(left.shape[0]):
-            rows = []
-            for v, pixel in enumerate((left[i], right[i])):
-                p = k[v] @ projections[v]
-                rows.append(pixel[0] * p[2] - p[0])
-                rows.append(pixel[1] * p[2] - p[1])
-            _, _, vt = np.linalg.svd(np.array(rows))
-            out[i] = vt[-1, :3] / vt[-1, 3]
-        return out
+        if left.shape[0] == 0:
+            return np.zeros((0, 3))
+        rows = []
+        for v, pixels in enumerate((left, right)):
+            p = self._projections[v]
+            rows.append(pixels[:, 0, None] * p[2] - p[0])
+            rows.append(pixels[:, 1, None] * p[2] - p[1])
+        _, _, vt = np.linalg.svd(np.stack(rows, axis=1))       # (N, 4, 4)
+        return vt[:, -1, :3] / vt[:, -1, 3:]
 
     def _refresh_kinematics(self) -> None:
         if self._kinematics_version != self.person.version:

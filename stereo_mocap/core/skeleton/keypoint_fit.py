@@ -1,0 +1,390 @@
+"""Fit the 16-joint body to labelled 2D keypoints with confidences from N calibrated views.
+
+The skeleton tracker's fit (``fit.fit_pose``) takes labelled 2D measurements, so detector
+keypoints (OpenPose, ``core/io``) can drive it directly. ``KeypointSequenceFitter`` does, for
+one person over a sequence:
+
+1. **Skeleton calibration.** Every joint-frame whose keypoint has confidence >=
+   ``calibration_confidence`` in at least two views is triangulated (linear DLT,
+   ``triangulate_keypoints``). The person's skeleton is the trimmed mean (``trim`` cut at each
+   end, as ``person.PersonModel`` does) over the sequence of: the full offset vector of each
+   torso segment in its parent's frame (hips in the pelvis frame; neck and shoulders in the
+   chest frame), and the length of the head and limb segments.
+2. **Per frame**, a robust fit of the pose to the keypoints of all views (``fit_pose``), each
+   keypoint weighted by its confidence (dropped below ``min_confidence``), from two starts,
+   the previous frame's pose and the joint-angle solver's pose of this frame's triangulated
+   keypoints, keeping the lower cost. The prior is the previous frame's pose (``prior_sigma``
+   below): a temporal smoothness prior.
+
+Keypoints against our joints. The model's joints are placed where the keypoints are, not at
+our marker convention (``core/body/skeleton.py``): ``neck`` is OpenPose's upper neck and
+``head`` its head top (the neck -> head segment is upper neck -> vertex, pointing up at rest);
+``pelvis`` and ``chest`` have no keypoint and are never measured: the model places them.
+Their rest geometry, chosen so that every rest direction is that of our T-pose:
+
+- the pelvis frame is y from the right to the left hip, z along the trunk (hip midpoint to
+  shoulder midpoint, made orthogonal to y), x = y x z (forward). The pelvis sits on the trunk
+  axis ``pelvis_above_hips`` of the trunk length above the hip midpoint (0.17: our marker
+  convention, 0.05 H of a 0.29 H trunk), so the pelvis -> hip offsets point down and sideways
+  as in our skeleton, and pelvis, chest and hips are a proper rigid body for the joint-angle
+  solver;
+- the chest sits ``chest_along_trunk`` of the trunk length above the pelvis on the pelvis's z
+  axis (0.49: our skeleton's chest, 0.14 H above the pelvis); its frame is y from the right to
+  the left shoulder, z towards the shoulder midpoint, so at rest (all angles 0) the chest frame
+  is the pelvis frame and the trunk is straight;
+- arms point along -+y and legs along -z at rest, the head along +z: a T-pose.
+
+Prior sigmas (per frame, ``position_sigma_m``, ``rotation_sigma_rad``, ``angle_sigma_rad``).
+The keypoints' error is not frame-to-frame jitter but slowly varying (per view and joint
+biases: smoothing a two-view triangulation over time does not bring it closer to a
+many-view one), so the prior is not there to smooth: it holds what the keypoints do not fix
+(the twist of a straight limb, joints one view sees) and breaks ties between the two starts.
+It is set a few times wider than the fastest motion per frame at 60 Hz (a swinging arm or
+leg, about 5 rad/s: 0.08 rad a frame), so it barely pulls observed motion.
+"""
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stereo_mocap.core.body.joint_angles import JointAngleSolver
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS, Skeleton
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.geometry.views import CalibratedView
+from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
+from stereo_mocap.core.skeleton.kinematics import DOFS, NUM_PARAMS, ROOT_POS, ROOT_ROT
+from stereo_mocap.core.skeleton.kinematics import BodyKinematics
+from stereo_mocap.core.skeleton.motion import default_joint_limits
+from stereo_mocap.core.skeleton.person import trimmed_mean
+from stereo_mocap.core.states import TrackState
+
+J = JOINT_INDEX
+PELVIS, CHEST = J['pelvis'], J['chest']
+# Joints no keypoint marks: the model places them.
+UNMEASURED = (PELVIS, CHEST)
+# Torso segments calibrated as offset vectors in the parent's frame; the rest by length.
+_TORSO = (J['r_hip'], J['l_hip'], J['neck'], J['r_shoulder'], J['l_shoulder'])
+# Rest direction of each length-calibrated segment (T-pose, parent's frame).
+_REST_DIRECTION = {
+    J['head']: (0.0, 0.0, 1.0),
+    J['r_elbow']: (0.0, -1.0, 0.0), J['r_wrist']: (0.0, -1.0, 0.0),
+    J['l_elbow']: (0.0, 1.0, 0.0), J['l_wrist']: (0.0, 1.0, 0.0),
+    J['r_knee']: (0.0, 0.0, -1.0), J['r_ankle']: (0.0, 0.0, -1.0),
+    J['l_knee']: (0.0, 0.0, -1.0), J['l_ankle']: (0.0, 0.0, -1.0),
+}
+
+
+def _default_fit() -> FitConfig:
+    return FitConfig(pixel_sigma_px=8.0, robust_scale_px=20.0, iterations=30)
+
+
+@dataclass(frozen=True)
+class KeypointFitConfig:
+    """Tunables of the keypoint fit (module docstring).
+
+    Attributes:
+        min_confidence: keypoints below this confidence are not used by the fit.
+        calibration_confidence: a keypoint is triangulated (for the skeleton calibration and
+            the joint-angle start) above this confidence, in at least two views.
+        trim: share of the calibration samples cut at each end before averaging.
+        pelvis_above_hips: pelvis height above the hip midpoint, share of the trunk length.
+        chest_along_trunk: chest height above the pelvis, share of the trunk length.
+        position_sigma_m: prior standard deviation of the root position per frame, metres.
+        rotation_sigma_rad: the same for the root orientation, radians.
+        angle_sigma_rad: the same for every joint angle, radians.
+        first_prior_factor: the first frame's prior (its own start) is this much wider.
+        fit: the per-frame fit's tunables (keypoint sigma and Cauchy scale, pixels).
+    """
+
+    min_confidence: float = 0.3
+    calibration_confidence: float = 0.5
+    trim: float = 0.2
+    pelvis_above_hips: float = 0.17
+    chest_along_trunk: float = 0.49
+    position_sigma_m: float = 0.05
+    rotation_sigma_rad: float = 0.2
+    angle_sigma_rad: float = 0.3
+    first_prior_factor: float = 10.0
+    fit: FitConfig = field(default_factory=_default_fit)
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_confidence <= self.calibration_confidence < 1.0:
+            raise StereoMocapError('need 0 <= min_confidence <= calibration_confidence < 1')
+        if not 0.0 <= self.trim < 0.5:
+            raise StereoMocapError(f'trim must be in [0, 0.5), got {self.trim!r}')
+        for name in ('pelvis_above_hips', 'chest_along_trunk', 'position_sigma_m',
+                     'rotation_sigma_rad', 'angle_sigma_rad', 'first_prior_factor'):
+            if not getattr(self, name) > 0:
+                raise StereoMocapError(f'keypoint fit parameter {name} must be positive')
+
+    def prior_sigma(self) -> np.ndarray:
+        """(27,) standard deviation of each parameter about the previous frame's pose."""
+        sigma = np.empty(NUM_PARAMS)
+        sigma[ROOT_POS] = self.position_sigma_m
+        sigma[ROOT_ROT] = self.rotation_sigma_rad
+        sigma[DOFS] = self.angle_sigma_rad
+        return sigma
+
+
+def triangulate_keypoints(views: Sequence[CalibratedView], pixels: np.ndarray,
+                          use: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of keypoints from any number of views.
+
+    Each view's raw pixels are undistorted to normalised coordinates, so its projection
+    matrix is ``[R | t]``; the point is the null vector of the stacked equations.
+
+    Args:
+        views: V calibrated views.
+        pixels: (V, ..., 2) raw pixels.
+        use: (V, ...) bool, which view's keypoint enters each point.
+
+    Returns:
+        (..., 3) world points, metres; NaN where fewer than two views are used.
+    """
+    pixels = np.asarray(pixels, dtype=np.float64)
+    shape = pixels.shape[1:-1]
+    flat_use = np.asarray(use, dtype=bool).reshape(len(views), -1)
+    flat_use &= np.all(np.isfinite(pixels.reshape(len(views), -1, 2)), axis=-1)
+    rows = []
+    for v, view in enumerate(views):
+        xy = np.zeros((flat_use.shape[1], 2))
+        if np.any(flat_use[v]):
+            xy[flat_use[v]] = view.camera.undistort_pixels(pixels[v].reshape(-1, 2)[flat_use[v]])
+        projection = np.hstack([view.rotation, view.translation[:, None]])
+        weight = flat_use[v].astype(np.float64)[:, None]
+        rows.append(weight * (xy[:, :1] * projection[2] - projection[0]))
+        rows.append(weight * (xy[:, 1:] * projection[2] - projection[1]))
+    out = np.full((flat_use.shape[1], 3), np.nan)
+    enough = np.sum(flat_use, axis=0) >= 2
+    if np.any(enough):
+        system = np.stack(rows, axis=1)[enough]                       # (N, 2V, 4)
+        homogeneous = np.linalg.svd(system)[2][:, -1]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            out[enough] = homogeneous[:, :3] / homogeneous[:, 3:]
+    return out.reshape(shape + (3,))
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def _frames(side: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) frames, columns x = y x z, y along ``side``, z = ``up`` made orthogonal."""
+    y = _unit(side)
+    z = _unit(up - np.sum(up * y, axis=-1, keepdims=True) * y)
+    return np.stack([np.cross(y, z), y, z], axis=-1)
+
+
+def torso_placement(points: np.ndarray, pelvis_above_hips_m: float,
+                    chest_above_pelvis_m: float) -> tuple[np.ndarray, ...]:
+    """Where the model's unmeasured pelvis and chest sit, from measured hips and shoulders.
+
+    Args:
+        points: (..., 16, 3) joints, metres (hips and shoulders used; NaN where missing).
+        pelvis_above_hips_m: pelvis height above the hip midpoint along the trunk axis.
+        chest_above_pelvis_m: chest height above the pelvis along the same axis.
+
+    Returns:
+        pelvis (..., 3), pelvis frame (..., 3, 3), chest (..., 3), chest frame (..., 3, 3);
+        NaN where a hip or shoulder is missing (module docstring: the frames' axes).
+    """
+    hips = 0.5 * (points[..., J['r_hip'], :] + points[..., J['l_hip'], :])
+    shoulders = 0.5 * (points[..., J['r_shoulder'], :] + points[..., J['l_shoulder'], :])
+    with np.errstate(divide='ignore', invalid='ignore'):
+        pelvis_frame = _frames(points[..., J['l_hip'], :] - points[..., J['r_hip'], :],
+                               shoulders - hips)
+        up = pelvis_frame[..., :, 2]
+        pelvis = hips + pelvis_above_hips_m * up
+        chest = pelvis + chest_above_pelvis_m * up
+        chest_frame = _frames(points[..., J['l_shoulder'], :] - points[..., J['r_shoulder'], :],
+                              shoulders - chest)
+    return pelvis, pelvis_frame, chest, chest_frame
+
+
+def calibrate_skeleton(points: np.ndarray, config: KeypointFitConfig) -> Skeleton:
+    """The person's skeleton from a sequence of triangulated keypoints (module docstring).
+
+    Args:
+        points: (F, 16, 3) metres, NaN where not triangulated.
+        config: ``trim``, ``pelvis_above_hips`` and ``chest_along_trunk``.
+
+    Raises:
+        StereoMocapError: a segment has no sample in the whole sequence.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    hips = 0.5 * (points[:, J['r_hip']] + points[:, J['l_hip']])
+    shoulders = 0.5 * (points[:, J['r_shoulder']] + points[:, J['l_shoulder']])
+    trunk = np.linalg.norm(shoulders - hips, axis=-1)
+    trunk = trunk[np.isfinite(trunk)]
+    if trunk.size == 0:
+        raise StereoMocapError('no frame with both hips and both shoulders triangulated: '
+                               'cannot calibrate the torso')
+    trunk_m = float(trimmed_mean(trunk, config.trim))
+    pelvis_above, chest_above = (config.pelvis_above_hips * trunk_m,
+                                 config.chest_along_trunk * trunk_m)
+    pelvis, pelvis_frame, chest, chest_frame = torso_placement(points, pelvis_above,
+                                                               chest_above)
+    placed = points.copy()
+    placed[:, PELVIS], placed[:, CHEST] = pelvis, chest
+    offsets = np.zeros((NUM_JOINTS, 3))
+    offsets[CHEST] = (0.0, 0.0, chest_above)
+    for j in range(1, NUM_JOINTS):
+        if j == CHEST:
+            continue
+        parent = PARENTS[j]
+        vector = placed[:, j] - placed[:, parent]
+        if j in _TORSO:
+            frame = pelvis_frame if parent == PELVIS else chest_frame
+            samples = np.einsum('fij,fi->fj', frame, vector)
+        else:
+            samples = np.linalg.norm(vector, axis=-1)[:, None]
+        samples = samples[np.all(np.isfinite(samples), axis=1)]
+        if samples.shape[0] == 0:
+            raise StereoMocapError(f'segment ending at joint {j} has no triangulated sample')
+        value = trimmed_mean(samples, config.trim)
+        offsets[j] = value if j in _TORSO else value[0] * np.array(_REST_DIRECTION[j])
+    legs = float(np.linalg.norm(offsets[J['r_knee']]) + np.linalg.norm(offsets[J['r_ankle']]))
+    return Skeleton(offsets=offsets, pelvis_height=pelvis_above + legs)
+
+
+@dataclass(frozen=True)
+class KeypointFit:
+    """The fitted sequence.
+
+    Attributes:
+        positions: (F, 16, 3) the model's joints, metres, world frame, pelvis and chest
+            included; NaN for a frame that was not fitted (no usable start yet).
+        keypoint_seen: (F, 16) bool, the joint had a keypoint >= ``min_confidence`` in some
+            view (False for pelvis and chest).
+        costs: (F,) final robust cost of each frame (NaN: not fitted).
+        residuals_px: (V, F, 16) keypoint distance from the fitted joint's projection, ideal
+            pixels (NaN where not used).
+        skeleton: the calibrated skeleton.
+        seconds_per_frame: mean fit time per fitted frame (both starts), seconds.
+    """
+
+    positions: np.ndarray
+    keypoint_seen: np.ndarray
+    costs: np.ndarray
+    residuals_px: np.ndarray
+    skeleton: Skeleton
+    seconds_per_frame: float
+
+    def measured_joints(self) -> np.ndarray:
+        """(F, 16, 3) the fitted joints that had a keypoint; NaN elsewhere (pelvis, chest)."""
+        return np.where(self.keypoint_seen[..., None], self.positions, np.nan)
+
+
+class KeypointSequenceFitter:
+    """One person's body fitted to a sequence of keypoints from calibrated views.
+
+    Args:
+        views: V >= 1 calibrated views (two or more for the skeleton calibration).
+        config: tunables.
+    """
+
+    def __init__(self, views: Sequence[CalibratedView], config: KeypointFitConfig | None = None):
+        self.views = tuple(views)
+        self.config = config or KeypointFitConfig()
+        self.camera_views = CameraViews([v.camera for v in self.views],
+                                        np.stack([v.rotation for v in self.views]),
+                                        np.stack([v.translation for v in self.views]))
+        self.limits = default_joint_limits()
+
+    def fit(self, pixels: np.ndarray, confidences: np.ndarray) -> KeypointFit:
+        """Calibrate the skeleton on the sequence, then fit every frame.
+
+        Args:
+            pixels: (V, F, 16, 2) raw pixels of each joint's keypoint (NaN: none).
+            confidences: (V, F, 16) in [0, 1], 0 where no keypoint.
+
+        Raises:
+            StereoMocapError: shapes disagree, or too little to calibrate the skeleton.
+        """
+        config = self.config
+        pixels = np.asarray(pixels, dtype=np.float64)
+        confidences = np.nan_to_num(np.asarray(confidences, dtype=np.float64))
+        num_views = len(self.views)
+        if pixels.shape[:1] + pixels.shape[2:] != (num_views, NUM_JOINTS, 2) \
+                or confidences.shape != pixels.shape[:-1]:
+            raise StereoMocapError(f'keypoints must be ({num_views}, F, {NUM_JOINTS}, 2) '
+                                   f'pixels and ({num_views}, F, {NUM_JOINTS}) confidences, '
+                                   f'got {pixels.shape} and {confidences.shape}')
+        finite = np.all(np.isfinite(pixels), axis=-1)
+        confident = finite & (confidences >= config.calibration_confidence)
+        points = triangulate_keypoints(self.views, pixels, confident)      # (F, 16, 3)
+        points[:, list(UNMEASURED)] = np.nan
+        skeleton = calibrate_skeleton(points, config)
+        kinematics = BodyKinematics(skeleton)
+        pelvis_above = -float(skeleton.offsets[J['r_hip'], 2])
+        chest_above = float(skeleton.offsets[CHEST, 2])
+        pelvis, _, chest, _ = torso_placement(points, pelvis_above, chest_above)
+        points[:, PELVIS], points[:, CHEST] = pelvis, chest
+
+        weights = np.where(finite & (confidences >= config.min_confidence), confidences, 0.0)
+        weights[:, :, list(UNMEASURED)] = 0.0
+        num_frames = pixels.shape[1]
+        positions = np.full((num_frames, NUM_JOINTS, 3), np.nan)
+        costs = np.full(num_frames, np.nan)
+        residuals = np.full((num_views, num_frames, NUM_JOINTS), np.nan)
+        solver = JointAngleSolver(skeleton)
+        sigma = config.prior_sigma()
+        previous = None
+        elapsed, fitted = 0.0, 0
+        for f in range(num_frames):
+            started = time.perf_counter()
+            measured = np.stack([self.camera_views.ideal_pixels(v, pixels[v, f])
+                                 for v in range(num_views)])
+            starts = [] if previous is None else [previous]
+            seed = self._solver_pose(solver, points[f])
+            if seed is not None:
+                starts.append(seed)
+            if not starts or not np.any(weights[:, f] > 0):
+                continue
+            prior = previous if previous is not None else seed
+            prior_sigma = sigma if previous is not None else sigma * config.first_prior_factor
+            best = None
+            for start in starts:
+                result = fit_pose(kinematics, self.camera_views, measured, weights[:, f],
+                                  start, prior, prior_sigma, self.limits, config.fit)
+                if best is None or result.cost < best.cost:
+                    best = result
+            previous = best.pose
+            positions[f], costs[f], residuals[:, f] = best.positions, best.cost, \
+                best.residuals_px
+            elapsed += time.perf_counter() - started
+            fitted += 1
+        seen = np.any(weights > 0, axis=0)
+        return KeypointFit(positions, seen, costs, residuals, skeleton,
+                           elapsed / fitted if fitted else math.nan)
+
+    def _solver_pose(self, solver: JointAngleSolver, points: np.ndarray) -> BodyPose | None:
+        """The joint-angle solver's pose of one frame's triangulated joints, if it has a root."""
+        available = np.all(np.isfinite(points), axis=1)
+        if not available[PELVIS]:
+            return None
+        states = np.where(available, TrackState.TRACKED, TrackState.LOST).astype(np.uint8)
+        pose = solver.solve(points, states)
+        return BodyPose(np.array(pose.root_position), np.array(pose.local_rotations[0]),
+                        np.clip(pose.dof_positions, self.limits[:, 0], self.limits[:, 1]))
+
+
+def fit_keypoints(views: Sequence[CalibratedView], pixels: np.ndarray,
+                  confidences: np.ndarray, config: KeypointFitConfig | None = None
+                  ) -> np.ndarray:
+    """The fitted joints that had a keypoint, for a benchmark (``KeypointSequenceFitter``).
+
+    Args:
+        views: V calibrated views.
+        pixels: (V, F, 16, 2) raw pixels (NaN: no keypoint).
+        confidences: (V, F, 16) in [0, 1].
+        config: tunables (default ``KeypointFitConfig()``).
+
+    Returns:
+        (F, 16, 3) metres, world frame; NaN for pelvis and chest (no keypoint), for joints
+        without a keypoint >= ``min_confidence`` in any view, and for frames not fitted.
+    """
+    return KeypointSequenceFitter(views, config).fit(pixels, confidences).measured_joints()
