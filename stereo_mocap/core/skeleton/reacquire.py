@@ -33,10 +33,13 @@ class ReacquireConfig:
         bone_tolerance: largest relative bone-length error of an accepted choice.
         max_root_distance_m: free points farther than this from every limb root are no
             candidates (ghosts, another person), metres.
+        prediction_scale_m: distance from the prediction that costs as much as a bone off
+            by the whole tolerance, metres.
     """
 
     bone_tolerance: float = 0.1
     max_root_distance_m: float = 1.2
+    prediction_scale_m: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -63,13 +66,14 @@ def _limb_error(origin, mid, tip, lengths) -> tuple[int, float]:
     return len(errors), (max(errors) if errors else 0.0)
 
 
-def reacquire_limbs(root_points: np.ndarray, current: dict[int, int], labelled: BlobPoints,
+def reacquire_limbs(predicted: np.ndarray, current: dict[int, int], labelled: BlobPoints,
                     free: BlobPoints, bone_lengths: np.ndarray,
                     config: ReacquireConfig) -> dict[int, int | None]:
     """Choose two-view markers for the limbs' middle and end joints.
 
     Args:
-        root_points: (16, 3) where each limb root is (fitted or predicted), metres, world.
+        predicted: (16, 3) where each joint is predicted, metres, world (the limb roots are
+            taken from here).
         current: joint -> row of ``labelled``, the joints that have a two-view marker now.
         labelled: the two-view markers of the labelled joints, triangulated.
         free: the free blob pairs, triangulated.
@@ -85,7 +89,7 @@ def reacquire_limbs(root_points: np.ndarray, current: dict[int, int], labelled: 
     offset = labelled.points.shape[0]
     used = set()
     for root, middle, end in LIMBS:
-        origin = root_points[root]
+        origin = predicted[root]
         if not np.all(np.isfinite(origin)):
             continue
         lengths = (bone_lengths[middle], bone_lengths[end])
@@ -112,8 +116,16 @@ def reacquire_limbs(root_points: np.ndarray, current: dict[int, int], labelled: 
                                        lengths)
                 if error > config.bone_tolerance:
                     continue
-                if best is None or (count, -error) > best[0]:
-                    best = ((count, -error), a, b)
+                # Between equally complete choices: the right bone lengths and nearness to
+                # the prediction (a folded arm with elbow and wrist exchanged has its bones
+                # too, but not where the arm was going).
+                surprise = np.linalg.norm(pool[a] - predicted[middle])
+                if b is not None:
+                    surprise += np.linalg.norm(pool[b] - predicted[end])
+                score = (count, -(error / config.bone_tolerance
+                                  + surprise / config.prediction_scale_m))
+                if best is None or score > best[0]:
+                    best = (score, a, b)
         if best is None:
             continue
         _, a, b = best

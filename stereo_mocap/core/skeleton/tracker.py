@@ -161,6 +161,7 @@ class SkeletonTracker:
         self._fitted_pixels = None            # (2, 16, 2) ideal pixels of the last fit
         self._last_stamp: float | None = None
         self._last_seen = np.full((2, NUM_JOINTS), -np.inf)   # per view, stamp
+        self._last_fitted_stamp = -np.inf
         self._last_any = np.full(NUM_JOINTS, -np.inf)
         self._weak_frames = 0
 
@@ -258,7 +259,10 @@ class SkeletonTracker:
             motion = np.linalg.norm(pixels[v] - self._fitted_pixels[v], axis=1)
             gates = gate_radii(motion, stamp_s - self._last_seen[v], config.assignment)
             usable = depth[v] > config.fit.min_depth_m
-            occluded = hidden_by_body(self._camera_centres[v], positions, self._radii)
+            # Predicted occlusion only keeps a joint that is already hidden in this view
+            # from taking a blob; one seen in the last frame is not dropped on a prediction.
+            occluded = (hidden_by_body(self._camera_centres[v], positions, self._radii)
+                        & (self._last_seen[v] < self._last_fitted_stamp))
             result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint, usable,
                                  occluded, config.assignment)
             assigned[v], costs[v] = result.candidate, result.cost
@@ -400,6 +404,7 @@ class SkeletonTracker:
                            sigma, limits, config.fit)
         seen = assigned >= 0
         self._last_seen[seen] = stamp_s
+        self._last_fitted_stamp = stamp_s
         any_view = np.any(seen, axis=0)
         self._last_any[any_view] = stamp_s
 
