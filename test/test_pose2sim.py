@@ -356,10 +356,16 @@ def test_a_method_slots_in(demo):
     errors = bench_pose2sim.run_method(demo, (0, 3), oracle)
     stats = bench_pose2sim.error_stats(errors)
     assert stats.median_cm == 0.0 and stats.count == 14 * 100
-    assert list(bench_pose2sim.METHODS) == ['OpenCV DLT', 'stereo_mocap triangulate']
+    assert list(bench_pose2sim.METHODS) == ['OpenCV DLT', 'stereo_mocap triangulate',
+                                            'skeleton fit', 'skeleton fit, refined']
 
 
-def test_bench_writes_its_table(demo_dir, tmp_path, capsys):
+def test_bench_writes_its_table(demo_dir, tmp_path, capsys, monkeypatch):
+    # The triangulation methods only: the skeleton fit takes ~3 s a pair, and its figure is
+    # checked on one pair in test_keypoint_fit.py.
+    monkeypatch.setattr(bench_pose2sim, 'METHODS', {
+        name: bench_pose2sim.METHODS[name] for name in ('OpenCV DLT',
+                                                         'stereo_mocap triangulate')})
     out = tmp_path / 'pose2sim.md'
     assert bench_pose2sim.main(['--data', str(demo_dir), '--out', str(out)]) == 0
     text = out.read_text()

@@ -10,9 +10,15 @@ For each of the 6 camera pairs, every method of ``METHODS`` turns the pair's key
 16 joints into world points; a joint-frame counts where the method gives a point and the
 reference has one (14 joints: pelvis and chest have no keypoint). Per pair and method: the
 median and 90th percentile of the 3D distance to the reference (cm) and the number of
-joint-frames. Before that, the frame alignment (TRC frame k = video frame k - 1) is checked
-by reprojection and by triangulation at neighbouring offsets. Prints the tables and writes
-them, with the command and the commit, to ``benchmarks/results/pose2sim.md``.
+joint-frames. The methods: OpenCV's DLT, the project's ``triangulate``, and the skeleton fit
+(``core/skeleton/keypoint_fit``: the model's joints, and the same refined towards each
+joint's keypoint rays). The skeleton fit is then held against the issue's target (median
+<= 0.8x DLT's on every pair), with the measurements that explain a miss: how the reference
+was made, how far any fixed skeleton stays from it, and how much of each pair's error is a
+constant per-joint offset from per-view keypoint biases. The frame alignment (TRC frame k =
+video frame k - 1) is checked by reprojection and by triangulation at neighbouring offsets.
+Prints the tables and writes them, with the command and the commit, to
+``benchmarks/results/pose2sim.md``.
 """
 
 import argparse
@@ -20,6 +26,7 @@ import itertools
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +40,11 @@ from stereo_mocap.core.geometry.views import CalibratedView, stereo_rig
 from stereo_mocap.core.io.openpose import read_openpose_folder
 from stereo_mocap.core.io.pose2sim_calibration import read_pose2sim_calibration
 from stereo_mocap.core.io.trc import POSE2SIM_TRC_FRAME_OFFSET, pose2sim_trc_joints, read_trc
+from stereo_mocap.core.skeleton.keypoint_fit import (
+    KeypointFit,
+    KeypointSequenceFitter,
+    triangulate_keypoints,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DATA_DIR = REPO_ROOT.parent / 'shared' / 'data' / 'real' / 'pose2sim_demo'
@@ -43,6 +55,10 @@ REFERENCE_TRC = Path('pose-3d') / 'S00_P00_T01_BalancingTrial_0-100.trc'
 MIN_CONFIDENCE = 0.5
 # TRC-minus-video frame offsets tried by the alignment check, around Pose2Sim's convention.
 CHECKED_OFFSETS = (0, 1, 2)
+# The issue's target: the skeleton fit's median at most this share of OpenCV DLT's, per pair.
+TARGET_RATIO = 0.8
+# Pose2Sim's triangulation (the reference) keeps keypoints above this confidence.
+POSE2SIM_MIN_CONFIDENCE = 0.3
 
 
 @dataclass(frozen=True)
@@ -154,13 +170,48 @@ def triangulate_stereo_mocap(views: Sequence[CalibratedView], pixels: np.ndarray
     return out
 
 
-# The compared methods, in table order. The skeleton fit goes here as one more entry,
-#   'skeleton fit': fit_pair,   # fit_pair(views, pixels, confidences) -> (F, 16, 3), world
-# with the PairMethod signature above; it may use keypoints below MIN_CONFIDENCE and joints
-# seen in one view only (its count column then shows how many joint-frames it fills).
+class SkeletonFits:
+    """``core/skeleton/keypoint_fit`` on a camera pair, run once for both of its outputs.
+
+    The last pair's fit is kept, so the two METHODS entries (the model's joints and the
+    refined points) share one fit; ``seconds_per_frame`` records each fitted pair's time.
+    """
+
+    def __init__(self):
+        self._key = None
+        self._fit: KeypointFit | None = None
+        self.seconds_per_frame: dict[tuple[str, ...], float] = {}
+
+    def result(self, views: Sequence[CalibratedView], pixels: np.ndarray,
+               confidences: np.ndarray) -> KeypointFit:
+        """The fit of these keypoints (cached for the last inputs)."""
+        key = (tuple(view.name for view in views), pixels.tobytes(), confidences.tobytes())
+        if key != self._key:
+            self._fit = KeypointSequenceFitter(views).fit(pixels, confidences)
+            self._key = key
+            self.seconds_per_frame[key[0]] = self._fit.seconds_per_frame
+        return self._fit
+
+    def model_joints(self, views, pixels, confidences) -> np.ndarray:
+        """PairMethod: the fitted model's joints that had a keypoint in either view."""
+        return self.result(views, pixels, confidences).measured_joints(refined=False)
+
+    def refined_joints(self, views, pixels, confidences) -> np.ndarray:
+        """PairMethod: the refined points (keypoint rays with the model's joint as prior)."""
+        return self.result(views, pixels, confidences).measured_joints(refined=True)
+
+
+SKELETON_FITS = SkeletonFits()
+SKELETON_FIT = 'skeleton fit'
+SKELETON_FIT_REFINED = 'skeleton fit, refined'
+
+# The compared methods, in table order. The skeleton fit uses keypoints down to confidence
+# 0.3 and joints seen in one view, so its count column shows how many joint-frames it fills.
 METHODS: dict[str, PairMethod] = {
     'OpenCV DLT': triangulate_opencv_dlt,
     'stereo_mocap triangulate': triangulate_stereo_mocap,
+    SKELETON_FIT: SKELETON_FITS.model_joints,
+    SKELETON_FIT_REFINED: SKELETON_FITS.refined_joints,
 }
 
 
@@ -203,12 +254,15 @@ def pair_label(demo: Pose2SimDemo, pair: tuple[int, int]) -> str:
     return f'{demo.views[pair[0]].name} + {demo.views[pair[1]].name}'
 
 
+def estimate_pair(demo: Pose2SimDemo, pair: tuple[int, int], method: PairMethod) -> np.ndarray:
+    """(F, 16, 3) one method's world points from one camera pair's keypoints."""
+    index = list(pair)
+    return method([demo.views[i] for i in index], demo.pixels[index], demo.confidences[index])
+
+
 def run_method(demo: Pose2SimDemo, pair: tuple[int, int], method: PairMethod) -> np.ndarray:
     """(F, 16) error (cm) of one method on one camera pair; NaN where not compared."""
-    index = list(pair)
-    estimate = method([demo.views[i] for i in index], demo.pixels[index],
-                      demo.confidences[index])
-    return errors_cm(estimate, demo.reference)
+    return errors_cm(estimate_pair(demo, pair, method), demo.reference)
 
 
 def reprojection_medians_px(demo: Pose2SimDemo) -> list[float]:
@@ -225,6 +279,154 @@ def reprojection_medians_px(demo: Pose2SimDemo) -> list[float]:
         keep = (demo.confidences[v] > MIN_CONFIDENCE) & np.isfinite(distance)
         medians.append(float(np.median(distance[keep])))
     return medians
+
+
+def reprojection_bias_px(demo: Pose2SimDemo) -> list[tuple[float, float]]:
+    """Per view: mean (u, v) of OpenPose keypoint minus projected reference, pixels.
+
+    Keypoints above Pose2Sim's own threshold count. A view whose keypoints sit consistently
+    off the reference (calibration, detector bias) shows as a mean far from zero.
+    """
+    out = []
+    for v, view in enumerate(demo.views):
+        projected = view.project(demo.reference.reshape(-1, 3)).reshape(demo.pixels.shape[1:])
+        residual = (demo.pixels[v] - projected)[demo.confidences[v] > POSE2SIM_MIN_CONFIDENCE]
+        mean = np.nanmean(residual, axis=0)
+        out.append((float(mean[0]), float(mean[1])))
+    return out
+
+
+def weighted_dlt_all_views(demo: Pose2SimDemo) -> np.ndarray:
+    """(F, 16, 3) DLT of all views, rows weighted by confidence (> 0.3): Pose2Sim's method."""
+    use = demo.confidences > POSE2SIM_MIN_CONFIDENCE
+    return triangulate_keypoints(demo.views, demo.pixels, use, demo.confidences)
+
+
+def rigid_floor(demo: Pose2SimDemo) -> np.ndarray:
+    """(F, 16) error (cm) of the skeleton fit on the reference's own noise-free projections.
+
+    The fit runs on all views with the reference projected as keypoints (confidence 1), so
+    its skeleton is calibrated on the reference itself: what remains is how far the
+    reference is from any fixed skeleton of our model.
+    """
+    projected = np.stack([view.project(demo.reference.reshape(-1, 3)).reshape(
+        demo.pixels.shape[1:]) for view in demo.views])
+    confidences = np.all(np.isfinite(projected), axis=-1).astype(np.float64)
+    fit = KeypointSequenceFitter(demo.views).fit(projected, confidences)
+    return errors_cm(fit.measured_joints(), demo.reference)
+
+
+def without_constant_offsets_cm(estimate: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(F, 16) error (cm) once each joint's mean error vector over the sequence is removed."""
+    difference = np.asarray(estimate) - reference
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore', RuntimeWarning)     # pelvis, chest: all NaN
+        mean = np.nanmean(difference, axis=0, keepdims=True)
+    return 100.0 * np.linalg.norm(difference - mean, axis=-1)
+
+
+def target_section(demo: Pose2SimDemo, estimates: dict[str, list[np.ndarray]],
+                   seconds_per_frame: dict[tuple[str, ...], float]) -> list[str]:
+    """The skeleton fit against the issue's target (median <= 0.8x DLT's), and why.
+
+    Args:
+        demo: the aligned demo.
+        estimates: per method, the (F, 16, 3) estimates of each pair, ``camera_pairs`` order.
+        seconds_per_frame: the fit's time per frame, by the pair's view names.
+    """
+    pairs = camera_pairs(demo)
+    reference = demo.reference
+    dlt = [errors_cm(e, reference) for e in estimates['OpenCV DLT']]
+    fits = {name: [errors_cm(e, reference) for e in estimates[name]]
+            for name in (SKELETON_FIT, SKELETON_FIT_REFINED)}
+    lines = ['## Skeleton fit against the target', '',
+             f'Target (issue 8): the skeleton fit\'s median at most {TARGET_RATIO}x OpenCV '
+             'DLT\'s on every pair. Each skeleton column: median (cm) over all its joint-frames '
+             'and, after "/", over DLT\'s joint-frames only; x = ratio to DLT\'s median. '
+             'Skeleton fit = the fitted model\'s joints; refined = each joint\'s keypoint rays '
+             'with the model\'s joint as a 4 cm prior (`keypoint_fit.refine_joints`).', '',
+             '| pair | DLT median (cm) | target (cm) | skeleton fit (cm) | refined (cm) | '
+             'target met | fit time (ms/frame) |',
+             '|---|---|---|---|---|---|---|']
+    met_pairs = 0
+    best_ratio = []
+    for k, pair in enumerate(pairs):
+        base = error_stats(dlt[k]).median_cm
+        cells, met = [], []
+        for name in (SKELETON_FIT, SKELETON_FIT_REFINED):
+            own = error_stats(fits[name][k]).median_cm
+            same = error_stats(np.where(np.isfinite(dlt[k]), fits[name][k], np.nan)).median_cm
+            cells.append(f'{own:.2f} (x{own / base:.2f}) / {same:.2f} (x{same / base:.2f})')
+            met.append(own <= TARGET_RATIO * base)
+            best_ratio.append(own / base)
+        met_pairs += any(met)
+        names = tuple(demo.views[i].name for i in pair)
+        ms = 1000.0 * seconds_per_frame.get(names, float('nan'))
+        lines.append(f'| {pair_label(demo, pair)} | {base:.2f} | {TARGET_RATIO * base:.2f} | '
+                     + ' | '.join(cells) + f' | {"yes" if any(met) else "no"} | {ms:.0f} |')
+
+    weighted = error_stats(errors_cm(weighted_dlt_all_views(demo), reference))
+    floor = error_stats(rigid_floor(demo))
+    bias = reprojection_bias_px(demo)
+    constant = {name: [error_stats(without_constant_offsets_cm(e, reference)).median_cm
+                       for e in estimates[name]]
+                for name in ('OpenCV DLT', SKELETON_FIT, SKELETON_FIT_REFINED)}
+    lines += ['', 'The same medians (cm) once each joint\'s constant error over the 100 frames '
+              '(its mean error vector) is removed:', '',
+              '| pair | OpenCV DLT | skeleton fit | refined |', '|---|---|---|---|']
+    for k, pair in enumerate(pairs):
+        lines.append(f'| {pair_label(demo, pair)} | ' + ' | '.join(
+            f'{constant[name][k]:.2f}' for name in constant) + ' |')
+    dlt_medians = [error_stats(e).median_cm for e in dlt]
+    best_pair = int(np.argmin(dlt_medians))
+    biased = sorted(range(len(bias)), key=lambda v: -np.hypot(*bias[v]))
+    p90_better = sum(error_stats(f).p90_cm < error_stats(d).p90_cm
+                     for f, d in zip(fits[SKELETON_FIT_REFINED], dlt, strict=True))
+    counts = [error_stats(e).count for e in dlt]
+    fit_counts = [error_stats(e).count for e in fits[SKELETON_FIT_REFINED]]
+
+    def span(values, digits=0):
+        low, high = f'{min(values):.{digits}f}', f'{max(values):.{digits}f}'
+        return low if low == high else f'{low}-{high}'
+
+    verdict = ('Met on every pair.' if met_pairs == len(pairs) else
+               f'Met on {met_pairs} of {len(pairs)} pairs: the skeleton outputs\' medians are '
+               f'{span(best_ratio, 2)}x DLT\'s. Measured why:')
+    lines += ['', '### Why', '',
+              f'- {verdict}',
+              f'- The reference is Pose2Sim\'s DLT of all four views, rows weighted by '
+              f'confidence (> {POSE2SIM_MIN_CONFIDENCE}): that triangulation reproduces it to '
+              f'{weighted.median_cm:.3f} cm median (p90 {weighted.p90_cm:.1f} cm: the frames '
+              'where Pose2Sim dropped a camera for its reprojection error). No body model: its '
+              'bone lengths and torso shape change from frame to frame with the keypoints.',
+              f'- A fixed skeleton cannot follow that. The same fit run on the reference\'s own '
+              f'projections into all four cameras (noise-free keypoints, skeleton calibrated '
+              f'on the reference) stays {floor.median_cm:.2f} cm median (p90 '
+              f'{floor.p90_cm:.2f} cm) from it: the rigid-model floor, against a target of '
+              f'{TARGET_RATIO * dlt_medians[best_pair]:.2f} cm on the best pair '
+              f'({pair_label(demo, pairs[best_pair])}). The refined points are not bound by it '
+              'where both views see the joint.',
+              '- Much of a pair\'s error is a constant offset, not noise a model could average '
+              'out: removing each joint\'s constant error over the sequence cuts '
+              f'DLT\'s medians from {span(dlt_medians, 2)} to '
+              f'{span(constant["OpenCV DLT"], 2)} cm. They '
+              'come from per-view biases of the keypoints against the calibration: the '
+              'reference reprojects onto the keypoints at a mean offset (u, v) of '
+              + ', '.join(f'({bias[v][0]:+.0f}, {bias[v][1]:+.0f}) px in '
+                          f'{demo.views[v].name}' for v in biased)
+              + '. Two views meet where their biases put the rays, mostly along the pair\'s '
+              'depth; the reference averages them with two more views. Nothing in two views, '
+              'a body model included (its skeleton is calibrated on the same pair), shows that '
+              'offset, so the fit inherits it; without the constant offsets the refined points '
+              'are at '
+              f'{span(constant[SKELETON_FIT_REFINED], 2)} cm, DLT at '
+              f'{span(constant["OpenCV DLT"], 2)}.',
+              f'- What the fit adds: every joint with a keypoint in either view, '
+              f'{span(fit_counts)} joint-frames a pair against DLT\'s {span(counts)} '
+              '(confidence >= 0.3, joints seen in one view); a '
+              f'lower p90 than DLT on {p90_better} of {len(pairs)} pairs (refined); one '
+              'skeleton with fixed bone lengths and joint angles for the whole sequence.']
+    return lines
 
 
 def ray_angles_deg(demo: Pose2SimDemo, pair: tuple[int, int]) -> float:
@@ -244,7 +446,11 @@ def ray_angles_deg(demo: Pose2SimDemo, pair: tuple[int, int]) -> float:
 # The code this benchmark runs: uncommitted changes elsewhere in the tree do not affect it.
 _MEASURED_PATHS = ('stereo_mocap/cli/bench_pose2sim.py', 'stereo_mocap/core/io',
                    'stereo_mocap/core/geometry', 'stereo_mocap/core/body/skeleton.py',
-                   'stereo_mocap/core/errors.py')
+                   'stereo_mocap/core/body/joint_angles.py', 'stereo_mocap/core/body/rotations.py',
+                   'stereo_mocap/core/skeleton/keypoint_fit.py',
+                   'stereo_mocap/core/skeleton/fit.py', 'stereo_mocap/core/skeleton/kinematics.py',
+                   'stereo_mocap/core/skeleton/motion.py', 'stereo_mocap/core/skeleton/person.py',
+                   'stereo_mocap/core/states.py', 'stereo_mocap/core/errors.py')
 
 
 def _commit() -> str:
@@ -388,10 +594,13 @@ def main(argv=None) -> int:
               + ' | '.join(f'{name}: median / p90 (cm), n' for name in METHODS) + ' |')
     rows = [header, '|---|---|' + '---|' * len(METHODS)]
     per_joint = {name: [] for name in METHODS}
+    estimates = {name: [] for name in METHODS}
     for pair in camera_pairs(demo):
         cells = []
         for name, method in METHODS.items():
-            errors = run_method(demo, pair, method)
+            estimate = estimate_pair(demo, pair, method)
+            errors = errors_cm(estimate, demo.reference)
+            estimates[name].append(estimate)
             per_joint[name].append(errors)
             stats = error_stats(errors)
             cells.append(f'{_cm(stats.median_cm)} / {_cm(stats.p90_cm)}, {stats.count}')
@@ -409,6 +618,10 @@ def main(argv=None) -> int:
             f'{_cm(s.median_cm)}, {s.count}' for s in stats.values()) + ' |')
     alignment, checks = alignment_section(args.data, demo)
     print('\n' + '\n'.join(alignment), flush=True)
+    target = []
+    if {'OpenCV DLT', SKELETON_FIT, SKELETON_FIT_REFINED} <= set(METHODS):
+        target = ['', *target_section(demo, estimates, SKELETON_FITS.seconds_per_frame)]
+        print('\n'.join(target), flush=True)
     elapsed = time.perf_counter() - started
     text = '\n'.join([
         '# Pose2Sim demo: stereo pairs against the 4-camera reference',
@@ -433,9 +646,19 @@ def main(argv=None) -> int:
         'reference joints between the directions to the two cameras (90 is best conditioned, '
         'near 180 the cameras face each other across the person).',
         '',
+        'Skeleton fit: `core/skeleton/keypoint_fit.KeypointSequenceFitter` on the pair: the '
+        'person\'s skeleton calibrated on the pair\'s own DLT of confident keypoints over the '
+        'sequence (trimmed means), then per frame the robust fit of root pose and 21 joint '
+        'angles to both views\' keypoints (confidence >= 0.3, weighted by confidence; a joint '
+        'one view sees counts), from the previous frame\'s pose and the joint-angle solver\'s, '
+        'with the previous pose as prior. It gives every joint with a keypoint in either view; '
+        '"refined" moves each one to its keypoint rays with the model\'s joint as prior. '
+        'Settings: `KeypointFitConfig()` defaults, the same for every pair.',
+        '',
         '## Per camera pair',
         '',
         *rows,
+        *target,
         '',
         '## Per joint, all pairs pooled',
         '',

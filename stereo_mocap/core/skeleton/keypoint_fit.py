@@ -49,9 +49,10 @@ it closer to the four-view one), so the prior is not there to smooth: it holds w
 keypoints do not fix (the twist of a straight limb, joints one view sees) and breaks ties
 between the two starts. It is a few times wider than the fastest motion per frame at 60 Hz
 (a swinging arm or leg, about 5 rad/s: 0.08 rad a frame; the root well under 1 m/s), so it
-barely pulls observed motion: 5 cm, 0.2 rad and 0.3 rad. On the demo, three times tighter
-is worse on 5 of 6 camera pairs, three times wider changes no pair's median by more than
-0.1 cm.
+barely pulls observed motion: 5 cm, 0.2 rad and 0.3 rad. On the demo (all six camera
+pairs, ``make bench-pose2sim``), three times tighter is worse on 5 of 6 pairs; three times
+wider moves no pair's median by more than 0.2 cm; a refinement prior of 3 or 6 cm instead of
+4 cm, by no more than 0.07 cm.
 """
 
 import math
