@@ -360,6 +360,28 @@ def test_a_method_slots_in(demo):
                                             'skeleton fit', 'skeleton fit, refined']
 
 
+def test_target_explanations(demo):
+    """The measurements behind benchmarks/results/pose2sim.md's 'Why' of the 0.8x miss."""
+    # The reference is Pose2Sim's confidence-weighted DLT of all four views.
+    weighted = bench_pose2sim.error_stats(bench_pose2sim.errors_cm(
+        bench_pose2sim.weighted_dlt_all_views(demo), demo.reference))
+    assert weighted.median_cm < 0.05 and weighted.count == 1400
+    # No fixed skeleton gets closer to it than about 1.3 cm median.
+    floor = bench_pose2sim.error_stats(bench_pose2sim.rigid_floor(demo))
+    assert floor.median_cm == pytest.approx(1.31, abs=0.05)
+    # Per-view biases: the reference sits (+20, +16) px off cam_03's keypoints on average.
+    bias = bench_pose2sim.reprojection_bias_px(demo)
+    assert bias[2] == pytest.approx((19.8, 16.2), abs=0.5)
+    assert max(abs(b) for b in bias[3]) < 3.0
+    # Half of a pair's DLT error is each joint's constant offset; more along the depth.
+    pair = (0, 3)
+    dlt = bench_pose2sim.estimate_pair(demo, pair, bench_pose2sim.triangulate_opencv_dlt)
+    constant_free = bench_pose2sim.without_constant_offsets_cm(dlt, demo.reference)
+    assert bench_pose2sim.error_stats(constant_free).median_cm == pytest.approx(1.66, abs=0.02)
+    along, across = bench_pose2sim.depth_share_cm(demo, pair, dlt)
+    assert along > across > 0.0
+
+
 def test_bench_writes_its_table(demo_dir, tmp_path, capsys, monkeypatch):
     # The triangulation methods only: the skeleton fit takes ~3 s a pair, and its figure is
     # checked on one pair in test_keypoint_fit.py.

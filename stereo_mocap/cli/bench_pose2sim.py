@@ -325,6 +325,33 @@ def without_constant_offsets_cm(estimate: np.ndarray, reference: np.ndarray) -> 
     return 100.0 * np.linalg.norm(difference - mean, axis=-1)
 
 
+def depth_share_cm(demo: Pose2SimDemo, pair: tuple[int, int], estimate: np.ndarray
+                   ) -> tuple[float, float]:
+    """Median error (cm) along a pair's least determined direction, and across it.
+
+    At each reference joint the two rays' information ``sum_v (I - u_v u_v^T) / d_v^2`` (u_v
+    the unit direction to camera v, d_v its distance) has a weakest eigenvector: the
+    direction the pair's depth ambiguity leaves open. Returns the median absolute error
+    component along it, and the median norm of the rest.
+    """
+    points = demo.reference
+    difference = np.asarray(estimate) - points
+    keep = np.all(np.isfinite(difference), axis=-1)
+    if not np.any(keep):
+        return float('nan'), float('nan')
+    x, d = points[keep], difference[keep]
+    information = np.zeros((x.shape[0], 3, 3))
+    for v in pair:
+        ray = x - demo.views[v].centre
+        distance = np.linalg.norm(ray, axis=1)
+        u = ray / distance[:, None]
+        information += (np.eye(3) - u[:, :, None] * u[:, None, :]) / distance[:, None, None] ** 2
+    weakest = np.linalg.eigh(information)[1][:, :, 0]
+    along = np.sum(d * weakest, axis=1)
+    across = np.linalg.norm(d - along[:, None] * weakest, axis=1)
+    return 100.0 * float(np.median(np.abs(along))), 100.0 * float(np.median(across))
+
+
 def target_section(demo: Pose2SimDemo, estimates: dict[str, list[np.ndarray]],
                    seconds_per_frame: dict[tuple[str, ...], float]) -> list[str]:
     """The skeleton fit against the issue's target (median <= 0.8x DLT's), and why.
@@ -379,6 +406,8 @@ def target_section(demo: Pose2SimDemo, estimates: dict[str, list[np.ndarray]],
             f'{constant[name][k]:.2f}' for name in constant) + ' |')
     dlt_medians = [error_stats(e).median_cm for e in dlt]
     best_pair = int(np.argmin(dlt_medians))
+    depth = [depth_share_cm(demo, pair, e) for pair, e in zip(pairs, estimates['OpenCV DLT'],
+                                                               strict=True)]
     biased = sorted(range(len(bias)), key=lambda v: -np.hypot(*bias[v]))
     p90_better = sum(error_stats(f).p90_cm < error_stats(d).p90_cm
                      for f, d in zip(fits[SKELETON_FIT_REFINED], dlt, strict=True))
@@ -414,8 +443,12 @@ def target_section(demo: Pose2SimDemo, estimates: dict[str, list[np.ndarray]],
               'reference reprojects onto the keypoints at a mean offset (u, v) of '
               + ', '.join(f'({bias[v][0]:+.0f}, {bias[v][1]:+.0f}) px in '
                           f'{demo.views[v].name}' for v in biased)
-              + '. Two views meet where their biases put the rays, mostly along the pair\'s '
-              'depth; the reference averages them with two more views. Nothing in two views, '
+              + '. Two views meet where their biases put the rays, more along the pair\'s '
+              'least determined direction than across it (its depth ambiguity: DLT\'s median '
+              'error along it '
+              f'is {span([a for a, _ in depth], 2)} cm, across it '
+              f'{span([b for _, b in depth], 2)} cm); the reference averages them with two '
+              'more views. Nothing in two views, '
               'a body model included (its skeleton is calibrated on the same pair), shows that '
               'offset, so the fit inherits it; without the constant offsets the refined points '
               'are at '
