@@ -44,6 +44,7 @@ class FitConfig:
         pixel_sigma_px: standard deviation of a marker centroid, pixels.
         robust_scale_px: Cauchy scale: a residual this large gets half the weight, pixels.
         iterations: most accepted Levenberg-Marquardt steps per fit.
+        tolerance: the fit stops when a step lowers the cost by less than this share.
         damping: initial Levenberg-Marquardt damping, relative to the normal matrix's
             diagonal.
         min_depth_m: a joint closer to a camera than this is not used in that view, metres.
@@ -52,6 +53,7 @@ class FitConfig:
     pixel_sigma_px: float = 1.0
     robust_scale_px: float = 4.0
     iterations: int = 10
+    tolerance: float = 1e-3
     damping: float = 1e-3
     min_depth_m: float = 0.2
 
@@ -280,6 +282,17 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
         gradient = weighted.T @ residual.reshape(-1)
         normal[np.diag_indices(NUM_PARAMS)] += prior_info
         gradient += prior_info * prior_residual
+        # An angle at its limit that the step would push further is held (projected
+        # Gauss-Newton): a clipped step is no descent step, and the damping would climb.
+        dofs = pose.dofs
+        held = np.zeros(NUM_PARAMS, dtype=bool)
+        held[DOFS] = (((dofs <= limits[:, 0] + 1e-9) & (gradient[DOFS] > 0))
+                      | ((dofs >= limits[:, 1] - 1e-9) & (gradient[DOFS] < 0)))
+        if np.any(held):
+            normal[held, :] = 0.0
+            normal[:, held] = 0.0
+            normal[held, held] = 1.0
+            gradient[held] = 0.0
         diagonal = np.diag(normal).copy()
         normal[np.diag_indices(NUM_PARAMS)] += damping * diagonal + 1e-9
         step = np.linalg.solve(normal, -gradient)
@@ -288,10 +301,11 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
                          np.clip(trial.dofs, limits[:, 0], limits[:, 1]))
         trial_cost, trial_state = evaluate(trial)
         if trial_cost < cost:
+            converged = cost - trial_cost <= config.tolerance * cost + 1e-9
             pose, cost, state = trial, trial_cost, trial_state
             damping = max(damping / 10.0, 1e-7)
             accepted += 1
-            if accepted >= config.iterations or np.max(np.abs(step)) < 1e-5:
+            if accepted >= config.iterations or converged:
                 break
         else:
             damping *= 10.0

@@ -96,8 +96,46 @@ def rotation_vector(rotation: np.ndarray) -> np.ndarray:
     return axis / norm * angle
 
 
+def _levels() -> tuple[np.ndarray, ...]:
+    """Joints grouped by depth in the tree (root excluded), so each level is one batch."""
+    depth = np.zeros(NUM_JOINTS, dtype=int)
+    for j in range(1, NUM_JOINTS):
+        depth[j] = depth[PARENTS[j]] + 1
+    return tuple(np.flatnonzero(depth == d) for d in range(1, depth.max() + 1))
+
+
+_LEVELS = _levels()
+_PARENT = np.array([max(p, 0) for p in PARENTS])
+# Each DOF's place in its joint's Euler chain (0, 1, 2) and the previous DOF of that chain.
+_DOF_RANK = np.array([k - JOINT_DOF_SLICES[DOF_JOINT[k]].start for k in range(NUM_DOFS)])
+_DOF_AXIS_ARRAY = np.array(DOF_AXIS)
+# For building every axis rotation at once: which matrix entries hold c, s, -s, 1.
+_I, _J = (_DOF_AXIS_ARRAY + 1) % 3, (_DOF_AXIS_ARRAY + 2) % 3
+_K = np.arange(NUM_DOFS)
+# The joints that have DOFs, and the last DOF of each one's chain.
+_JOINTS_WITH_DOFS = np.array([j for j, axes in enumerate(JOINT_AXES) if axes])
+_LAST_DOF = np.array([JOINT_DOF_SLICES[j].stop - 1 for j in _JOINTS_WITH_DOFS])
+_SECOND = np.flatnonzero(_DOF_RANK >= 1)
+_THIRD = np.flatnonzero(_DOF_RANK == 2)
+
+
+def _axis_rotations(angles: np.ndarray) -> np.ndarray:
+    """(21, 3, 3) the rotation of every DOF about its own axis (``DOF_AXIS``)."""
+    c, s = np.cos(angles), np.sin(angles)
+    out = np.zeros((NUM_DOFS, 3, 3))
+    out[_K, _DOF_AXIS_ARRAY, _DOF_AXIS_ARRAY] = 1.0
+    out[_K, _I, _I] = c
+    out[_K, _J, _J] = c
+    out[_K, _I, _J] = -s
+    out[_K, _J, _I] = s
+    return out
+
+
 class BodyKinematics:
     """Joint positions of one person's skeleton and their derivatives w.r.t. the pose.
+
+    The tree is evaluated level by level (four batched products for the 16 joints) rather
+    than joint by joint: the fit calls this a dozen times a frame.
 
     Args:
         skeleton: the person's segment offsets (rest pose a T-pose).
@@ -106,6 +144,20 @@ class BodyKinematics:
     def __init__(self, skeleton: Skeleton):
         self.skeleton = skeleton
         self._offsets = np.array(skeleton.offsets)
+
+    def _local(self, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Local rotations (16, 3, 3) and each DOF's chain prefix (21, 3, 3).
+
+        The prefix of a DOF is the product of the earlier rotations of its joint's chain (the
+        identity for the first): the DOF's axis in the world is ``G_parent @ prefix @ e``.
+        """
+        rotations = _axis_rotations(np.asarray(dofs, dtype=np.float64))
+        prefix = np.broadcast_to(_EYE, (NUM_DOFS, 3, 3)).copy()
+        prefix[_SECOND] = rotations[_SECOND - 1]
+        prefix[_THIRD] = prefix[_THIRD - 1] @ rotations[_THIRD - 1]
+        local = np.broadcast_to(_EYE, (NUM_JOINTS, 3, 3)).copy()
+        local[_JOINTS_WITH_DOFS] = prefix[_LAST_DOF] @ rotations[_LAST_DOF]
+        return local, prefix
 
     def forward(self, root_position: np.ndarray, root_rotation: np.ndarray,
                 dofs: np.ndarray, jacobian: bool = False):
@@ -122,21 +174,16 @@ class BodyKinematics:
             frames: (16, 3, 3) every joint's frame in the world.
             jac: (16, 3, 27) d positions / d parameters (module docstring), only if asked.
         """
+        local, prefix = self._local(dofs)
         positions = np.empty((NUM_JOINTS, 3))
         frames = np.empty((NUM_JOINTS, 3, 3))
         positions[0] = root_position
         frames[0] = root_rotation
-        axes_world = np.empty((NUM_DOFS, 3))
-        for j in range(1, NUM_JOINTS):
-            parent = PARENTS[j]
-            frame = frames[parent]
-            positions[j] = positions[parent] + frame @ self._offsets[j]
-            sl = JOINT_DOF_SLICES[j]
-            for k in range(sl.start, sl.stop):
-                axis = DOF_AXIS[k]
-                axes_world[k] = frame[:, axis]
-                frame = frame @ axis_rotation3(axis, float(dofs[k]))
-            frames[j] = frame
+        for level in _LEVELS:
+            parent_frames = frames[_PARENT[level]]
+            positions[level] = positions[_PARENT[level]] + np.einsum(
+                'jab,jb->ja', parent_frames, self._offsets[level])
+            frames[level] = parent_frames @ local[level]
         if not jacobian:
             return positions, frames
         jac = np.zeros((NUM_JOINTS, 3, NUM_PARAMS))
@@ -149,19 +196,21 @@ class BodyKinematics:
         jac[:, 1, 5] = relative[:, 0]
         jac[:, 2, 3] = relative[:, 1]
         jac[:, 2, 4] = -relative[:, 0]
+        # Each DOF's axis in the world: its joint's parent frame, turned by the chain prefix.
+        axes_world = np.einsum('kab,kb->ka', frames[_PARENT[DOF_JOINT]] @ prefix,
+                               _EYE[_DOF_AXIS_ARRAY])
         lever = positions[None, :, :] - positions[DOF_JOINT][:, None, :]     # (21, 16, 3)
-        moved = np.cross(axes_world[:, None, :], lever) * DOF_MOVES[:, :, None]
+        a = axes_world[:, None, :]
+        moved = np.empty_like(lever)
+        moved[..., 0] = a[..., 1] * lever[..., 2] - a[..., 2] * lever[..., 1]
+        moved[..., 1] = a[..., 2] * lever[..., 0] - a[..., 0] * lever[..., 2]
+        moved[..., 2] = a[..., 0] * lever[..., 1] - a[..., 1] * lever[..., 0]
+        moved *= DOF_MOVES[:, :, None]
         jac[:, :, DOFS] = moved.transpose(1, 2, 0)
         return positions, frames, jac
 
     def local_rotations(self, root_rotation: np.ndarray, dofs: np.ndarray) -> np.ndarray:
         """(16, 3, 3) entry 0 the root orientation, entry j joint j's rotation in its parent."""
-        out = np.empty((NUM_JOINTS, 3, 3))
-        out[0] = root_rotation
-        for j in range(1, NUM_JOINTS):
-            rotation = _EYE
-            sl = JOINT_DOF_SLICES[j]
-            for k in range(sl.start, sl.stop):
-                rotation = rotation @ axis_rotation3(DOF_AXIS[k], float(dofs[k]))
-            out[j] = rotation
-        return out
+        local, _ = self._local(dofs)
+        local[0] = root_rotation
+        return local

@@ -80,6 +80,8 @@ class SkeletonTrackerConfig:
             tunables.
         body_height_m: prior body height before labelling measures the person, metres.
         max_residual_px: a marker farther than this from its fitted joint is an outlier.
+        seed_below_px: the fit from the triangulated seed is tried only when the fit from
+            the prediction leaves a marker farther than this from its joint, pixels.
         predicted_timeout_s: a joint hidden in both views longer than this is LOST.
         lost_min_joints: tracking is lost when fewer joints than this have a marker ...
         lost_after_frames: ... for this many consecutive frames (then re-initialise).
@@ -95,6 +97,7 @@ class SkeletonTrackerConfig:
     hypotheses: HypothesesConfig = field(default_factory=HypothesesConfig)
     body_height_m: float = 1.75
     max_residual_px: float = 8.0
+    seed_below_px: float = 1.0
     predicted_timeout_s: float = 1.0
     lost_min_joints: int = 5
     lost_after_frames: int = 8
@@ -391,7 +394,8 @@ class SkeletonTracker:
         limits = self.motion.limits
         fit = fit_pose(self._kinematics, self.views, measured, weights, start, prior, sigma,
                        limits, config.fit)
-        if seed is not None:
+        if seed is not None and not (np.nanmax(fit.residuals_px, initial=0.0)
+                                     <= config.seed_below_px):
             other = fit_pose(self._kinematics, self.views, measured, weights, seed, prior,
                              sigma, limits, config.fit)
             if other.cost < fit.cost:
