@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stereo_mocap.core.evaluation import Scores, render_frames, run_scene, score
+from stereo_mocap.core.evaluation import Scores, core_costs, render_frames, run_scene, score
 from stereo_mocap.core.oracle import detection_by_depth, run_oracle
 from stereo_mocap.core.pipeline import PipelineConfig
 from stereo_mocap.core.scene.renderer import RenderOptions
@@ -42,6 +42,8 @@ CMU_DIR = REPO_ROOT.parent / 'shared' / 'data' / 'real' / 'cmu_mocap_bvh'
 NOISY = RenderOptions(noise_sigma=5.0, blur_sigma_px=1.0)
 PROCEDURAL_DURATION_S = 10.0
 QUICK_DURATION_S = 3.0
+# Scenes whose per-frame core cost is measured (a walk and the hardest motion).
+COST_SCENES = ('CMU 02_01_walk, realistic', 'CMU 01_01_forward_jumps_turn_around, realistic')
 CMU_CLIPS = ('02_01_walk', 'run_excerpt_npybvh_example', '01_01_forward_jumps_turn_around',
              '131_01_start_walk_stop_mj_style')
 ORACLE = 'oracle'
@@ -51,7 +53,8 @@ DETECTION_FRAME_STEP = 3
 
 # Method variants: name -> how it changes the pipeline's configuration. A variant is one line.
 VARIANTS: dict[str, Callable[[PipelineConfig], PipelineConfig]] = {
-    'points (current)': lambda c: replace(c, model='points'),
+    'skeleton': lambda c: replace(c, model='skeleton'),
+    'points (previous)': lambda c: replace(c, model='points'),
 }
 
 
@@ -323,7 +326,15 @@ def main(argv=None) -> int:
             rows.append(_row(name, variant, scores, result.scores[ORACLE]))
             print(rows[-1], flush=True)
         scene_rows.append(result.scene_row)
+    cost_rows = ['| scene | core | median ms/frame | p99 ms/frame |', '|---|---|---|---|']
+    for bench in benchmark_scenes(duration):
+        if bench.name in COST_SCENES and (not args.only or args.only in bench.name):
+            scene = SyntheticStereoScene(bench.config)
+            for cost in core_costs(scene, render_frames(scene), base):
+                cost_rows.append(f'| {bench.name} | {cost.name} | {cost.median_ms:.1f} | '
+                                 f'{cost.p99_ms:.1f} |')
     elapsed = time.perf_counter() - started
+    print('\n' + '\n'.join(cost_rows))
     print('\n' + '\n'.join(scene_rows))
     targets = targets_table(results, next(iter(VARIANTS))) if results else []
     detection = detection_table(results)
@@ -354,6 +365,15 @@ def main(argv=None) -> int:
         '(frame 0 for scenes without a calibration start).',
         '',
         *scene_rows,
+        '',
+        '## Cost of the per-frame core',
+        '',
+        'The skeleton tracker against the per-joint reconstruction it replaces, on the same '
+        'recorded tracker observations, one after the other in the same run '
+        '(`evaluation.core_costs`; the LK trackers\' own time is not included). Target: '
+        'median <= 5 ms, p99 <= 15 ms.',
+        '',
+        *cost_rows,
         '',
         '## The marker detector at distance',
         '',

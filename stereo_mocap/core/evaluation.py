@@ -4,7 +4,7 @@ Shared by the accuracy benchmark and the tests, so both measure the same thing.
 """
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -21,7 +21,9 @@ from stereo_mocap.core.metrics import (
     state_shares,
 )
 from stereo_mocap.core.pipeline import PipelineConfig, StereoPipeline
+from stereo_mocap.core.reconstruction import StereoReconstructor
 from stereo_mocap.core.scene.synthetic import GroundTruth, StereoFrame, SyntheticStereoScene
+from stereo_mocap.core.skeleton.tracker import SkeletonTracker
 from stereo_mocap.core.states import TrackState
 
 # A marker counts as (re)appeared once this share of its blob is seen in both views: the
@@ -177,3 +179,47 @@ def score(run: SequenceRun) -> Scores:
         longest_all_lost_s=all_lost / run.fps if run.fps else nan,
         ms_per_frame_median=float(np.median(milliseconds)) if milliseconds.size else nan,
         ms_per_frame_p99=float(np.percentile(milliseconds, 99)) if milliseconds.size else nan)
+
+
+@dataclass(frozen=True)
+class CoreCost:
+    """Time per stereo frame of the per-frame core alone (trackers' work excluded).
+
+    Attributes:
+        name: which core.
+        median_ms, p99_ms: median and 99th percentile, milliseconds.
+    """
+
+    name: str
+    median_ms: float
+    p99_ms: float
+
+
+def core_costs(scene: SyntheticStereoScene, frames: list[StereoFrame],
+               config: PipelineConfig | None = None) -> list[CoreCost]:
+    """Time the skeleton tracker and the per-joint reconstruction on the same observations.
+
+    The two LK trackers run once, driven by the skeleton tracker's hints; their observations
+    are recorded, then each core replays all of them in turn, in this process and run, so the
+    two figures compare like with like on whatever machine runs this.
+    """
+    config = config or PipelineConfig()
+    pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position),
+                              replace(config, model='skeleton'), scene.skeleton)
+    observations = []
+    for frame in frames:
+        result = pipeline.process(frame.truth.stamp_s, frame.left_image, frame.right_image)
+        observations.append((frame.truth.stamp_s, result.left, result.right))
+    out = []
+    for name, core in (('skeleton tracker', SkeletonTracker(
+            scene.rig, (scene.world_from_left, scene.left_position), config.skeleton)),
+                       ('per-joint reconstruction (previous)', StereoReconstructor(
+            scene.rig, (scene.world_from_left, scene.left_position), config.reconstruction))):
+        seconds = []
+        for stamp, left, right in observations:
+            started = time.perf_counter()
+            core.update(stamp, left, right)
+            seconds.append(time.perf_counter() - started)
+        ms = 1000.0 * np.asarray(seconds)
+        out.append(CoreCost(name, float(np.median(ms)), float(np.percentile(ms, 99))))
+    return out
