@@ -23,10 +23,6 @@ from stereo_mocap.core.labelling import label_candidates
 from stereo_mocap.core.skeleton.fit import BodyPose
 from stereo_mocap.core.states import TrackState
 
-# Where a head marker may sit relative to the neck marker: height range and sideways reach, m.
-_HEAD_ABOVE_NECK_M = (0.04, 0.3)
-_HEAD_SIDEWAYS_M = 0.15
-
 
 @dataclass(frozen=True)
 class InitialiseConfig:
@@ -126,7 +122,7 @@ def initialise(rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
                  else label_candidates(world, view, skeleton=skeleton))
     if not labelling.ok:
         return Initialisation(False, None, empty, none, none, list(labelling.problems))
-    labels = _with_head(labelling.candidate_index, world)
+    labels = _completed(labelling.candidate_index, world)
     assigned = labels >= 0
     chosen = rows[labels[assigned]]
     points = empty.copy()
@@ -145,26 +141,42 @@ def initialise(rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
                           points, left_index, right_index, list(labelling.problems), scaled)
 
 
-def _with_head(labels: np.ndarray, world: np.ndarray) -> np.ndarray:
-    """Labels with the head added from the spare candidates when labelling left it out.
+def _completed(labels: np.ndarray, world: np.ndarray) -> np.ndarray:
+    """Labels with joints the labelling left out taken from the spare candidates.
 
-    Head markers sit anywhere from the base of the skull (the CMU skeletons' Head joint, 9 cm
-    above their neck) to the crown (20 cm above ours), so the labelling's template, built for
-    a head centre, can miss a low one. A spare candidate above the neck, within a head's reach
-    of it, is the head: the highest such one.
+    The labelling's template is built for our marker convention and refuses what does not
+    fit it; real marker sets differ: a head marker anywhere from the base of the skull (the
+    CMU skeletons' Head joint, 9 cm above their neck) to the crown, a pelvis marker up to
+    20 cm above the hip line (the CMU Hips joint of a small subject). In the start pose each
+    of these joints has a place a spare candidate can be checked against: the head above the
+    neck, the pelvis above the middle of the hips, an ankle below its knee. A joint is taken
+    only when exactly one spare candidate fits.
     """
-    head, neck = JOINT_INDEX['head'], JOINT_INDEX['neck']
-    if labels[head] >= 0 or labels[neck] < 0:
-        return labels
-    spare = np.setdiff1d(np.arange(len(world)), labels[labels >= 0])
-    offset = world[spare] - world[labels[neck]]
-    above = ((offset[:, 2] >= _HEAD_ABOVE_NECK_M[0]) & (offset[:, 2] <= _HEAD_ABOVE_NECK_M[1])
-             & (np.linalg.norm(offset[:, :2], axis=1) <= _HEAD_SIDEWAYS_M))
-    if not np.any(above):
-        return labels
     out = labels.copy()
-    out[head] = spare[above][np.argmax(offset[above, 2])]
+    for joint, anchor, rule in _COMPLETIONS:
+        anchors = [JOINT_INDEX[a] for a in anchor]
+        if out[JOINT_INDEX[joint]] >= 0 or np.any(out[anchors] < 0):
+            continue
+        spare = np.setdiff1d(np.arange(len(world)), out[out >= 0])
+        if spare.size == 0:
+            continue
+        offset = world[spare] - world[out[anchors]].mean(axis=0)
+        low, high, sideways = rule
+        fits = ((offset[:, 2] >= low) & (offset[:, 2] <= high)
+                & (np.linalg.norm(offset[:, :2], axis=1) <= sideways))
+        if np.count_nonzero(fits) == 1:
+            out[JOINT_INDEX[joint]] = spare[fits][0]
     return out
+
+
+# (joint, the labelled joints it is placed from, (lowest, highest height above their
+# centre, largest horizontal offset from it), metres) for the start pose.
+_COMPLETIONS = (
+    ('head', ('neck',), (0.04, 0.3, 0.15)),
+    ('pelvis', ('r_hip', 'l_hip'), (0.0, 0.3, 0.12)),
+    ('r_ankle', ('r_knee',), (-0.6, -0.25, 0.3)),
+    ('l_ankle', ('l_knee',), (-0.6, -0.25, 0.3)),
+)
 
 
 def _default_height(skeleton: Skeleton) -> float:
