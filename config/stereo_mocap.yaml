@@ -40,6 +40,7 @@
       - /stereo/left/joints_2d_hint 1 1  # triangulator -> tracker
       - /stereo/right/joints_2d_hint 1 1
       - /skeleton/points 1 1             # triangulator -> solver
+      - /skeleton/person 1 1             # triangulator -> solver (latched)
       - /skeleton/joint_states 1 0       # solver
     # Settle after the barrier, s: the other nodes matching each other (0.5 s measured enough
     # with the graph's Fast DDS profile, config/dds/fastdds_profiles.xml).
@@ -66,7 +67,9 @@
     predict_motion: true
     lk_max_iterations: 30
     lk_epsilon_px: 0.01
-    hint_max_age_s: 0.07         # use hints up to this much older than the latest image, s
+    hint_max_age_s: 0.1          # use hints up to this much older than the image, s
+    hint_wait_s: 0.05            # longest wait of an image for the previous image's hint, s
+    hint_wait_give_up: 3         # waits in a row without any hint before images stop waiting
     log_throttle_s: 2.0
     # REP 2003 makes the image subscription sensor-data QoS (best effort, depth 5) by default.
     # On one host, best effort loses about 10 % of the 300 KB frames between processes, so the
@@ -84,6 +87,7 @@
 
 /**/triangulator:
   ros__parameters:
+    model: skeleton              # skeleton (skeleton tracker) | points (per joint, to compare)
     sync_tolerance_s: 0.001      # largest left/right stamp difference of a pair, s
     sync_buffer_size: 60         # unpaired frames kept per camera (0.5 s at 120 fps)
     world_frame: world
@@ -91,6 +95,62 @@
     # rig_pose_in_world(3.0, 1.1, 0.3). Rotation row-major; translation in metres.
     world_from_left_rotation: [0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0]
     world_from_left_translation: [3.0, -0.15, 1.1]
+    # -- model skeleton: SkeletonTrackerConfig and its parts (core/skeleton/*.py docstrings).
+    # These are the code's defaults; test_node_parameters checks they stay equal.
+    skeleton:
+      fit:                       # the robust image-space fit
+        pixel_sigma_px: 1.0
+        robust_scale_px: 4.0
+        iterations: 6
+        tolerance: 0.01
+        damping: 0.001
+        min_depth_m: 0.2
+      motion:                    # constant-velocity prediction and the pose prior
+        velocity_smoothing: 0.7
+        hidden_velocity_decay: 0.6
+        position_sigma_m: 0.15
+        rotation_sigma_rad: 0.5
+        angle_sigma_rad: 1.0
+        nominal_dt_s: 0.03333333333333333
+        max_speed: [6.0, 25.0]   # root m/s, angles rad/s
+      assignment:                # gating and assignment with an "occluded" option, pixels
+        min_gate_px: 10.0
+        max_gate_px: 60.0
+        speed_gate_factor: 0.5
+        unseen_gate_px_per_s: 60.0
+        lk_cost_factor: 0.2
+        lk_gate_px: 80.0
+        null_cost: 1.0
+        occluded_null_cost: 0.05
+        epipolar_tolerance_px: 3.0
+      initialise:                # labelling of the start pose
+        epipolar_tolerance_px: 2.0
+        max_reprojection_px: 2.0
+        body_depth_m: 0.8
+        min_depth_m: 0.5
+        max_depth_m: 15.0
+        min_pairs: 10
+      person:                    # the person model's start-pose calibration
+        frames: 20
+        trim: 0.2
+        max_relative_change: 0.4
+      reacquire:
+        bone_tolerance: 0.1
+        max_root_distance_m: 1.2
+        prediction_scale_m: 0.3
+      hypotheses:                # left/right swap evidence
+        sigma_m: 0.02
+        decay: 0.8
+        threshold: 8.0
+      body_height_m: 1.75        # prior body height before labelling measures the person, m
+      max_residual_px: 8.0
+      predicted_timeout_s: 1.0
+      lost_min_joints: 5
+      lost_after_frames: 8
+      start_prior_factor: 4.0
+      seed_below_px: 1.0
+    # -- model points: ReconstructionConfig (core/reconstruction.py); body_height_m also
+    # gives the solver's skeleton until the points model has measured the bone lengths.
     epipolar_tolerance_px: 2.0
     max_reprojection_px: 2.0
     bone_tolerance: 0.08
@@ -114,8 +174,7 @@
 
 /**/skeleton_solver:
   ros__parameters:
-    body_height_m: 1.75          # skeleton used until the bone lengths are measured, m
-    bone_length_frames: 30
+    body_height_m: 1.75          # skeleton used until the person (/skeleton/person) arrives, m
     twist_min_bend_deg: 10.0
     robot_name: human
     publish_markers: true

@@ -15,24 +15,34 @@ from builtin_interfaces.msg import Time
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import CameraInfo as CameraInfoMsg
 from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
+from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from stereo_mocap.core.body.joint_angles import DOF_NAMES, NUM_DOFS, SkeletonPose
 from stereo_mocap.core.body.rotations import axis_rotation
-from stereo_mocap.core.body.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, SEGMENTS
+from stereo_mocap.core.body.skeleton import (
+    JOINT_INDEX,
+    JOINT_NAMES,
+    NUM_JOINTS,
+    SEGMENTS,
+    Skeleton,
+)
 from stereo_mocap.core.errors import CalibrationError, StereoMocapError
 from stereo_mocap.core.geometry.camera import PinholeCamera
 from stereo_mocap.core.geometry.camera_info_yaml import CameraInfo, stereo_camera_infos
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.states import TrackState
+from stereo_mocap.core.sync import PersonSkeleton
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 from stereo_mocap.ros import conversions as conv
 from stereo_mocap.ros.conversions import (
     BLOB_JOINT_INDEX,
+    JOINTS_2D_HINT_LAYOUT,
     JOINTS_2D_LAYOUT,
     SKELETON_POINTS_LAYOUT,
     CloudConversionError,
     ImageConversionError,
+    PersonConversionError,
 )
 
 TRACKED, PREDICTED, LOST = int(TrackState.TRACKED), int(TrackState.PREDICTED), int(TrackState.LOST)
@@ -539,32 +549,66 @@ def test_empty_observation_round_trip():
     assert out.blobs.shape == (0, 2)
 
 
-def test_hints_round_trip(rng):
+def _hints(rng) -> MarkerHints:
     positions = rng.uniform(0.0, 640.0, (NUM_JOINTS, 2))
     states = rng.choice([LOST, TRACKED, PREDICTED], NUM_JOINTS).astype(np.uint8)
     positions[states == LOST] = np.nan
-    hints = MarkerHints(positions, states)
+    velocities = rng.uniform(-300.0, 300.0, (NUM_JOINTS, 2))
+    return MarkerHints(positions, states, velocities=velocities)
+
+
+def test_hint_layout_is_the_documented_one(rng):
+    msg = conv.hints_to_cloud(_hints(rng), STAMP, 'right_optical')
+    assert _field_table(msg) == [('x', 0, PointField.FLOAT32, 1), ('y', 4, PointField.FLOAT32, 1),
+                                 ('error', 8, PointField.FLOAT32, 1),
+                                 ('joint', 12, PointField.UINT8, 1),
+                                 ('state', 13, PointField.UINT8, 1),
+                                 ('vx', 16, PointField.FLOAT32, 1),
+                                 ('vy', 20, PointField.FLOAT32, 1)]
+    assert msg.point_step == 24 and JOINTS_2D_HINT_LAYOUT.point_step == 24
+    assert (msg.height, msg.width, msg.row_step) == (1, NUM_JOINTS, 24 * NUM_JOINTS)
+
+
+def test_hints_round_trip(rng):
+    hints = _hints(rng)
     msg = conv.hints_to_cloud(hints, STAMP, 'right_optical')
-    assert msg.width == NUM_JOINTS and msg.point_step == 16
-    assert _field_table(msg) == [(f.name, f.offset, f.datatype, 1)
-                                 for f in JOINTS_2D_LAYOUT.fields]
-    assert np.all(np.isnan(np.frombuffer(msg.data, JOINTS_2D_LAYOUT.dtype())['error']))
+    packed = np.frombuffer(msg.data, JOINTS_2D_HINT_LAYOUT.dtype())
+    assert np.all(np.isnan(packed['error']))
+    lost = hints.states == LOST
+    assert np.all(packed['vx'][lost] == 0) and np.all(packed['vy'][lost] == 0)
     out = conv.cloud_to_hints(msg)
     np.testing.assert_allclose(out.positions, hints.positions, rtol=0, atol=FLOAT32_PX_TOL)
-    np.testing.assert_array_equal(np.isnan(out.positions[:, 0]), states == LOST)
+    np.testing.assert_array_equal(np.isnan(out.positions[:, 0]), lost)
     np.testing.assert_array_equal(out.states, hints.states)
+    np.testing.assert_allclose(out.velocities[~lost], hints.velocities[~lost], rtol=1e-6)
+    assert np.all(out.velocities[lost] == 0)
+    # The hints' stamp is the header's (float seconds, as stamp_to_seconds gives it).
+    assert out.stamp_s == conv.stamp_to_seconds(STAMP)
 
 
 def test_no_hints_round_trip():
     out = conv.cloud_to_hints(conv.hints_to_cloud(MarkerHints.none(), STAMP, 'cam'))
     assert np.all(np.isnan(out.positions)) and np.all(out.states == LOST)
+    assert np.all(out.velocities == 0)
 
 
 def test_cloud_to_hints_ignores_blobs(rng):
-    obs = _observation(rng, blobs=3)
-    hints = conv.cloud_to_hints(conv.observation_to_cloud(obs, STAMP, 'cam'))
-    np.testing.assert_allclose(hints.positions, obs.positions, rtol=0, atol=FLOAT32_PX_TOL)
-    np.testing.assert_array_equal(hints.states, obs.states)
+    hints = _hints(rng)
+    msg = conv.hints_to_cloud(hints, STAMP, 'cam')
+    blobs = np.zeros(2, JOINTS_2D_HINT_LAYOUT.dtype())
+    blobs['x'], blobs['joint'] = (5.0, 6.0), BLOB_JOINT_INDEX
+    msg.data = array.array('B', bytes(msg.data) + blobs.tobytes())
+    msg.width += 2
+    msg.row_step = msg.width * msg.point_step
+    out = conv.cloud_to_hints(msg)
+    np.testing.assert_allclose(out.positions, hints.positions, rtol=0, atol=FLOAT32_PX_TOL)
+    np.testing.assert_array_equal(out.states, hints.states)
+
+
+def test_a_joints_2d_cloud_is_not_a_hint(rng):
+    with pytest.raises(CloudConversionError, match=r"joints_2d_hint cloud: fields .*missing "
+                                                   r"field 'vx'; missing field 'vy'"):
+        conv.cloud_to_hints(conv.observation_to_cloud(_observation(rng), STAMP, 'cam'))
 
 
 def test_cloud_serialisation_round_trip(rng):
@@ -585,7 +629,7 @@ def test_refilled_clouds_equal_new_ones(rng, blobs_before):
     refilled = conv.observation_to_cloud(obs, STAMP, 'left_optical', out=previous)
     assert refilled is previous
     assert refilled == conv.observation_to_cloud(obs, STAMP, 'left_optical')
-    hints = MarkerHints(obs.positions, obs.states)
+    hints = MarkerHints(obs.positions, obs.states, velocities=np.ones((NUM_JOINTS, 2)))
     previous = conv.hints_to_cloud(MarkerHints.none(), 5, 'old')
     assert (conv.hints_to_cloud(hints, STAMP, 'cam', out=previous)
             == conv.hints_to_cloud(hints, STAMP, 'cam'))
@@ -752,8 +796,8 @@ def test_cloud_to_observation_rejects(make, match):
 def test_cloud_to_hints_rejects_a_wrong_layout(rng):
     points, states, reprojection, epipolar = _joints(rng)
     skeleton = conv.joints_to_cloud(points, states, reprojection, epipolar, STAMP, 'world')
-    with pytest.raises(CloudConversionError, match=r"joints_2d cloud: fields .*missing field "
-                                                   r"'error'.*unexpected field 'z'"):
+    with pytest.raises(CloudConversionError, match=r"joints_2d_hint cloud: fields .*missing "
+                                                   r"field 'error'.*unexpected field 'z'"):
         conv.cloud_to_hints(skeleton)
 
 
@@ -891,3 +935,75 @@ def test_skeleton_markers_rejects_shapes():
 
 def test_joint_names_cover_the_skeleton():
     assert len(JOINT_NAMES) == NUM_JOINTS < BLOB_JOINT_INDEX
+
+
+# ------------------------------------------------------------------------------------------
+# /skeleton/person
+# ------------------------------------------------------------------------------------------
+
+def _person() -> PersonSkeleton:
+    rest = Skeleton.from_height(1.83)
+    offsets = np.array(rest.offsets)
+    offsets[1:] *= 1.0 + np.linspace(-0.05, 0.05, NUM_JOINTS - 1)[:, None] / 3.0
+    return PersonSkeleton(Skeleton(offsets, rest.pelvis_height * 1.01), 17, True, 'skeleton',
+                          STAMP_NS)
+
+
+def test_person_round_trip_is_exact():
+    person = _person()
+    msg = conv.person_to_msg(person)
+    assert isinstance(msg, String)
+    back = conv.person_from_msg(msg)
+    # Float64 through JSON's shortest round-trip repr: bit for bit.
+    assert np.array_equal(back.skeleton.offsets, person.skeleton.offsets)
+    assert back.skeleton.pelvis_height == person.skeleton.pelvis_height
+    assert (back.version, back.calibrated, back.model, back.stamp_ns) == (17, True, 'skeleton',
+                                                                         STAMP_NS)
+    unstamped = conv.person_from_msg(conv.person_to_msg(dataclasses.replace(
+        person, stamp_ns=None, calibrated=False)))
+    assert unstamped.stamp_ns is None and not unstamped.calibrated
+
+
+@pytest.mark.parametrize('text, match', [
+    ('not json', 'not JSON'),
+    ('[1, 2]', 'expected a JSON object'),
+    ('{"offsets": []}', r"missing keys \['joint_names', 'pelvis_height', 'version'"),
+])
+def test_person_from_msg_rejects_what_is_not_a_person(text, match):
+    with pytest.raises(PersonConversionError, match=match):
+        conv.person_from_msg(String(data=text))
+
+
+def test_person_from_msg_rejects_wrong_names_shapes_and_types():
+    import json
+
+    good = json.loads(conv.person_to_msg(_person()).data)
+    for change, match in ((dict(joint_names=list(reversed(JOINT_NAMES))), 'differ from'),
+                          (dict(offsets=[[0.0, 0.0, 0.0]] * 3), 'offsets must be a finite'),
+                          (dict(version='3'), 'version must be an integer'),
+                          (dict(calibrated=1), 'calibrated a boolean')):
+        with pytest.raises(PersonConversionError, match=match):
+            conv.person_from_msg(String(data=json.dumps({**good, **change})))
+
+
+def test_the_pipelines_message_rounding_is_the_clouds(rng):
+    # StereoPipeline hands its stages what the graph's messages carry (core.sync.sent_*):
+    # the same values as a trip through the clouds, bit for bit.
+    from stereo_mocap.core.sync import sent_hints, sent_observation, sent_points
+
+    obs = _observation(rng, blobs=4)
+    read = conv.cloud_to_observation(conv.observation_to_cloud(obs, STAMP, 'cam'))
+    sent = sent_observation(obs)
+    for name in ('positions', 'errors', 'blobs'):
+        np.testing.assert_array_equal(getattr(sent, name), getattr(read, name))
+    hints = MarkerHints(_hints(rng).positions, _hints(rng).states,
+                        conv.stamp_to_seconds(STAMP), rng.normal(0.0, 100.0, (NUM_JOINTS, 2)))
+    read = conv.cloud_to_hints(conv.hints_to_cloud(hints, STAMP, 'cam'))
+    sent = sent_hints(hints)
+    np.testing.assert_array_equal(sent.positions, read.positions)
+    np.testing.assert_array_equal(sent.velocities, read.velocities)
+    assert sent.stamp_s == read.stamp_s
+    points, states, reprojection, epipolar = _joints(rng)
+    read = conv.cloud_to_joints(conv.joints_to_cloud(points, states, reprojection, epipolar,
+                                                     STAMP, 'world'))
+    np.testing.assert_array_equal(sent_points(points, states), read.points)

@@ -83,11 +83,15 @@ def test_killed_tracker_restarted_resumes_joint_states(tmp_path):
             spin_until(lambda: len(output.joint_states) >= 2 * SCENE_FPS, STARTUP_TIMEOUT_S,
                        'two seconds of joint states')
             graph.kill('tracker_left')
-            killed_ns = time.time_ns()
             # What was already in flight drains; then nothing can pair.
             pause_end = time.monotonic() + 1.0
             spin_until(lambda: time.monotonic() > pause_end, 5.0, 'a pause')
             before = len(output.joint_states)
+            # Joint states for newer stamps than any before need the new tracker's joints.
+            # (Not "stamped after the kill": the source stamps its frames on its schedule,
+            # and a source that renders behind it under load stamps them seconds before
+            # they go out.)
+            killed_ns = max(stamp for _, stamp in output.joint_states)
             restarted = time.monotonic()
             graph.restart('tracker_left')
 

@@ -422,3 +422,38 @@ def test_per_frame_cost(walk):
           f'640 x 480, {TrackerConfig().pyramid_levels} levels): {update_ms:.2f} ms/frame')
     # Generous bounds: they catch an accidental per-pixel Python loop, not a busy machine.
     assert detect_ms < 20.0 and update_ms < 50.0
+
+
+def test_a_late_hint_is_carried_to_the_image_with_its_velocity(arm_wave):
+    # Labels computed at frame 0's stamp, with the markers' true image velocity: used for
+    # frame 2 (two frames late), they land on frame 2's markers only once carried forward.
+    frame0, frame2 = arm_wave[0].truth, arm_wave[2].truth
+    velocity = (frame2.pixels_left - frame0.pixels_left) / (frame2.stamp_s - frame0.stamp_s)
+    visible = frame0.visible_left & frame2.visible_left
+    hints = MarkerHints(np.where(visible[:, None], frame0.pixels_left, np.nan),
+                        np.where(visible, TRACKED, LOST).astype(np.uint8), frame0.stamp_s,
+                        velocity)
+    config = TrackerConfig(search_radius_px=2.0)
+    obs = MarkerTracker(config).update(arm_wave[2].left_image, hints, frame2.stamp_s)
+    moving = visible & (np.linalg.norm(frame2.pixels_left - frame0.pixels_left, axis=1) > 4.0)
+    assert moving.sum() >= 2
+    assert np.all(obs.states[visible] == TRACKED)
+    np.testing.assert_allclose(obs.positions[visible], frame2.pixels_left[visible], atol=0.2)
+    # Without the image's stamp the hint is used where it is: the moving joints miss.
+    plain = MarkerTracker(config).update(arm_wave[2].left_image, hints)
+    assert np.all(plain.states[moving] != TRACKED)
+
+
+def test_a_hint_older_than_hint_max_age_is_ignored_and_counted(walk):
+    truth = walk[0].truth
+    hints = MarkerHints(np.where(truth.visible_left[:, None], truth.pixels_left, np.nan),
+                        np.where(truth.visible_left, TRACKED, LOST).astype(np.uint8),
+                        truth.stamp_s - 0.2)
+    tracker = MarkerTracker(TrackerConfig(hint_max_age_s=0.1))
+    obs = tracker.update(walk[0].left_image, hints, truth.stamp_s)
+    assert not np.any(obs.tracked) and tracker.stale_hints == 1
+    obs = MarkerTracker(TrackerConfig(hint_max_age_s=0.25)).update(walk[0].left_image, hints,
+                                                                   truth.stamp_s)
+    assert np.all(obs.states[truth.visible_left] == TRACKED)
+    with pytest.raises(StereoMocapError, match='hint_max_age_s'):
+        TrackerConfig(hint_max_age_s=-0.1)

@@ -11,16 +11,8 @@ Topics (relative, so the namespace and remaps place them):
 - ``camera_info`` (sub, ``sensor_msgs/CameraInfo``, sensor-data QoS): only its image size is
   used, to check the images against it.
 - ``joints_2d_hint`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): labels and
-  predictions from the triangulator (the joints_2d layout of ``ros.conversions``). The newest
-  hints are used once, with the next image, if they were computed from an image this node
-  processed at most ``hint_max_age_s`` before its latest one: at high frame rates the round
-  trip to the triangulator takes longer than one frame, and when the graph is busy several.
-  A hint a few frames old (0.07 s: 2 frames at 30 fps, 8 at 120 fps; markers move a few
-  pixels a frame at 120 fps, inside ``search_radius_px``) still labels and re-acquires
-  markers. Ignoring it left the trackers without labels, so the triangulator matched the
-  unclaimed blobs in 3D every frame, fell further behind and made every hint late (measured:
-  at 90 fps p50 latency 189 ms with only hints up to 3 frames old, 31 ms with 8). Older hints
-  are ignored and counted.
+  predictions from the triangulator (the joints_2d_hint layout of ``ros.conversions``:
+  positions, image velocities, the stamp of the pair they were computed from).
 - ``joints_2d`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16 joints
   and the unclaimed blobs, with the image's stamp and frame_id.
 
@@ -28,34 +20,45 @@ A bad image (unsupported or unexpected encoding, a size differing from camera_in
 stream, truncated data) is dropped with one throttled error naming the topic and the mismatch;
 the node stays alive. Every dropped frame is counted in that error.
 
+Hints and images meet in a core ``sync.HintGate`` (the same one ``core.pipeline`` uses), so
+the loop closes as in the pipeline: each image is tracked with the hints computed from the
+image before it. An image whose hint is not there yet waits for it, at most ``hint_wait_s``
+from its arrival (a timer releases it), then goes on with the newest hint there is; the core
+tracker carries a hint to the image's stamp with its velocities, or ignores it if it is more
+than ``hint_max_age_s`` old (counted and logged: "hints older than ... ignored"). After
+``hint_wait_give_up`` waits in a row without any hint (no triangulator, the other tracker
+gone) images stop waiting until hints come again. A stamp that goes back (a bag or scene
+starting again) resets the tracker.
+
 Parameters (read once at start-up; ranges checked by ROS, combinations by ``TrackerConfig``):
 ``window_px`` (5-101, odd), ``pyramid_levels`` (1-8), ``fb_max_error_px``,
 ``snap_radius_px``, ``search_radius_px`` (px, > 0), ``predicted_timeout_frames`` (>= 0),
 ``lk_floor`` (0-254), ``predict_motion`` (bool), ``lk_max_iterations`` (1-1000),
-``lk_epsilon_px`` (> 0), ``hint_max_age_s`` (0-10 s; 0 = only hints from the previous
-image, as ``core.pipeline`` uses them), ``log_throttle_s`` (s). Meanings:
-``core.tracking.lk_tracker``.
+``lk_epsilon_px`` (> 0), ``hint_max_age_s`` (0-10 s, from the hint's stamp to the image's),
+``hint_wait_s`` (0-10 s; 0 = never wait), ``hint_wait_give_up`` (1-1000),
+``log_throttle_s`` (s). Meanings: ``core.tracking.lk_tracker`` and ``core.sync``.
 
 Single-threaded: one callback runs at a time, so the tracker state needs no lock.
 """
 
 import sys
-from collections import deque
+import time
 
+import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.sync import HintGate, HintGateConfig, ReleasedImage
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
-from stereo_mocap.core.tracking.observation import MarkerHints
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 _ENCODINGS = ('mono8', 'bgr8', 'rgb8')
-_RECENT_FRAMES = 64   # images whose stamps a hint may carry (beyond hint_max_age_s anyway)
 
 
 class LkTracker(Node):
@@ -73,6 +76,7 @@ class LkTracker(Node):
     def __init__(self, node_name: str = 'lk_tracker', **kwargs):
         super().__init__(node_name, **kwargs)
         defaults = TrackerConfig()
+        gate_defaults = HintGateConfig()
         params = {
             'window_px': (defaults.window_px, _descriptor(
                 'LK window side at every pyramid level, pixels (odd)', 5, 101, 2)),
@@ -96,9 +100,15 @@ class LkTracker(Node):
                 'LK iterations per pyramid level', 1, 1000)),
             'lk_epsilon_px': (defaults.lk_epsilon_px, _descriptor(
                 'LK convergence threshold, pixels', 1e-9, 10.0)),
-            'hint_max_age_s': (0.07, _descriptor(
-                'use hints computed from an image at most this much older than the latest one, '
-                's (0: the previous image only)', 0.0, 10.0)),
+            'hint_max_age_s': (defaults.hint_max_age_s, _descriptor(
+                'use hints at most this much older than the image (their stamp to its), s; '
+                'they are carried to the image with their velocities', 0.0, 10.0)),
+            'hint_wait_s': (gate_defaults.wait_s, _descriptor(
+                'an image waits at most this long (from its arrival) for the hint computed '
+                'from the image before it, s (0: never wait)', 0.0, 10.0)),
+            'hint_wait_give_up': (gate_defaults.give_up_after, _descriptor(
+                'after this many waits in a row without any hint, stop waiting until hints '
+                'come again', 1, 1000)),
             'log_throttle_s': (2.0, _descriptor(
                 'at most one log line per condition per this many seconds', 0.0, 3600.0)),
         }
@@ -106,19 +116,18 @@ class LkTracker(Node):
             self.declare_parameter(name, value, descriptor)
         value = {name: self.get_parameter(name).value for name in params}
         self._throttle_s = float(value.pop('log_throttle_s'))
-        # Stamps of the last images processed, newest last: a hint from one of them at most
-        # hint_max_age_s older than the newest is used.
-        self._hint_max_age_ns = round(float(value.pop('hint_max_age_s')) * 1e9)
-        self._recent_stamps: deque[int] = deque(maxlen=_RECENT_FRAMES)
+        self._gate = HintGate(HintGateConfig(wait_s=float(value.pop('hint_wait_s')),
+                                             give_up_after=int(value.pop('hint_wait_give_up'))))
         self._tracker = MarkerTracker(TrackerConfig(**value))
+        self._hint_max_age_s = self._tracker.config.hint_max_age_s
 
         self._camera_size: tuple[int, int] | None = None
-        self._hint: tuple[int, MarkerHints] | None = None   # (stamp ns, hints)
-        self._last_stamp_ns: int | None = None
         self._dropped = 0
         self._stale_hints = 0
         self._processed = 0
         self._cpu = CallbackCpu()
+        self._timer = None   # releases a waiting image when its wait ends
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
 
         reliable = QoSProfile(depth=10)
         # Deep enough (~0.8 s at 120 fps) that a triangulator stalled by a re-initialisation
@@ -142,6 +151,10 @@ class LkTracker(Node):
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
         self._cpu.log(self, self._processed)
+        gate = self._gate
+        rclpy.logging.get_logger(f'{self.get_logger().name}.hints').info(
+            f'{self._processed} images: {gate.waits} waited for their hint, {gate.timeouts} '
+            f'went on without the previous image\'s hint, {self._stale_hints} hints too old')
         super().destroy_node()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
@@ -151,6 +164,7 @@ class LkTracker(Node):
     def _on_hint(self, msg: PointCloud2) -> None:
         with self._cpu:
             self._take_hint(msg)
+            self._process_released()
 
     def _take_hint(self, msg: PointCloud2) -> None:
         try:
@@ -159,52 +173,65 @@ class LkTracker(Node):
             self.get_logger().error(f'{self._hint_sub.topic_name}: hint dropped: {error}',
                                     throttle_duration_sec=self._throttle_s)
             return
-        self._hint = (conversions.stamp_to_ns(msg.header.stamp), hints)
-
-    def _hints_for_next_frame(self) -> MarkerHints | None:
-        """The hints computed from the previous frame, if they arrived in time (used once)."""
-        if self._hint is None:
-            return None
-        stamp_ns, hints = self._hint
-        self._hint = None
-        if (stamp_ns not in self._recent_stamps
-                or self._recent_stamps[-1] - stamp_ns > self._hint_max_age_ns):
-            self._stale_hints += 1
-            self.get_logger().warn(
-                f'{self._hint_sub.topic_name}: {self._stale_hints} hints older than '
-                f'{self._hint_max_age_ns * 1e-9:g} s ignored (the triangulator is late)',
-                throttle_duration_sec=self._throttle_s)
-            return None
-        return hints
+        self._gate.offer(conversions.stamp_to_ns(msg.header.stamp), hints)
 
     def _on_image(self, msg: Image) -> None:
         with self._cpu:
-            self._track(msg)
+            try:
+                image = conversions.image_to_array(msg, _ENCODINGS, to_mono=True,
+                                                   expected_size=self._camera_size)
+            except StereoMocapError as error:
+                self._drop(error)
+            else:
+                self._gate.push(conversions.stamp_to_ns(msg.header.stamp), (msg, image),
+                                time.monotonic())
+            self._process_released()
 
-    def _track(self, msg: Image) -> None:
-        stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
+    def _drop(self, error: StereoMocapError) -> None:
+        self._dropped += 1
+        self.get_logger().error(
+            f'{self._image_sub.topic_name}: bad image dropped ({self._dropped} so far): '
+            f'{error}', throttle_duration_sec=self._throttle_s)
+
+    def _on_wait_over(self) -> None:
+        with self._cpu:
+            self._process_released()
+
+    def _process_released(self) -> None:
+        """Track every image the gate lets go now; set the timer for the one that waits."""
+        for released in self._gate.release(time.monotonic()):
+            self._track(released)
+        deadline = self._gate.deadline()
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+        if deadline is not None:
+            # A one-shot wake-up at the end of the head image's wait (steady clock, not the
+            # node's clock: use_sim_time must not stretch a wait).
+            self._timer = self.create_timer(max(1e-4, deadline - time.monotonic()),
+                                            self._on_wait_over, clock=self._steady_clock)
+
+    def _track(self, released: ReleasedImage) -> None:
+        msg, image = released.item
         try:
-            image = conversions.image_to_array(msg, _ENCODINGS, to_mono=True,
-                                               expected_size=self._camera_size)
-            if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+            if released.restart:
                 # A new sequence (a bag or scene restarting): start tracking afresh.
                 self.get_logger().warn(
                     f'{self._image_sub.topic_name}: stamp went back; tracker reset',
                     throttle_duration_sec=self._throttle_s)
                 self._tracker.reset()
-                self._hint = None
-                self._last_stamp_ns = None
-                self._recent_stamps.clear()
-            hints = self._hints_for_next_frame()
-            observation = self._tracker.update(image, hints)
+            stale = self._tracker.stale_hints
+            observation = self._tracker.update(
+                image, released.hints, conversions.stamp_to_seconds(msg.header.stamp))
         except StereoMocapError as error:
-            self._dropped += 1
-            self.get_logger().error(
-                f'{self._image_sub.topic_name}: bad image dropped ({self._dropped} so far): '
-                f'{error}', throttle_duration_sec=self._throttle_s)
+            self._drop(error)
             return
-        self._last_stamp_ns = stamp_ns
-        self._recent_stamps.append(stamp_ns)
+        if self._tracker.stale_hints > stale:
+            self._stale_hints += 1
+            self.get_logger().warn(
+                f'{self._hint_sub.topic_name}: {self._stale_hints} hints older than '
+                f'{self._hint_max_age_s:g} s ignored (the triangulator is late)',
+                throttle_duration_sec=self._throttle_s)
         self._processed += 1
         self._joints_msg = conversions.observation_to_cloud(
             observation, msg.header.stamp, msg.header.frame_id, out=self._joints_msg)

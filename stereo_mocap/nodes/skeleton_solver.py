@@ -1,13 +1,18 @@
 """skeleton_solver: joint angles, root pose and RViz markers from the triangulated joints.
 
-It wraps a core ``JointAngleSolver`` (the skeleton from ``body_height_m`` until this person's
-bone lengths are measured from the TRACKED joints of ``bone_length_frames`` frames with a
-``BoneLengthEstimator``, then that person's skeleton, as ``core.pipeline`` does).
+It wraps a core ``JointAngleSolver`` on the person's skeleton the triangulator publishes
+(``skeleton/person``: the person model is the one owner of the bone lengths; this node
+measures none), as ``core.pipeline`` hands it the same skeleton. Until a person arrives it
+uses the default proportions for ``body_height_m``. The triangulator publishes the person
+before the points of the pair it changed in, from the same thread, so each frame is solved
+on the skeleton the reconstruction had for it.
 
 Topics (relative; in the default namespace they are the architecture's names):
 
 - ``skeleton/points`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16
   joints in the world frame (the layout of ``ros.conversions``).
+- ``skeleton/person`` (sub, ``std_msgs/String`` JSON, reliable, transient local, depth 1):
+  the person's skeleton (``conversions.person_from_msg``); the latest one is used.
 - ``skeleton/joint_states`` (pub, ``sensor_msgs/JointState``, reliable, keep last 100): the 21
   DOF, names ``DOF_NAMES`` (equal to the URDF's joints), radians, the capture stamp.
 - ``skeleton/root_pose`` (pub, ``geometry_msgs/PoseStamped``, reliable, keep last 10): the
@@ -17,21 +22,24 @@ Topics (relative; in the default namespace they are the architecture's names):
   ~60 nested Point and colour messages cost more than the joint angles themselves (about
   1 ms a frame here), and a display needs no more than its own refresh rate.
 - ``skeleton/robot_description`` (pub, ``std_msgs/String``, reliable, transient local, depth
-  1): the URDF (``core.body.urdf.skeleton_urdf``), sent at start-up and again once the
-  person's bone lengths are measured.
+  1): the URDF (``core.body.urdf.skeleton_urdf``), sent at start-up (the default skeleton)
+  and again for each calibrated person that arrives (not for the provisional skeletons of
+  the calibration frames: a URDF costs about 3 ms and 14 KB).
 
-Parameters (read once at start-up): ``body_height_m`` (0.3-3.0 m), ``bone_length_frames``
-(1-100000), ``twist_min_bend_deg`` (0-89.9), ``robot_name`` (the URDF's robot name),
-``publish_markers`` (bool), ``markers_rate_hz`` (0-1000 Hz; 0: every frame),
-``log_throttle_s`` (s).
+Parameters (read once at start-up): ``body_height_m`` (0.3-3.0 m), ``twist_min_bend_deg``
+(0-89.9), ``robot_name`` (the URDF's robot name), ``publish_markers`` (bool),
+``markers_rate_hz`` (0-1000 Hz; 0: every frame), ``log_throttle_s`` (s).
 
-A cloud that cannot be read is dropped with a throttled error; a stamp that goes back (a loop)
-resets the solver and the bone lengths. Single-threaded: no lock needed.
+A cloud or person message that cannot be read is dropped with a throttled error; a stamp
+that goes back (a loop; ``sync.StampClock``) resets the solver's held angles (it keeps the
+latest person, which the triangulator republishes when it starts again). Single-threaded:
+no lock needed.
 """
 
 import math
 import sys
 
+import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -39,14 +47,19 @@ from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
-from stereo_mocap.core.body.bone_lengths import BoneLengthEstimator
 from stereo_mocap.core.body.joint_angles import DEFAULT_TWIST_MIN_BEND_RAD, JointAngleSolver
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.sync import StampClock
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
+
+
+def _same_skeleton(a: Skeleton, b: Skeleton | None) -> bool:
+    return (b is not None and a.pelvis_height == b.pelvis_height
+            and np.array_equal(a.offsets, b.offsets))
 
 
 class SkeletonSolver(Node):
@@ -64,10 +77,8 @@ class SkeletonSolver(Node):
     def __init__(self, node_name: str = 'skeleton_solver', **kwargs):
         super().__init__(node_name, **kwargs)
         self.declare_parameter('body_height_m', DEFAULT_BODY_HEIGHT_M, _descriptor(
-            'body height of the skeleton used until bone lengths are measured, m', 0.3, 3.0))
-        self.declare_parameter('bone_length_frames', 30, _descriptor(
-            'frames of measured bones whose median fixes the person\'s bone lengths',
-            1, 100_000))
+            'body height of the skeleton used until the person (skeleton/person) arrives, m',
+            0.3, 3.0))
         self.declare_parameter('twist_min_bend_deg', math.degrees(DEFAULT_TWIST_MIN_BEND_RAD),
                                _descriptor('a limb bent less than this keeps its last twist, '
                                            'degrees', 0.0, 89.9))
@@ -83,14 +94,16 @@ class SkeletonSolver(Node):
         self._default_skeleton = Skeleton.from_height(
             float(self.get_parameter('body_height_m').value))
         self._twist_rad = math.radians(float(self.get_parameter('twist_min_bend_deg').value))
-        self._bone_frames = int(self.get_parameter('bone_length_frames').value)
         self._robot_name = self.get_parameter('robot_name').value
         self._publish_markers = bool(self.get_parameter('publish_markers').value)
         rate_hz = float(self.get_parameter('markers_rate_hz').value)
         self._markers_period_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
         self._last_markers_ns: int | None = None
         self._throttle_s = float(self.get_parameter('log_throttle_s').value)
-        self._reset()
+        self._solver = JointAngleSolver(self._default_skeleton, self._twist_rad)
+        self._stamps = StampClock()
+        self.person = None   # the latest PersonSkeleton received
+        self._urdf_skeleton = None
         self._cpu = CallbackCpu()
         self.frames = 0
 
@@ -110,17 +123,29 @@ class SkeletonSolver(Node):
         self._root_pose: PoseStamped | None = None
         self._sub = self.create_subscription(PointCloud2, 'skeleton/points', self._on_points,
                                              deep)
-        self._publish_urdf()
+        self._person_sub = self.create_subscription(String, 'skeleton/person',
+                                                    self._on_person, latched)
+        self._publish_urdf(self._default_skeleton)
 
-    def _reset(self) -> None:
-        self._solver = JointAngleSolver(self._default_skeleton, self._twist_rad)
-        self._bones = BoneLengthEstimator(num_frames=self._bone_frames)
-        self._person_skeleton_set = False
-        self._last_stamp_ns: int | None = None
+    def _publish_urdf(self, skeleton) -> None:
+        self._urdf_skeleton = skeleton
+        self._urdf_pub.publish(String(data=skeleton_urdf(skeleton, self._robot_name)))
 
-    def _publish_urdf(self) -> None:
-        self._urdf_pub.publish(String(data=skeleton_urdf(self._solver.skeleton,
-                                                         self._robot_name)))
+    def _on_person(self, msg: String) -> None:
+        with self._cpu:
+            try:
+                person = conversions.person_from_msg(msg)
+            except StereoMocapError as error:
+                self.get_logger().error(f'{self._person_sub.topic_name}: person dropped: '
+                                        f'{error}', throttle_duration_sec=self._throttle_s)
+                return
+            self.person = person
+            self._solver.skeleton = person.skeleton
+            if person.calibrated and not _same_skeleton(person.skeleton, self._urdf_skeleton):
+                self._publish_urdf(person.skeleton)
+                self.get_logger().info(
+                    f'person calibrated (version {person.version}, model {person.model}): '
+                    f'robot_description updated')
 
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
@@ -135,21 +160,11 @@ class SkeletonSolver(Node):
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
         try:
             joints = conversions.cloud_to_joints(msg)
-            if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+            if self._stamps.jumped_back(stamp_ns):
                 self.get_logger().warn(
-                    f'{self._sub.topic_name}: stamp went back; solver and bone lengths reset',
+                    f'{self._sub.topic_name}: stamp went back; solver reset',
                     throttle_duration_sec=self._throttle_s)
-                self._reset()
-                self._publish_urdf()
-            if not self._person_skeleton_set:
-                # Once this person's bones are measured, the solver uses them (held from then
-                # on, until a reset), so later frames need no bone samples.
-                self._bones.update(joints.points, joints.states)
-                if self._bones.is_ready:
-                    self._solver.skeleton = self._bones.skeleton(self._default_skeleton)
-                    self._person_skeleton_set = True
-                    self._publish_urdf()
-                    self.get_logger().info('bone lengths measured: robot_description updated')
+                self._solver.reset()
             pose = self._solver.solve(joints.points, joints.states)
             joint_state = conversions.pose_to_joint_state(pose, msg.header.stamp,
                                                           out=self._joint_state)
@@ -162,7 +177,6 @@ class SkeletonSolver(Node):
             self.get_logger().error(f'{self._sub.topic_name}: frame dropped: {error}',
                                     throttle_duration_sec=self._throttle_s)
             return
-        self._last_stamp_ns = stamp_ns
         self.frames += 1
         self._joint_state, self._root_pose = joint_state, root
         self._joint_pub.publish(joint_state)

@@ -1,9 +1,17 @@
 """triangulator: pairs the two trackers' joints by stamp and reconstructs the 3D skeleton.
 
-The only node that knows both cameras. It wraps a core ``StereoReconstructor``, built once both
-camera_info messages have arrived (``conversions.stereo_rig_from_camera_infos``); until then it
-says, throttled, which camera_info it waits for, and holds the joints_2d frames that arrive
-meanwhile (``sync_buffer_size`` per camera; the overflow is counted as dropped).
+The only node that knows both cameras. It hosts the per-frame stereo core object of
+``core.pipeline`` (``make_reconstructor``; ``model``: the skeleton tracker, ``skeleton``, or
+the per-joint points reconstruction, ``points``), built once both camera_info messages have
+arrived (``conversions.stereo_rig_from_camera_infos``); until then it says, throttled, which
+camera_info it waits for, and holds the joints_2d frames that arrive meanwhile
+(``sync_buffer_size`` per camera; the overflow is counted as dropped).
+
+Per frame, as ``core.pipeline.StereoPipeline`` does it: the joints_2d clouds go to a core
+``sync.StampPairer``; a completed pair is reconstructed (a pair that starts a new sequence,
+its stamp before the last pair's, resets the reconstruction first); the hints for each
+tracker's next image and ``skeleton/points`` are published; and when the person model's
+skeleton changed (``sync.PersonWatch``), it is published on ``skeleton/person`` first.
 
 Topics (relative; in the default namespace they are the architecture's names):
 
@@ -17,12 +25,20 @@ Topics (relative; in the default namespace they are the architecture's names):
 - ``skeleton/points`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16 joints
   in ``world_frame`` with states and diagnostics, the pair's capture stamp.
 - ``stereo/left/joints_2d_hint``, ``stereo/right/joints_2d_hint`` (pub, ``PointCloud2``,
-  reliable, keep last 10): labels and predictions for each tracker's next frame, with the
-  pair's stamp and that camera's frame_id.
+  reliable, keep last 10): labels and predictions for each tracker's next frame (positions,
+  image velocities), with the pair's stamp and that camera's frame_id.
+- ``skeleton/person`` (pub, ``std_msgs/String``, reliable, transient local, depth 1): the
+  person model's skeleton as JSON (``conversions.person_to_msg``: offsets, pelvis height,
+  version, calibrated), the one source of this person's bone lengths for the solver.
+  Published when the reconstruction is built (the prior) and then whenever it changes,
+  before the points of the pair it changed in: every frame of the start-pose calibration
+  (about 1.5 KB each), then once more when it is calibrated and held.
 
-Parameters (read once at start-up, ranges checked by ROS, combinations by
-``ReconstructionConfig``):
+Parameters (read once at start-up, ranges checked by ROS, combinations by the core's config
+dataclasses):
 
+- ``model`` (default 'skeleton'): 'skeleton' (``core.skeleton.tracker.SkeletonTracker``) or
+  'points' (``core.reconstruction.StereoReconstructor``, kept for comparison).
 - ``sync_tolerance_s`` (0-1, default 0.001): largest stamp difference of a left/right pair.
 - ``sync_buffer_size`` (1-1000, default 10): unpaired frames kept per camera
   (``config/stereo_mocap.yaml`` sets 60, 0.5 s at 120 fps: one tracker may fall that far
@@ -31,9 +47,12 @@ Parameters (read once at start-up, ranges checked by ROS, combinations by
 - ``world_from_left_rotation`` (9 doubles, row-major) and ``world_from_left_translation``
   (3 doubles, m): the left optical frame's pose in the world frame; default the synthetic
   scene's rig pose ``rig_pose_in_world(3.0, 1.1, 0.3)``.
-- every ``ReconstructionConfig`` field under its own name (``epipolar_tolerance_px``,
-  ``max_reprojection_px``, ``bone_tolerance``, ``predictor``, ...; see
-  ``core.reconstruction``).
+- model 'skeleton': every ``SkeletonTrackerConfig`` field as ``skeleton.<field>``, its
+  parts' fields as ``skeleton.<part>.<field>`` (``skeleton.body_height_m``,
+  ``skeleton.fit.iterations``, ``skeleton.person.frames``, ...; see ``core.skeleton``).
+- model 'points': every ``ReconstructionConfig`` field under its own name
+  (``epipolar_tolerance_px``, ``max_reprojection_px``, ``bone_tolerance``, ``predictor``,
+  ...; see ``core.reconstruction``).
 - ``log_throttle_s`` (s): at most one log line per condition per this period.
 
 Single-threaded: one callback runs at a time, so the buffers and the reconstructor need no lock.
@@ -41,25 +60,24 @@ Single-threaded: one callback runs at a time, so the buffers and the reconstruct
 
 import dataclasses
 import sys
-from collections import OrderedDict
 
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
+from std_msgs.msg import String
 
+from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.reconstruction import (
-    PREDICTOR_CHOICES,
-    ReconstructionConfig,
-    StereoReconstructor,
-)
+from stereo_mocap.core.pipeline import MODELS, check_model, make_reconstructor, person_of
+from stereo_mocap.core.reconstruction import PREDICTOR_CHOICES, ReconstructionConfig
 from stereo_mocap.core.scene.synthetic import rig_pose_in_world
+from stereo_mocap.core.skeleton.tracker import SkeletonTrackerConfig
+from stereo_mocap.core.sync import SIDES, PersonWatch, StampPair, StampPairer
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
-_SIDES = ('left', 'right')
 # Ranges of the ReconstructionConfig parameters (low, high); ints get an integer range.
 _RANGES = {
     'epipolar_tolerance_px': (1e-6, 1000.0),
@@ -81,12 +99,12 @@ _RANGES = {
     'body_height_m': (0.3, 3.0),
     'calibration_warning_factor': (1e-6, 1000.0),
 }
+SKELETON_PREFIX = 'skeleton.'
 
 
-
-def _field_description(name: str) -> str:
-    """The ReconstructionConfig docstring's entry for a field (the parameter description)."""
-    lines = (ReconstructionConfig.__doc__ or '').splitlines()
+def _field_description(cls, name: str) -> str:
+    """A config dataclass docstring's ``Attributes:`` entry for a field (its description)."""
+    lines = (cls.__doc__ or '').splitlines()
     for index, line in enumerate(lines):
         stripped = line.strip()
         head = stripped.split(':', 1)[0] if ':' in stripped else ''
@@ -99,11 +117,44 @@ def _field_description(name: str) -> str:
                 break
             text.append(following.strip())
         return ' '.join(text)
-    return f'ReconstructionConfig.{name} (see core.reconstruction)'
+    return f'{cls.__name__}.{name}'
+
+
+def skeleton_parameters(config=None, prefix: str = SKELETON_PREFIX) -> dict[str, tuple]:
+    """The skeleton tracker's tunables as ROS parameters: name -> (default, description).
+
+    Every field of ``SkeletonTrackerConfig``, its config parts' fields one level down
+    (``skeleton.fit.iterations``); tuples become double arrays.
+    """
+    config = SkeletonTrackerConfig() if config is None else config
+    out = {}
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        if dataclasses.is_dataclass(value):
+            out.update(skeleton_parameters(value, f'{prefix}{field.name}.'))
+            continue
+        if isinstance(value, tuple):
+            value = [float(v) for v in value]
+        out[prefix + field.name] = (value, _field_description(type(config), field.name))
+    return out
+
+
+def skeleton_config(values: dict, config=None, prefix: str = SKELETON_PREFIX):
+    """A ``SkeletonTrackerConfig`` from parameter values (``skeleton_parameters``' names)."""
+    config = SkeletonTrackerConfig() if config is None else config
+    changes = {}
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        if dataclasses.is_dataclass(value):
+            changes[field.name] = skeleton_config(values, value, f'{prefix}{field.name}.')
+        elif prefix + field.name in values:
+            given = values[prefix + field.name]
+            changes[field.name] = tuple(given) if isinstance(value, tuple) else given
+    return dataclasses.replace(config, **changes)
 
 
 class Triangulator(Node):
-    """Stereo reconstruction node: joints_2d pairs in, /skeleton/points and hints out.
+    """Stereo reconstruction node: joints_2d pairs in, /skeleton/points, hints, person out.
 
     Args:
         node_name: the node's name.
@@ -117,6 +168,9 @@ class Triangulator(Node):
     def __init__(self, node_name: str = 'triangulator', **kwargs):
         super().__init__(node_name, **kwargs)
         rotation, translation = rig_pose_in_world(3.0, 1.1, 0.3)
+        self.declare_parameter('model', 'skeleton', _descriptor(
+            f'reconstruction model: {" | ".join(MODELS)} (the skeleton tracker, or the '
+            f'per-joint points reconstruction)'))
         self.declare_parameter('sync_tolerance_s', 0.001, _descriptor(
             'largest stamp difference of a left/right joints_2d pair, s', 0.0, 1.0))
         self.declare_parameter('sync_buffer_size', 10, _descriptor(
@@ -130,24 +184,69 @@ class Triangulator(Node):
                                _descriptor('left optical centre in the world frame, m'))
         self.declare_parameter('log_throttle_s', 2.0, _descriptor(
             'at most one log line per condition per this many seconds', 0.0, 3600.0))
+        self._model = check_model(self.get_parameter('model').value)
         defaults = ReconstructionConfig()
         config = {}
         for field in dataclasses.fields(ReconstructionConfig):
             default = getattr(defaults, field.name)
+            description = _field_description(ReconstructionConfig, field.name)
             if field.name == 'predictor':
                 descriptor = _descriptor(
-                    f'{_field_description(field.name)}; one of {", ".join(PREDICTOR_CHOICES)}')
+                    f'{description}; one of {", ".join(PREDICTOR_CHOICES)} (model points)')
             else:
-                descriptor = _descriptor(_field_description(field.name),
+                descriptor = _descriptor(f'{description} (model points)',
                                          *_RANGES[field.name])
             self.declare_parameter(field.name, default, descriptor)
             config[field.name] = self.get_parameter(field.name).value
-        self._config = ReconstructionConfig(**config)
+        self._points_config = ReconstructionConfig(**config)
+        values = {}
+        for name, (default, description) in skeleton_parameters().items():
+            self.declare_parameter(name, default, _descriptor(f'{description} (model '
+                                                              f'skeleton)'))
+            values[name] = self.get_parameter(name).value
+        self._skeleton_config = skeleton_config(values)
+        self._default_skeleton = Skeleton.from_height(self._points_config.body_height_m)
 
-        self._tolerance_ns = round(self.get_parameter('sync_tolerance_s').value * 1e9)
+        tolerance_ns = round(self.get_parameter('sync_tolerance_s').value * 1e9)
         self._buffer_size = int(self.get_parameter('sync_buffer_size').value)
+        self._pairer = StampPairer(tolerance_ns, self._buffer_size)
         self._world_frame = self.get_parameter('world_frame').value
         self._throttle_s = float(self.get_parameter('log_throttle_s').value)
+        self._world_from_left = self._read_world_from_left()
+
+        self._reconstructor = None
+        self._person_watch = PersonWatch()
+        self._camera_info: dict[str, CameraInfo | None] = dict.fromkeys(SIDES)
+        # Per camera, before the calibration: the joints_2d messages held, oldest first.
+        self._held: dict[str, dict[int, PointCloud2]] = {side: {} for side in SIDES}
+        self.dropped_no_calibration = 0
+        self._cpu = CallbackCpu()
+
+        reliable = QoSProfile(depth=10)
+        # The per-frame streams are deep (~0.8 s at 120 fps, small messages): a node that
+        # stalls for a moment falls behind instead of having unread frames overwritten.
+        deep = QoSProfile(depth=100)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._points_pub = self.create_publisher(PointCloud2, 'skeleton/points', deep)
+        self._person_pub = self.create_publisher(String, 'skeleton/person', latched)
+        # The clouds published last, refilled for the next pair (publish() has serialised
+        # them by then): no new messages, PointFields and buffers per frame.
+        self._points_msg: PointCloud2 | None = None
+        self._hint_msgs: dict[str, PointCloud2 | None] = dict.fromkeys(SIDES)
+        self._hint_pubs = {side: self.create_publisher(
+            PointCloud2, f'stereo/{side}/joints_2d_hint', reliable) for side in SIDES}
+        self._joint_subs = {side: self.create_subscription(
+            PointCloud2, f'stereo/{side}/joints_2d',
+            lambda msg, side=side: self._on_joints(side, msg), deep) for side in SIDES}
+        self._info_subs = {side: self.create_subscription(
+            CameraInfo, f'stereo/{side}/camera_info',
+            lambda msg, side=side: self._on_camera_info(side, msg), qos_profile_sensor_data)
+            for side in SIDES}
+        self._wait_timer = self.create_timer(1.0, self._report_waiting)
+        self._report_waiting()
+
+    def _read_world_from_left(self) -> tuple[np.ndarray, np.ndarray]:
         rotation = np.asarray(self.get_parameter('world_from_left_rotation').value, float)
         translation = np.asarray(self.get_parameter('world_from_left_translation').value,
                                  float)
@@ -161,40 +260,24 @@ class Triangulator(Node):
             raise StereoMocapError(
                 f'world_from_left_rotation is not a rotation (R R^T = I, det +1): '
                 f'{rotation.tolist()}')
-        self._world_from_left = (rotation, translation)
+        return rotation, translation
 
-        self._reconstructor: StereoReconstructor | None = None
-        self._camera_info: dict[str, CameraInfo | None] = dict.fromkeys(_SIDES)
-        # Per camera: stamp ns -> joints_2d message, oldest first.
-        self._buffers: dict[str, OrderedDict] = {side: OrderedDict() for side in _SIDES}
-        self.unpaired = 0
-        self.dropped_no_calibration = 0
-        self.pairs = 0
-        self.skipped = 0
-        self._cpu = CallbackCpu()
-        self._last_pair_ns: int | None = None
-        self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
+    # The pairer's counters, under the names the node has always had.
 
-        reliable = QoSProfile(depth=10)
-        # The per-frame streams are deep (~0.8 s at 120 fps, small messages): a node that
-        # stalls for a moment falls behind instead of having unread frames overwritten.
-        deep = QoSProfile(depth=100)
-        self._points_pub = self.create_publisher(PointCloud2, 'skeleton/points', deep)
-        # The clouds published last, refilled for the next pair (publish() has serialised
-        # them by then): no new messages, PointFields and buffers per frame.
-        self._points_msg: PointCloud2 | None = None
-        self._hint_msgs: dict[str, PointCloud2 | None] = dict.fromkeys(_SIDES)
-        self._hint_pubs = {side: self.create_publisher(
-            PointCloud2, f'stereo/{side}/joints_2d_hint', reliable) for side in _SIDES}
-        self._joint_subs = {side: self.create_subscription(
-            PointCloud2, f'stereo/{side}/joints_2d',
-            lambda msg, side=side: self._on_joints(side, msg), deep) for side in _SIDES}
-        self._info_subs = {side: self.create_subscription(
-            CameraInfo, f'stereo/{side}/camera_info',
-            lambda msg, side=side: self._on_camera_info(side, msg), qos_profile_sensor_data)
-            for side in _SIDES}
-        self._wait_timer = self.create_timer(1.0, self._report_waiting)
-        self._report_waiting()
+    @property
+    def pairs(self) -> int:
+        """Pairs reconstructed so far."""
+        return self._pairer.pairs
+
+    @property
+    def unpaired(self) -> int:
+        """joints_2d frames given up on (no partner)."""
+        return self._pairer.unpaired
+
+    @property
+    def skipped(self) -> int:
+        """Stamps missing between consecutive pairs."""
+        return self._pairer.skipped
 
     # -- calibration --------------------------------------------------------------------------
 
@@ -202,7 +285,7 @@ class Triangulator(Node):
         if self._reconstructor is not None:
             self._wait_timer.cancel()
             return
-        missing = [self._info_subs[side].topic_name for side in _SIDES
+        missing = [self._info_subs[side].topic_name for side in SIDES
                    if self._camera_info[side] is None]
         if missing:
             self.get_logger().info(
@@ -223,18 +306,21 @@ class Triangulator(Node):
             self.get_logger().error(f'camera_info pair rejected, still waiting: {error}',
                                     throttle_duration_sec=self._throttle_s)
             return
-        self._reconstructor = StereoReconstructor(rig, self._world_from_left, self._config)
+        self._reconstructor = make_reconstructor(rig, self._world_from_left, self._model,
+                                                 self._skeleton_config, self._points_config)
+        self._publish_person_if_changed(None)
         self.get_logger().info(
             f'stereo rig from camera_info: {rig.left.width}x{rig.left.height}, baseline '
-            f'{rig.baseline_m:.3f} m; triangulating into {self._points_pub.topic_name} '
-            f'({self.dropped_no_calibration} joints_2d frames dropped while waiting)')
+            f'{rig.baseline_m:.3f} m; model {self._model}, triangulating into '
+            f'{self._points_pub.topic_name} ({self.dropped_no_calibration} joints_2d frames '
+            f'dropped while waiting)')
         # Pair and reconstruct, oldest first, the frames that waited for the calibration.
-        waiting = sorted((stamp, side, msg) for side in _SIDES
-                         for stamp, msg in self._buffers[side].items())
-        for buffer in self._buffers.values():
-            buffer.clear()
+        waiting = sorted((stamp, side, msg) for side in SIDES
+                         for stamp, msg in self._held[side].items())
+        for held in self._held.values():
+            held.clear()
         for _, side, msg in waiting:
-            self._on_joints(side, msg)
+            self._pair(side, msg)
 
     # -- pairing ------------------------------------------------------------------------------
 
@@ -245,59 +331,47 @@ class Triangulator(Node):
 
     def _on_joints(self, side: str, msg: PointCloud2) -> None:
         with self._cpu:
-            self._pair(side, msg)
+            if self._reconstructor is None:
+                self._hold(side, msg)
+            else:
+                self._pair(side, msg)
+
+    def _hold(self, side: str, msg: PointCloud2) -> None:
+        # Keep the frame (bounded) until the calibration arrives: a tracker's first
+        # joints_2d can beat the camera_info of the same pair to this node.
+        held = self._held[side]
+        held[conversions.stamp_to_ns(msg.header.stamp)] = msg
+        while len(held) > self._buffer_size:
+            del held[min(held)]
+            self.dropped_no_calibration += 1
+        self._report_waiting()
 
     def _pair(self, side: str, msg: PointCloud2) -> None:
-        if self._reconstructor is None:
-            # Keep the frame (bounded) until the calibration arrives: a tracker's first
-            # joints_2d can beat the camera_info of the same pair to this node.
-            buffer = self._buffers[side]
-            buffer[conversions.stamp_to_ns(msg.header.stamp)] = msg
-            while len(buffer) > self._buffer_size:
-                buffer.popitem(last=False)
-                self.dropped_no_calibration += 1
-            self._report_waiting()
-            return
-        stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
-        other = 'right' if side == 'left' else 'left'
-        match = self._find_partner(self._buffers[other], stamp_ns)
-        if match is None:
-            buffer = self._buffers[side]
-            buffer[stamp_ns] = msg
-            while len(buffer) > self._buffer_size:
-                buffer.popitem(last=False)
-                self._count_unpaired(1, f'{side} buffer full')
-            return
-        partner = self._buffers[other].pop(match)
-        # Everything older than this pair can no longer be paired (stamps only grow).
-        for name in _SIDES:
-            stale = [s for s in self._buffers[name] if s < min(stamp_ns, match)]
-            for s in stale:
-                del self._buffers[name][s]
-            if stale:
-                self._count_unpaired(len(stale), f'{name} frames older than the last pair')
-        left, right = (msg, partner) if side == 'left' else (partner, msg)
-        self._reconstruct(left, right)
-
-    def _find_partner(self, buffer: OrderedDict, stamp_ns: int) -> int | None:
-        best = None
-        for candidate in buffer:
-            gap = abs(candidate - stamp_ns)
-            if gap <= self._tolerance_ns and (best is None or gap < abs(best - stamp_ns)):
-                best = candidate
-        return best
-
-    def _count_unpaired(self, count: int, why: str) -> None:
-        self.unpaired += count
-        self.get_logger().warn(
-            f'{self.unpaired} joints_2d frames left unpaired so far ({why}; tolerance '
-            f'{self._tolerance_ns * 1e-9:g} s, {self.pairs} pairs)',
-            throttle_duration_sec=self._throttle_s)
+        outcome = self._pairer.add(side, conversions.stamp_to_ns(msg.header.stamp), msg)
+        if outcome.restarted:
+            self.get_logger().warn(
+                f'{self._joint_subs[side].topic_name}: stamp went back; pairing and '
+                f'reconstruction start again', throttle_duration_sec=self._throttle_s)
+        for count, why in outcome.unpaired:
+            self.get_logger().warn(
+                f'{self.unpaired} joints_2d frames left unpaired so far ({count} now: {why}; '
+                f'tolerance {self._pairer.tolerance_ns * 1e-9:g} s, {self.pairs} pairs)',
+                throttle_duration_sec=self._throttle_s)
+        if outcome.pair is not None:
+            self._reconstruct(outcome.pair)
 
     # -- reconstruction -----------------------------------------------------------------------
 
-    def _reconstruct(self, left_msg: PointCloud2, right_msg: PointCloud2) -> None:
+    def _reconstruct(self, pair: StampPair) -> None:
+        left_msg, right_msg = pair.left, pair.right
         stamp = left_msg.header.stamp
+        if pair.skipped:
+            self.get_logger().warn(
+                f'{self.skipped} frames skipped between pairs so far ({pair.skipped} before '
+                f'stamp {pair.stamp_ns * 1e-9:.6f} s)', throttle_duration_sec=self._throttle_s)
+        if pair.restarted:
+            self._reconstructor.reset()
+            self._person_watch.reset()
         try:
             left = conversions.cloud_to_observation(left_msg)
             right = conversions.cloud_to_observation(right_msg)
@@ -307,11 +381,11 @@ class Triangulator(Node):
             self.get_logger().error(f'joints_2d pair dropped: {error}',
                                     throttle_duration_sec=self._throttle_s)
             return
-        self.pairs += 1
-        self._note_skipped_frames(conversions.stamp_to_ns(stamp))
         for warning in result.warnings:
             self.get_logger().warn(f'reconstruction: {warning}',
                                    throttle_duration_sec=self._throttle_s)
+        # The person first: the solver must have this pair's skeleton before its points.
+        self._publish_person_if_changed(pair.stamp_ns)
         for side, hints, frame_id in (
                 ('left', result.hints_left, left_msg.header.frame_id),
                 ('right', result.hints_right, right_msg.header.frame_id)):
@@ -323,22 +397,15 @@ class Triangulator(Node):
             result.epipolar_residual_px, stamp, self._world_frame, out=self._points_msg)
         self._points_pub.publish(self._points_msg)
 
-
-    def _note_skipped_frames(self, stamp_ns: int) -> None:
-        """Count frames whose stamps never came as a pair (lost upstream, or unpaired)."""
-        last, self._last_pair_ns = self._last_pair_ns, stamp_ns
-        if last is None or stamp_ns <= last:
+    def _publish_person_if_changed(self, stamp_ns: int | None) -> None:
+        person = person_of(self._reconstructor, self._default_skeleton, stamp_ns)
+        if not self._person_watch.changed(person):
             return
-        gap = stamp_ns - last
-        if self._interval_ns is None or gap < self._interval_ns:
-            self._interval_ns = gap
-        missing = round(gap / self._interval_ns) - 1
-        if missing > 0:
-            self.skipped += missing
-            self.get_logger().warn(
-                f'{self.skipped} frames skipped between pairs so far ({missing} before stamp '
-                f'{stamp_ns * 1e-9:.6f} s, frame interval {self._interval_ns * 1e-9:.4f} s)',
-                throttle_duration_sec=self._throttle_s)
+        self._person_pub.publish(conversions.person_to_msg(person))
+        if person.calibrated:
+            self.get_logger().info(
+                f'person calibrated (version {person.version}): published on '
+                f'{self._person_pub.topic_name}')
 
 
 def main(args: list[str] | None = None) -> int:

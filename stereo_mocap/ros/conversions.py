@@ -9,6 +9,7 @@ helpers, and fixes the wire layout of every ``sensor_msgs/PointCloud2`` in the g
 - **Calibration**: ``sensor_msgs/CameraInfo`` <-> :class:`CameraInfo` (plumb_bob), and a
   :class:`StereoRig` from the two camera_info messages of a stereo pair.
 - **Marker clouds**: the per-camera 2D joints and hints, and the triangulated 3D joints.
+- **The person**: the person model's skeleton as ``std_msgs/String`` JSON (``/skeleton/person``).
 - **Skeleton outputs**: ``sensor_msgs/JointState``, ``geometry_msgs/PoseStamped`` and a
   ``visualization_msgs/MarkerArray`` for RViz.
 
@@ -27,9 +28,10 @@ count, the point step, the data length and the joint indices, and raises
 :class:`CloudConversionError` naming what differs, so a cloud from another publisher or an
 older layout fails loudly instead of being misread.
 
-**joints_2d** (``{left,right}/joints_2d``, tracker -> triangulator) and **joints_2d_hint**
-(``{left,right}/joints_2d_hint``, triangulator -> tracker), point_step 16, ``frame_id`` the
-camera's optical frame; pixels in the camera's raw (distorted) image:
+**joints_2d** (``{left,right}/joints_2d``, tracker -> triangulator), point_step 16, and
+**joints_2d_hint** (``{left,right}/joints_2d_hint``, triangulator -> tracker), point_step 24
+(the same fields, then ``vx``, ``vy``); ``frame_id`` the camera's optical frame; pixels in the
+camera's raw (distorted) image:
 
 | field   | offset | datatype    | unit / meaning                                         |
 |---------|-------:|-------------|--------------------------------------------------------|
@@ -39,10 +41,14 @@ camera's optical frame; pixels in the camera's raw (distorted) image:
 | `joint` | 12     | UINT8 (2)   | index into JOINT_NAMES; 255 = an unclaimed blob        |
 | `state` | 13     | UINT8 (2)   | TrackState: 0 LOST, 1 TRACKED, 2 PREDICTED             |
 | (pad)   | 14     | 2 bytes     | zero                                                   |
+| `vx`    | 16     | FLOAT32 (7) | hints only: pixels/s, image velocity along x (0: none) |
+| `vy`    | 20     | FLOAT32 (7) | hints only: pixels/s, image velocity along y (0: none) |
 
 One point per joint in ``JOINT_NAMES`` order (16 points), then, in joints_2d only, one point
 per unclaimed blob (``joint`` 255, ``state`` 0, ``error`` NaN). In a hint, ``state`` TRACKED
-is a label and PREDICTED a prediction (see ``MarkerHints``).
+is a label and PREDICTED a prediction (see ``MarkerHints``); the header stamp is the hint's
+stamp (the pair it was computed from), and a tracker uses ``x + vx * (t - stamp)`` for its
+image taken at ``t``.
 
 **skeleton points** (``/skeleton/points``, triangulator -> solver), point_step 24, 16 points
 in ``JOINT_NAMES`` order; ``frame_id`` the frame of x, y, z (e.g. ``world``):
@@ -59,10 +65,21 @@ in ``JOINT_NAMES`` order; ``frame_id`` the frame of x, y, z (e.g. ``world``):
 | (pad)                | 22     | 2 bytes     | zero                                           |
 
 Float32 keeps pixels to ~6e-5 px at 1000 px and metres to ~0.5 micrometre at 10 m.
+
+The person (``/skeleton/person``, ``std_msgs/String``, latched)
+---------------------------------------------------------------
+
+A JSON object: ``joint_names`` (``JOINT_NAMES``), ``offsets`` (16 x 3 metres, each joint's
+rest offset from its parent in the parent's frame, ``Skeleton.offsets``), ``pelvis_height``
+(m), ``version`` (the person model's, increments when the skeleton changes), ``calibrated``
+(the calibration is done and the skeleton held), ``model`` ('skeleton' or 'points') and
+``stamp_ns`` (the pair after which it holds; null before the first). Floats are written with
+Python's shortest round-trip repr, so the receiver gets the same float64 values.
 """
 
 import array
 import functools
+import json
 import math
 import numbers
 from collections.abc import Iterable
@@ -75,28 +92,29 @@ from builtin_interfaces.msg import Duration, Time
 from geometry_msgs.msg import Point, PoseStamped
 from sensor_msgs.msg import CameraInfo as CameraInfoMsg
 from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
-from std_msgs.msg import ColorRGBA, Header
+from std_msgs.msg import ColorRGBA, Header, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from stereo_mocap.core.body.joint_angles import DOF_NAMES, SkeletonPose
-from stereo_mocap.core.body.skeleton import JOINT_NAMES, NUM_JOINTS, SEGMENTS
+from stereo_mocap.core.body.skeleton import JOINT_NAMES, NUM_JOINTS, SEGMENTS, Skeleton
 from stereo_mocap.core.errors import CalibrationError, StereoMocapError
 from stereo_mocap.core.geometry.camera import PLUMB_BOB, PinholeCamera
 from stereo_mocap.core.geometry.camera_info_yaml import CameraInfo, stereo_rig_from_infos
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.states import TrackState
+from stereo_mocap.core.sync import PersonSkeleton
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
 __all__ = [
     'BLOB_JOINT_INDEX', 'CloudConversionError', 'CloudField', 'CloudLayout',
-    'ImageConversionError',
-    'JOINTS_2D_LAYOUT', 'JOINT_STATE_NAMES', 'JointCloud', 'SKELETON_POINTS_LAYOUT',
-    'SUPPORTED_ENCODINGS',
+    'ImageConversionError', 'JOINTS_2D_HINT_LAYOUT',
+    'JOINTS_2D_LAYOUT', 'JOINT_STATE_NAMES', 'JointCloud', 'PersonConversionError',
+    'SKELETON_POINTS_LAYOUT', 'SUPPORTED_ENCODINGS',
     'array_to_image', 'camera_info_from_msg', 'camera_info_to_msg', 'cloud_to_hints',
     'cloud_to_joints', 'cloud_to_observation', 'hints_to_cloud', 'image_to_array',
-    'joints_to_cloud', 'make_header', 'ns_to_stamp', 'observation_to_cloud',
-    'pose_to_joint_state', 'pose_to_root_pose', 'seconds_to_stamp', 'skeleton_markers',
-    'stamp_to_ns', 'stamp_to_seconds', 'stereo_rig_from_camera_infos',
+    'joints_to_cloud', 'make_header', 'ns_to_stamp', 'observation_to_cloud', 'person_from_msg',
+    'person_to_msg', 'pose_to_joint_state', 'pose_to_root_pose', 'seconds_to_stamp',
+    'skeleton_markers', 'stamp_to_ns', 'stamp_to_seconds', 'stereo_rig_from_camera_infos',
 ]
 
 
@@ -106,6 +124,10 @@ class ImageConversionError(StereoMocapError):
 
 class CloudConversionError(StereoMocapError):
     """A ``sensor_msgs/PointCloud2`` does not have the layout this package publishes."""
+
+
+class PersonConversionError(StereoMocapError):
+    """A ``/skeleton/person`` message is not the JSON this package publishes."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -599,7 +621,13 @@ JOINTS_2D_LAYOUT = CloudLayout('joints_2d', (
     CloudField('joint', 12, PointField.UINT8),
     CloudField('state', 13, PointField.UINT8),
 ), point_step=16)
-"""joints_2d and joints_2d_hint: pixels x, y, error; joint index; TrackState (module doc)."""
+"""joints_2d: pixels x, y, error; joint index; TrackState (module doc)."""
+
+JOINTS_2D_HINT_LAYOUT = CloudLayout('joints_2d_hint', JOINTS_2D_LAYOUT.fields + (
+    CloudField('vx', 16, PointField.FLOAT32),
+    CloudField('vy', 20, PointField.FLOAT32),
+), point_step=24)
+"""joints_2d_hint: the joints_2d fields, then the image velocity vx, vy, pixels/s."""
 
 SKELETON_POINTS_LAYOUT = CloudLayout('skeleton points', (
     CloudField('x', 0, PointField.FLOAT32),
@@ -671,7 +699,7 @@ def observation_to_cloud(obs: ViewObservation, stamp: Time | int, frame_id: str,
     return _pack_cloud(JOINTS_2D_LAYOUT, points, stamp, frame_id, out)
 
 
-def _joints_2d_pixels(msg: PointCloud2):
+def _joints_2d_pixels(msg: PointCloud2, layout: CloudLayout = JOINTS_2D_LAYOUT):
     """The joints of a joints_2d / joints_2d_hint cloud, in ``JOINT_NAMES`` order.
 
     Returns:
@@ -681,10 +709,10 @@ def _joints_2d_pixels(msg: PointCloud2):
     Raises:
         CloudConversionError: the layout, sizes, joint indices or states are wrong.
     """
-    points = _unpack_cloud(JOINTS_2D_LAYOUT, msg)
-    order, blob_rows = _joint_rows(JOINTS_2D_LAYOUT, points, allow_blobs=True)
+    points = _unpack_cloud(layout, msg)
+    order, blob_rows = _joint_rows(layout, points, allow_blobs=True)
     joints = points[order]
-    states = _checked_states(JOINTS_2D_LAYOUT, joints['state'])
+    states = _checked_states(layout, joints['state'])
     positions = np.stack([joints['x'], joints['y']], axis=1).astype(np.float64)
     positions[states == _LOST] = np.nan
     return points, joints, states, positions, blob_rows
@@ -710,39 +738,50 @@ def cloud_to_observation(msg: PointCloud2) -> ViewObservation:
 
 def hints_to_cloud(hints: MarkerHints, stamp: Time | int, frame_id: str, *,
                    out: PointCloud2 | None = None) -> PointCloud2:
-    """Pack the hints for one camera (the joints_2d layout, 16 points, ``error`` NaN).
+    """Pack the hints for one camera (the joints_2d_hint layout, 16 points, ``error`` NaN).
 
     Args:
-        hints: positions (16, 2) pixels in that camera's raw image; states (16,).
-        stamp: capture stamp of the frame the hints were computed from.
+        hints: positions (16, 2) pixels in that camera's raw image; states (16,);
+            velocities (16, 2) pixels/s. Their ``stamp_s`` is not packed: the header
+            carries ``stamp``.
+        stamp: capture stamp of the frame the hints were computed from (the hints' stamp).
         frame_id: that camera's optical frame.
         out: a cloud this function returned before, to refill and return (see
             :func:`_pack_cloud`); None for a new message.
 
     Returns:
-        16 points in ``JOINT_NAMES`` order; x, y NaN where the state is LOST (no hint).
+        16 points in ``JOINT_NAMES`` order; x, y NaN and vx, vy 0 where the state is LOST
+        (no hint).
 
     Raises:
         CloudConversionError: a state is not a ``TrackState`` value.
     """
-    points = np.zeros(NUM_JOINTS, dtype=JOINTS_2D_LAYOUT.dtype())
+    points = np.zeros(NUM_JOINTS, dtype=JOINTS_2D_HINT_LAYOUT.dtype())
     lost = hints.states == _LOST
     points['x'] = np.where(lost, np.nan, hints.positions[:, 0])
     points['y'] = np.where(lost, np.nan, hints.positions[:, 1])
     points['error'] = np.nan
     points['joint'] = np.arange(NUM_JOINTS)
-    points['state'] = _checked_states(JOINTS_2D_LAYOUT, hints.states)
-    return _pack_cloud(JOINTS_2D_LAYOUT, points, stamp, frame_id, out)
+    points['state'] = _checked_states(JOINTS_2D_HINT_LAYOUT, hints.states)
+    points['vx'] = np.where(lost, 0.0, hints.velocities[:, 0])
+    points['vy'] = np.where(lost, 0.0, hints.velocities[:, 1])
+    return _pack_cloud(JOINTS_2D_HINT_LAYOUT, points, stamp, frame_id, out)
 
 
 def cloud_to_hints(msg: PointCloud2) -> MarkerHints:
     """Unpack a joints_2d_hint cloud; blob points (``joint`` 255), if any, are ignored.
 
+    Returns:
+        The hints, stamped with the header stamp (float seconds); velocities pixels/s (0
+        where LOST or not finite).
+
     Raises:
         CloudConversionError: the layout, sizes, joint indices or states are wrong.
     """
-    _, _, states, positions, _ = _joints_2d_pixels(msg)
-    return MarkerHints(positions, states)
+    _, joints, states, positions, _ = _joints_2d_pixels(msg, JOINTS_2D_HINT_LAYOUT)
+    velocities = np.stack([joints['vx'], joints['vy']], axis=1).astype(np.float64)
+    velocities[states == _LOST] = 0.0
+    return MarkerHints(positions, states, stamp_to_seconds(msg.header.stamp), velocities)
 
 
 def joints_to_cloud(points: np.ndarray, states: np.ndarray, reprojection_error: np.ndarray,
@@ -801,6 +840,56 @@ def cloud_to_joints(msg: PointCloud2) -> JointCloud:
     points[states == _LOST] = np.nan
     return JointCloud(points, states, joints['reprojection_error'].astype(np.float64),
                       joints['epipolar_residual'].astype(np.float64))
+
+
+def person_to_msg(person: PersonSkeleton) -> String:
+    """The person's skeleton as a ``/skeleton/person`` message (JSON; module docstring)."""
+    return String(data=json.dumps({
+        'joint_names': list(JOINT_NAMES),
+        'offsets': np.asarray(person.skeleton.offsets, dtype=float).tolist(),
+        'pelvis_height': float(person.skeleton.pelvis_height),
+        'version': int(person.version),
+        'calibrated': bool(person.calibrated),
+        'model': str(person.model),
+        'stamp_ns': None if person.stamp_ns is None else int(person.stamp_ns),
+    }))
+
+
+def person_from_msg(msg: String) -> PersonSkeleton:
+    """Read a ``/skeleton/person`` message.
+
+    Raises:
+        PersonConversionError: not JSON, a key missing or of the wrong type, other joint
+            names, or offsets that do not make a ``Skeleton``.
+    """
+    try:
+        data = json.loads(msg.data)
+    except (TypeError, ValueError) as error:
+        raise PersonConversionError(f'person message is not JSON: {error}') from None
+    if not isinstance(data, dict):
+        raise PersonConversionError(
+            f'person message: expected a JSON object, got {type(data).__name__}')
+    missing = [key for key in ('joint_names', 'offsets', 'pelvis_height', 'version',
+                               'calibrated') if key not in data]
+    if missing:
+        raise PersonConversionError(f'person message: missing keys {missing}')
+    if list(data['joint_names']) != list(JOINT_NAMES):
+        raise PersonConversionError(
+            f'person message: joint_names {data["joint_names"]} differ from JOINT_NAMES '
+            f'{list(JOINT_NAMES)}')
+    stamp = data.get('stamp_ns')
+    if (not isinstance(data['version'], int) or not isinstance(data['calibrated'], bool)
+            or not (stamp is None or isinstance(stamp, int))):
+        raise PersonConversionError(
+            'person message: version must be an integer, calibrated a boolean and stamp_ns '
+            f'an integer or null, got {data["version"]!r}, {data["calibrated"]!r}, {stamp!r}')
+    try:
+        skeleton = Skeleton(offsets=np.asarray(data['offsets'], dtype=np.float64),
+                            pelvis_height=float(data['pelvis_height']))
+    except (TypeError, ValueError) as error:
+        raise PersonConversionError(f'person message: {error}') from None
+    return PersonSkeleton(skeleton, data['version'], data['calibrated'],
+                          str(data.get('model', 'skeleton')), stamp)
 
 
 def _shaped(name: str, values, shape: tuple[int, ...]) -> np.ndarray:

@@ -45,6 +45,7 @@ GRAPH_LINKS = (
     ('/stereo/left/joints_2d_hint', 1, 1),     # triangulator -> tracker
     ('/stereo/right/joints_2d_hint', 1, 1),
     ('/skeleton/points', 1, 1),                # triangulator -> solver
+    ('/skeleton/person', 1, 1),                # triangulator -> solver (latched)
     ('/skeleton/joint_states', 1, 0),          # solver -> whoever listens
 )
 #: The source's own topics; the recorder's subscriptions to them are counted by

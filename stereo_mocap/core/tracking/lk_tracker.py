@@ -18,6 +18,12 @@ searches the neighbourhood of a vanished marker's prediction for its return. Per
 5. The rest report PREDICTED: at the hint if there is one, else where LK put them or where
    their last motion carries them, for ``predicted_timeout_frames`` frames; then LOST (NaN).
 
+Hints come with a stamp and image velocities (``MarkerHints``). Given the image's own stamp,
+the tracker carries the hints to it (position + velocity * (image stamp - hint stamp)) when
+they are at most ``hint_max_age_s`` older, and ignores older ones (counted in
+``stale_hints``): a hint computed from the previous pair is one frame interval old, a late
+one (a busy triangulator) a few.
+
 Each step claims blobs with a minimum-total-distance assignment (``linear_sum_assignment``)
 among the blobs no earlier step took, so two joints never share a blob: a shared blob is how
 identity swaps start. Blobs nobody claims are reported for labelling and epipolar search.
@@ -90,6 +96,11 @@ class TrackerConfig:
             becomes ~14 px). A joint starts from rest when labelled or re-acquired.
         lk_max_iterations: LK iterations per pyramid level, 1-1000.
         lk_epsilon_px: LK stops iterating at a level when the update is smaller, pixels, > 0.
+        hint_max_age_s: the oldest hints used, seconds from the hints' stamp to the image's
+            (0-10); older ones are ignored. A hint from the previous pair is one frame
+            interval old (33 ms at 30 fps). 0.1 s: three frames at 30 fps, twelve at 120 fps,
+            where markers move a few pixels a frame, inside ``search_radius_px``. Hints or
+            images without a stamp are used as they are.
         detector: marker blob detection settings.
     """
 
@@ -103,6 +114,7 @@ class TrackerConfig:
     predict_motion: bool = True
     lk_max_iterations: int = 30
     lk_epsilon_px: float = 0.01
+    hint_max_age_s: float = 0.1
     detector: DetectorConfig = field(default_factory=DetectorConfig)
 
     def __post_init__(self):
@@ -121,6 +133,7 @@ class TrackerConfig:
                 f'predict_motion must be True or False, got {self.predict_motion!r}')
         _check_int('lk_max_iterations', self.lk_max_iterations, 1, 1000)
         _check_number('lk_epsilon_px', self.lk_epsilon_px, 0.0, 10.0, open_low=True)
+        _check_number('hint_max_age_s', self.hint_max_age_s, 0.0, 10.0)
         if not isinstance(self.detector, DetectorConfig):
             raise StereoMocapError(
                 f'detector must be a DetectorConfig, got {type(self.detector).__name__}')
@@ -208,6 +221,7 @@ class MarkerTracker:
         self._win = (self.config.window_px, self.config.window_px)
         self._criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
                           self.config.lk_max_iterations, self.config.lk_epsilon_px)
+        self.stale_hints = 0   # hints ignored as older than hint_max_age_s (never reset)
         self.reset()
 
     def reset(self) -> None:
@@ -266,13 +280,17 @@ class MarkerTracker:
         fb_error[~ok] = np.nan
         return forward, fb_error
 
-    def update(self, image: np.ndarray, hints: MarkerHints | None = None) -> ViewObservation:
+    def update(self, image: np.ndarray, hints: MarkerHints | None = None,
+               stamp_s: float | None = None) -> ViewObservation:
         """Track the markers into a new image.
 
         Args:
             image: (H, W) uint8 mono8 image, the same size as the stream's first image.
             hints: labels (TRACKED), predictions (PREDICTED) or nothing (LOST) per joint,
                 in this camera's pixels; None for no hints.
+            stamp_s: the image's capture stamp, seconds. With it, stamped hints are carried
+                to it with their velocities, or ignored if more than ``hint_max_age_s``
+                older; without it (None) hints are used as they are.
 
         Returns:
             Positions (pixels), states, errors and the blobs no joint claimed. ``errors``
@@ -293,6 +311,7 @@ class MarkerTracker:
             raise StereoMocapError(f'hints must be MarkerHints or None, got '
                                    f'{type(hints).__name__}')
         cfg = self.config
+        hints = self._aged(hints, stamp_s)
         # What LK sees, always a new array: the caller (a ROS callback, a camera driver) may
         # reuse its buffer, and this image is kept as the next frame's previous image.
         if cfg.lk_floor > 0:
@@ -371,6 +390,16 @@ class MarkerTracker:
         self._velocity, self._unseen = velocity, unseen
         self._previous, self._shape = lk_image, image.shape
         return ViewObservation(positions, states, errors, unclaimed)
+
+    def _aged(self, hints: MarkerHints | None, stamp_s: float | None) -> MarkerHints | None:
+        """The hints carried to the image's stamp, or None if they are too old to use."""
+        if hints is None or stamp_s is None or not np.isfinite(hints.stamp_s):
+            return hints
+        age = float(stamp_s) - hints.stamp_s
+        if not abs(age) <= self.config.hint_max_age_s:
+            self.stale_hints += 1
+            return None
+        return hints.at(float(stamp_s))
 
     @staticmethod
     def _claim(blob: np.ndarray, dist: np.ndarray, claimed: np.ndarray, errors: np.ndarray,

@@ -1,0 +1,485 @@
+"""Stamp discipline and what the stages hand each other, for the pipeline and the graph.
+
+One implementation for ``StereoPipeline`` and the nodes: small state machines, pure (no
+clock of their own, no ROS); the caller passes stamps (integer nanoseconds, exact) and, where
+waiting is involved, the current time.
+
+- ``StampPairer``: left and right observations in, pairs out by equal stamp (within a
+  tolerance), from a bounded buffer per side. Frames that can no longer pair, and stamps
+  missing between consecutive pairs, are counted. A stamp at or before the last pair's is a
+  new sequence (a bag or scene starting again): the buffers are cleared and the pair that
+  follows is marked ``restarted``, so its consumer resets too.
+- ``HintGate``: one tracker's images in, released in order with the hint to use. An image
+  waits (at most ``wait_s`` from its arrival) for the hint computed from the image before
+  it, so the hint loop closes the same way whatever the timing (the pipeline's rule: hints
+  of pair t go with pair t + 1); after the wait it goes on with the newest hint there is,
+  which the tracker then carries to the image's stamp (``MarkerTracker.update``). A hint is
+  used once.
+- ``StampClock``: a consumer's "did the stamp go back?" (the solver's reset).
+- ``PersonSkeleton`` and ``PersonWatch``: the person model's skeleton, the one owner of the
+  bone lengths, and when it changed (the triangulator then publishes it, latched, and the
+  solver switches to it).
+- ``sent_observation``, ``sent_hints``, ``sent_points``: what a stage's output is after a
+  trip through its message (float32 pixels and metres, NaN where LOST), so the pipeline
+  hands its stages the very values the graph's nodes receive.
+
+The triangulator node feeds its joints_2d messages to a ``StampPairer``; each lk_tracker
+node feeds its images and hints to a ``HintGate`` (with a timer for the wait); the
+skeleton_solver asks a ``StampClock``. ``StereoPipeline`` runs the same ones.
+"""
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import Skeleton
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.states import TrackState
+from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
+
+SIDES = ('left', 'right')
+_NS_PER_S = 1_000_000_000
+
+
+def ns_to_seconds(stamp_ns: int) -> float:
+    """Float seconds of an integer-nanosecond stamp, exactly as the nodes compute them.
+
+    ``int seconds + nanoseconds * 1e-9``, the formula of ``ros.conversions.stamp_to_seconds``,
+    so the pipeline and the graph hand the core bit-identical stamps.
+    """
+    seconds, nanoseconds = divmod(int(stamp_ns), _NS_PER_S)
+    return seconds + nanoseconds * 1e-9
+
+
+def seconds_to_ns(stamp_s: float) -> int:
+    """Integer nanoseconds of a float-seconds stamp (rounded)."""
+    return round(float(stamp_s) * _NS_PER_S)
+
+
+class StampClock:
+    """Whether a stream's stamps went back (a new sequence starts)."""
+
+    def __init__(self):
+        self.last_ns: int | None = None
+
+    def jumped_back(self, stamp_ns: int) -> bool:
+        """True if ``stamp_ns`` is not after the last stamp noted; notes it either way."""
+        back = self.last_ns is not None and stamp_ns <= self.last_ns
+        self.last_ns = int(stamp_ns)
+        return back
+
+    def reset(self) -> None:
+        """Forget the last stamp."""
+        self.last_ns = None
+
+
+# ------------------------------------------------------------------------------ pairing
+
+
+@dataclass(frozen=True)
+class StampPair:
+    """A left and a right item of one stereo pair.
+
+    Attributes:
+        stamp_ns: the pair's stamp (the left item's), integer nanoseconds.
+        left, right: the two items (observations, messages: whatever was added).
+        restarted: the first pair of a new sequence (the stamps went back): reset whatever
+            consumes the pairs before using it.
+        skipped: stamps missing between the previous pair and this one (frames lost
+            upstream or left unpaired), estimated from the shortest pair interval seen.
+    """
+
+    stamp_ns: int
+    left: Any
+    right: Any
+    restarted: bool = False
+    skipped: int = 0
+
+
+@dataclass(frozen=True)
+class PairingResult:
+    """What one ``StampPairer.add`` did.
+
+    Attributes:
+        pair: the pair completed by the item, or None.
+        unpaired: (count, why) for the frames given up on by this call (evicted from a full
+            buffer, or older than the new pair).
+        restarted: the item's stamp went back: the buffers were cleared first.
+    """
+
+    pair: StampPair | None = None
+    unpaired: tuple[tuple[int, str], ...] = ()
+    restarted: bool = False
+
+
+class StampPairer:
+    """Pairs left and right items by equal stamp.
+
+    Args:
+        tolerance_ns: largest stamp difference of a pair, nanoseconds (>= 0).
+        buffer_size: unpaired items kept per side (>= 1); the oldest goes first.
+    """
+
+    def __init__(self, tolerance_ns: int = 1_000_000, buffer_size: int = 10):
+        if int(tolerance_ns) != tolerance_ns or tolerance_ns < 0:
+            raise StereoMocapError(f'tolerance_ns must be an integer >= 0, got {tolerance_ns!r}')
+        if int(buffer_size) != buffer_size or buffer_size < 1:
+            raise StereoMocapError(f'buffer_size must be an integer >= 1, got {buffer_size!r}')
+        self.tolerance_ns = int(tolerance_ns)
+        self.buffer_size = int(buffer_size)
+        self.pairs = 0       # pairs made
+        self.unpaired = 0    # items given up on
+        self.skipped = 0     # stamps missing between consecutive pairs
+        self.restarts = 0    # sequences started again (stamps went back)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the buffered items and the last pair (the counters are kept)."""
+        self._buffers: dict[str, dict[int, Any]] = {side: {} for side in SIDES}
+        self._last_pair_ns: int | None = None
+        self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
+        self._restart_pending = False
+
+    @property
+    def last_pair_ns(self) -> int | None:
+        """The stamp of the last pair, None before the first (or after a reset)."""
+        return self._last_pair_ns
+
+    def buffered(self, side: str) -> int:
+        """Items waiting for a partner on ``side``."""
+        return len(self._buffers[side])
+
+    def add(self, side: str, stamp_ns: int, item: Any) -> PairingResult:
+        """Add one side's item; returns the pair it completes, if any, and what was dropped.
+
+        Raises:
+            StereoMocapError: ``side`` is not 'left' or 'right'.
+        """
+        if side not in SIDES:
+            raise StereoMocapError(f"side must be 'left' or 'right', got {side!r}")
+        stamp_ns = int(stamp_ns)
+        restarted = False
+        if (self._last_pair_ns is not None
+                and stamp_ns <= self._last_pair_ns - self.tolerance_ns):
+            # Each side's stream is in order, so a stamp at or before the last pair's (beyond
+            # the tolerance) is a new sequence, not a straggler: start again.
+            self.reset()
+            self.restarts += 1
+            self._restart_pending = restarted = True
+        other = 'right' if side == 'left' else 'left'
+        match = self._partner(self._buffers[other], stamp_ns)
+        unpaired: list[tuple[int, str]] = []
+        if match is None:
+            buffer = self._buffers[side]
+            buffer[stamp_ns] = item
+            evicted = 0
+            while len(buffer) > self.buffer_size:
+                del buffer[min(buffer)]
+                evicted += 1
+            if evicted:
+                unpaired.append((evicted, f'{side} buffer full'))
+                self.unpaired += evicted
+            return PairingResult(None, tuple(unpaired), restarted)
+        partner = self._buffers[other].pop(match)
+        pair_ns = stamp_ns if side == 'left' else match
+        # Everything older than this pair can no longer be paired (each stream is in order).
+        oldest = min(stamp_ns, match)
+        for name in SIDES:
+            stale = [s for s in self._buffers[name] if s < oldest]
+            for s in stale:
+                del self._buffers[name][s]
+            if stale:
+                unpaired.append((len(stale), f'{name} frames older than the last pair'))
+                self.unpaired += len(stale)
+        left, right = (item, partner) if side == 'left' else (partner, item)
+        skipped = self._skipped(pair_ns)
+        pair = StampPair(pair_ns, left, right, self._restart_pending, skipped)
+        self._restart_pending = False
+        self.pairs += 1
+        return PairingResult(pair, tuple(unpaired), restarted)
+
+    def _partner(self, buffer: dict[int, Any], stamp_ns: int) -> int | None:
+        best = None
+        for candidate in buffer:
+            gap = abs(candidate - stamp_ns)
+            if gap <= self.tolerance_ns and (best is None or gap < abs(best - stamp_ns)):
+                best = candidate
+        return best
+
+    def _skipped(self, stamp_ns: int) -> int:
+        last, self._last_pair_ns = self._last_pair_ns, stamp_ns
+        if last is None or stamp_ns <= last:
+            return 0
+        gap = stamp_ns - last
+        if self._interval_ns is None or gap < self._interval_ns:
+            self._interval_ns = gap
+        missing = max(0, round(gap / self._interval_ns) - 1)
+        self.skipped += missing
+        return missing
+
+
+# ------------------------------------------------------------------------------ hints
+
+
+@dataclass(frozen=True)
+class HintGateConfig:
+    """Tunables of a tracker's hint gate.
+
+    Attributes:
+        wait_s: longest wait of an image for the hint computed from the image before it,
+            seconds from the image's arrival (0: never wait). Waiting makes the loop close as
+            in ``StereoPipeline`` whenever the triangulator answers within it; a graph that
+            cannot keep up stops waiting by itself, because a backlog's images arrived long
+            ago.
+        give_up_after: after this many waits in a row ended without any hint arriving (no
+            triangulator, or the other camera's tracker gone), images stop waiting until a
+            hint arrives again.
+        max_pending: images held at most; beyond, the oldest goes on without waiting.
+    """
+
+    wait_s: float = 0.05
+    give_up_after: int = 3
+    max_pending: int = 30
+
+    def __post_init__(self):
+        if not 0.0 <= float(self.wait_s) <= 10.0:
+            raise StereoMocapError(f'wait_s must be in [0, 10] s, got {self.wait_s!r}')
+        if int(self.give_up_after) != self.give_up_after or self.give_up_after < 1:
+            raise StereoMocapError(
+                f'give_up_after must be an integer >= 1, got {self.give_up_after!r}')
+        if int(self.max_pending) != self.max_pending or self.max_pending < 1:
+            raise StereoMocapError(
+                f'max_pending must be an integer >= 1, got {self.max_pending!r}')
+
+
+@dataclass(frozen=True)
+class ReleasedImage:
+    """An image the tracker may process now, with what to process it with.
+
+    Attributes:
+        stamp_ns: the image's stamp, integer nanoseconds.
+        item: what was pushed with it (the image, a message).
+        hints: the hints to use (stamped; the tracker carries them to the image), or None.
+        restart: the image starts a new sequence (its stamp went back): reset the tracker
+            before processing it.
+        waited_s: how long it was held for its hint, seconds.
+        timed_out: it went on without the hint of the image before it.
+    """
+
+    stamp_ns: int
+    item: Any
+    hints: MarkerHints | None
+    restart: bool = False
+    waited_s: float = 0.0
+    timed_out: bool = False
+
+
+@dataclass
+class _Pending:
+    stamp_ns: int
+    item: Any
+    arrival_s: float
+    restart: bool
+
+
+class HintGate:
+    """Holds one tracker's images until the hint computed from the image before is there.
+
+    Args:
+        config: tunables.
+
+    Use: ``push`` each image as it arrives, ``offer`` each hint as it arrives (with the
+    stamp of the image pair it was computed from), and after either (and when
+    ``deadline()`` passes) process what ``release(now)`` returns, in order.
+    """
+
+    def __init__(self, config: HintGateConfig | None = None):
+        self.config = config or HintGateConfig()
+        self.timeouts = 0     # images that went on without the previous image's hint
+        self.waits = 0        # images that had to wait for it (and got it or timed out)
+        self.unknown_hints = 0   # hints for images this gate never released (ignored)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the images, hints and stamps (the counters are kept)."""
+        self._pending: deque[_Pending] = deque()
+        self._released: deque[int] = deque(maxlen=256)   # stamps released, oldest first
+        self._hint: tuple[int, MarkerHints] | None = None
+        self._misses = 0
+        self._last_pushed_ns: int | None = None
+        self._waiting_since: float | None = None
+
+    @property
+    def pending(self) -> int:
+        """Images held."""
+        return len(self._pending)
+
+    @property
+    def previous_ns(self) -> int | None:
+        """The stamp of the last image released (whose hint the next one waits for)."""
+        return self._released[-1] if self._released else None
+
+    def push(self, stamp_ns: int, item: Any, now_s: float) -> None:
+        """An image arrived at ``now_s`` (seconds, any monotonic clock)."""
+        stamp_ns = int(stamp_ns)
+        restart = self._last_pushed_ns is not None and stamp_ns <= self._last_pushed_ns
+        self._last_pushed_ns = stamp_ns
+        self._pending.append(_Pending(stamp_ns, item, float(now_s), restart))
+
+    def offer(self, source_ns: int, hints: MarkerHints, source_s: float | None = None) -> None:
+        """A hint arrived, computed from the image pair of stamp ``source_ns``.
+
+        Hints without a stamp get the pair's (``source_s`` seconds if given, else
+        ``ns_to_seconds(source_ns)``). A hint for an image this gate did not release (before
+        a restart) is ignored; one older than the hint held is dropped.
+        """
+        source_ns = int(source_ns)
+        if source_ns not in self._released:
+            self.unknown_hints += 1
+            return
+        self._misses = 0
+        if self._hint is not None and self._hint[0] > source_ns:
+            return
+        stamp_s = ns_to_seconds(source_ns) if source_s is None else float(source_s)
+        self._hint = (source_ns, hints.stamped(stamp_s))
+
+    def deadline(self) -> float | None:
+        """When the image at the head stops waiting (seconds, the caller's clock), or None."""
+        if not self._pending or not self._should_wait():
+            return None
+        return self._pending[0].arrival_s + self.config.wait_s
+
+    def release(self, now_s: float) -> list[ReleasedImage]:
+        """The images that may be processed now, oldest first (removed from the gate)."""
+        out = []
+        while self._pending:
+            head = self._pending[0]
+            if head.restart:
+                self._pending.popleft()
+                self._released.clear()
+                self._hint = None
+                self._misses = 0
+                self._waiting_since = None
+                out.append(self._out(head, None, now_s, restart=True))
+                continue
+            previous = self.previous_ns
+            if previous is None:
+                self._pending.popleft()
+                out.append(self._out(head, None, now_s))
+                continue
+            if self._hint is not None and self._hint[0] == previous:
+                self._pending.popleft()
+                out.append(self._out(head, self._take_hint(), now_s))
+                continue
+            waiting = self._should_wait()
+            if waiting and now_s < head.arrival_s + self.config.wait_s:
+                if self._waiting_since is None:
+                    self._waiting_since = now_s
+                    self.waits += 1
+                break
+            # Waited long enough (or not at all): go on with the newest hint there is.
+            self._pending.popleft()
+            if waiting:
+                self._misses += 1
+            self.timeouts += 1
+            out.append(self._out(head, self._take_hint(), now_s, timed_out=True))
+        return out
+
+    def _should_wait(self) -> bool:
+        config = self.config
+        if config.wait_s <= 0.0 or self._misses >= config.give_up_after:
+            return False
+        if len(self._pending) > config.max_pending:
+            return False
+        # A queued restart ends the old sequence: its images go on without waiting.
+        return not any(p.restart for p in self._pending)
+
+    def _take_hint(self) -> MarkerHints | None:
+        hint, self._hint = self._hint, None
+        return None if hint is None else hint[1]
+
+    def _out(self, pending: _Pending, hints, now_s: float, restart: bool = False,
+             timed_out: bool = False) -> ReleasedImage:
+        waited = 0.0 if self._waiting_since is None else max(0.0, now_s - self._waiting_since)
+        self._waiting_since = None
+        self._released.append(pending.stamp_ns)
+        return ReleasedImage(pending.stamp_ns, pending.item, hints, restart, waited, timed_out)
+
+
+# ------------------------------------------------------------------------------ the person
+
+
+@dataclass(frozen=True)
+class PersonSkeleton:
+    """The person's skeleton as the reconstruction holds it (what ``/skeleton/person`` carries).
+
+    Attributes:
+        skeleton: the person's segment offsets and pelvis height.
+        version: the person model's version (increments when the skeleton changes).
+        calibrated: whether the calibration is done (the skeleton is held from now on).
+        model: the reconstruction model that owns it ('skeleton' or 'points').
+        stamp_ns: the stamp of the pair after which it holds, None before the first pair.
+    """
+
+    skeleton: Skeleton
+    version: int
+    calibrated: bool
+    model: str = 'skeleton'
+    stamp_ns: int | None = None
+
+
+class PersonWatch:
+    """Says when the person's skeleton changed: time to publish it, or to hand it on."""
+
+    def __init__(self):
+        self._last: tuple | None = None
+
+    def reset(self) -> None:
+        """Forget the last person seen: the next one counts as changed."""
+        self._last = None
+
+    def changed(self, person: PersonSkeleton) -> bool:
+        """Whether ``person`` differs from the one seen last (its stamp aside); notes it."""
+        key = (person.version, person.calibrated, person.model,
+               np.asarray(person.skeleton.offsets).tobytes(),
+               float(person.skeleton.pelvis_height))
+        if key == self._last:
+            return False
+        self._last = key
+        return True
+
+
+# ------------------------------------------------------------------------------ message precision
+
+
+def _float32(values) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64).astype(np.float32).astype(np.float64)
+
+
+def sent_observation(observation: ViewObservation) -> ViewObservation:
+    """A tracker's observation as the triangulator reads it from its joints_2d cloud.
+
+    Pixels, errors and blobs rounded to float32; positions NaN where LOST.
+    """
+    lost = observation.states == TrackState.LOST
+    positions = np.where(lost[:, None], np.nan, _float32(observation.positions))
+    return ViewObservation(positions, observation.states, _float32(observation.errors),
+                           _float32(observation.blobs))
+
+
+def sent_hints(hints: MarkerHints) -> MarkerHints:
+    """Hints as a tracker reads them from its joints_2d_hint cloud (the stamp is kept).
+
+    Positions and velocities rounded to float32; positions NaN and velocities 0 where LOST.
+    """
+    lost = (hints.states == TrackState.LOST)[:, None]
+    return MarkerHints(np.where(lost, np.nan, _float32(hints.positions)), hints.states,
+                       hints.stamp_s, np.where(lost, 0.0, _float32(hints.velocities)))
+
+
+def sent_points(points: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """(16, 3) joints as the solver reads them from /skeleton/points: float32, NaN if LOST."""
+    lost = (np.asarray(states) == TrackState.LOST)[:, None]
+    return np.where(lost, np.nan, _float32(points))

@@ -1,0 +1,267 @@
+"""Parity: one realistic bag through the node graph and through StereoPipeline, same result.
+
+A realistic session (``SceneConfig.realistic`` on the CMU walk, 1.5 s of motion after the
+1 s A-pose hold and the 0.5 s blend: 90 stereo pairs at 30 fps, the rig fitted to the clip)
+is written to a bag with ``BagWriter``. The bag is replayed through the real graph
+(``stereo_source source:=bag``, both ``lk_tracker`` processes, the ``triangulator`` hosting
+the skeleton tracker, the ``skeleton_solver`` on the published person) over DDS, and the same
+images, camera_info and stamps go through ``StereoPipeline`` in this process. The pipeline
+rounds each stage's output as its message does (float32 pixels and metres), and the graph
+closes its hint loop as the pipeline does (each image tracked with the hints computed from
+the pair before it: the trackers' hint gate waits for them), so the joint states must agree:
+per joint and frame the ``/skeleton/points`` state, the position within 1 mm and the joint's
+angles of ``/skeleton/joint_states`` within ``ANGLE_TOLERANCE_RAD``, in at least 99 % of the
+joint-frames (a frame the graph did not deliver counts as 16 disagreeing joint-frames).
+
+The pairs are stamped 30 fps apart and replayed at ``BAG_RATE`` (0.3) of that speed, so that
+this shared 2-core machine stays unsaturated: the skeleton tracker alone takes 45-48 ms of
+CPU a frame here (in the triangulator, under the other sessions' load), more than a 30 fps
+frame interval, and the five processes together about 80 ms. ``hint_wait_s`` is raised (10 s)
+for the same reason: a wait that ends before the triangulator answers is a timing effect, not
+what this test is about, and the trackers log every image that went on without its hint (the
+failure message quotes them). ``STEREO_MOCAP_PARITY_RATE`` and
+``STEREO_MOCAP_PARITY_HINT_WAIT`` override the two, e.g. 1.0 and 0.05 for the graph's
+defaults at full speed (measured here: 86-100 % agreement, the graph saturated).
+
+Own ``ROS_DOMAIN_ID``, DDS on localhost, ROS logs in ``tmp_path``, bounded waits; every
+process is stopped (SIGINT, then kill).
+"""
+
+import dataclasses
+import os
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
+from std_msgs.msg import String
+
+from stereo_mocap.core.body.joint_angles import DOF_NAMES
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS
+from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
+from stereo_mocap.core.pipeline import StereoPipeline
+from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
+from stereo_mocap.core.sync import ns_to_seconds
+from stereo_mocap.ros import conversions
+from stereo_mocap.ros.bag_io import BagWriter
+from stereo_mocap.ros.graph import (
+    GRAPH_SETTLE_S,
+    REPO_ROOT,
+    GraphProcesses,
+    local_ros_environment,
+    stereo_graph,
+    use_graph_dds_profile,
+)
+
+CLIP = REPO_ROOT.parent / 'shared' / 'data' / 'real' / 'cmu_mocap_bvh' / '02_01_walk.bvh'
+MOTION_S = 1.5
+EPOCH_NS = 1_700_000_000_000_000_000
+BAG_RATE = float(os.environ.get('STEREO_MOCAP_PARITY_RATE', '0.3'))
+HINT_WAIT_S = float(os.environ.get('STEREO_MOCAP_PARITY_HINT_WAIT', '10.0'))
+STARTUP_TIMEOUT_S = 60.0
+MIN_AGREEMENT = 0.99
+POSITION_TOLERANCE_M = 1e-3
+#: The pipeline rounds what crosses a node boundary as the messages do (float32 pixels and
+#: metres; ``PipelineConfig.message_precision``), so the angles come out the same to the last
+#: bit unless something differs (measured: 0.0 rad). Without that rounding they differed by up
+#: to 9e-5 rad: float32 pixels move the fitted joints by micrometres. 1e-6 rad admits only
+#: rounding; a blob assigned differently moves an angle by 1e-3 rad or more.
+ANGLE_TOLERANCE_RAD = 1e-6
+_FRAME_IDS = {'left': 'left_camera_optical_frame', 'right': 'right_camera_optical_frame'}
+#: Joint of each DOF ('r_shoulder_x' -> r_shoulder).
+_DOF_JOINT = np.array([JOINT_INDEX[name.rsplit('_', 1)[0]] for name in DOF_NAMES])
+
+
+@dataclasses.dataclass
+class _Session:
+    bag: Path
+    stamps: list[int]
+    pipeline: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]   # points, states, angles
+    world_from_left: tuple[np.ndarray, np.ndarray]
+    person_versions: int
+
+
+@pytest.fixture(scope='module')
+def session(tmp_path_factory) -> _Session:
+    """The scene rendered once: its bag, and StereoPipeline's result on the same input."""
+    scene = SyntheticStereoScene(SceneConfig.realistic(str(CLIP), duration_s=MOTION_S))
+    fps = scene.config.fps
+    infos = stereo_camera_infos(scene.rig)
+    info_msgs = {side: conversions.camera_info_to_msg(info, EPOCH_NS, _FRAME_IDS[side])
+                 for side, info in zip(('left', 'right'), infos, strict=True)}
+    # The pipeline gets the rig the triangulator will get: from these camera_info messages.
+    rig = conversions.stereo_rig_from_camera_infos(info_msgs['left'], info_msgs['right'])
+    world_from_left = (scene.world_from_left, scene.left_position)
+    pipeline = StereoPipeline(rig, world_from_left)
+    bag = tmp_path_factory.mktemp('parity') / 'bag'
+    stamps, results, versions = [], {}, set()
+    with BagWriter(bag) as writer:
+        for side in ('left', 'right'):
+            writer.add_topic(f'/stereo/{side}/camera_info', CameraInfo)
+            writer.add_topic(f'/stereo/{side}/image_raw', Image)
+        for k in range(scene.num_frames):
+            stamp = EPOCH_NS + round(k * 1e9 / fps)
+            frame = scene.frame(k)
+            for side, pixels in (('left', frame.left_image), ('right', frame.right_image)):
+                info = conversions.camera_info_to_msg(infos[side == 'right'], stamp,
+                                                      _FRAME_IDS[side])
+                writer.write(f'/stereo/{side}/camera_info', info, stamp)
+                writer.write(f'/stereo/{side}/image_raw', conversions.array_to_image(
+                    pixels, 'mono8', stamp, _FRAME_IDS[side]), stamp)
+            out = pipeline.process(ns_to_seconds(stamp), frame.left_image, frame.right_image)
+            results[stamp] = (out.reconstruction.points_world, out.reconstruction.states,
+                              np.asarray(out.pose.dof_positions, dtype=float))
+            versions.add(pipeline.person.version)
+            stamps.append(stamp)
+    return _Session(bag, stamps, results, world_from_left, len(versions))
+
+
+class _Watcher:
+    """Joint states, points and persons by stamp, in a private rclpy context."""
+
+    def __init__(self, domain_id: int):
+        use_graph_dds_profile()
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = Node('parity_watcher', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.joint_states: dict[int, np.ndarray] = {}
+        self.points: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.persons: list = []
+        deep = QoSProfile(depth=300)
+        self.joint_sub = self.node.create_subscription(
+            JointState, '/skeleton/joint_states', self._on_joints, deep)
+        self.node.create_subscription(PointCloud2, '/skeleton/points', self._on_points, deep)
+        self.node.create_subscription(String, '/skeleton/person', self._on_person, QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+
+    def _on_joints(self, msg: JointState) -> None:
+        assert tuple(msg.name) == DOF_NAMES
+        self.joint_states[conversions.stamp_to_ns(msg.header.stamp)] = np.array(msg.position)
+
+    def _on_points(self, msg: PointCloud2) -> None:
+        cloud = conversions.cloud_to_joints(msg)
+        self.points[conversions.stamp_to_ns(msg.header.stamp)] = (cloud.points, cloud.states)
+
+    def _on_person(self, msg: String) -> None:
+        self.persons.append(conversions.person_from_msg(msg))
+
+    def spin_until(self, graphs, done, timeout_s: float, what: str) -> bool:
+        """Spin until ``done()`` (True) or ``timeout_s`` (False); fail if a node exits."""
+        deadline = time.monotonic() + timeout_s
+        while not done():
+            for graph in graphs:
+                if graph.exited():
+                    pytest.fail(f'{graph.exited()} exited while waiting for {what}:\n'
+                                + '\n'.join(graph.log(k)[-3000:] for k in graph.exited()))
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.05)
+        return True
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _graph_specs(session: _Session):
+    rotation, translation = session.world_from_left
+    overrides = {
+        'triangulator': {'world_from_left_rotation': [float(v) for v in rotation.ravel()],
+                         'world_from_left_translation': [float(v) for v in translation]},
+        'tracker_left': {'hint_wait_s': HINT_WAIT_S},
+        'tracker_right': {'hint_wait_s': HINT_WAIT_S},
+    }
+    specs = stereo_graph({'source': 'bag', 'bag_path': str(session.bag),
+                          'bag_rate': BAG_RATE, 'start_delay_s': GRAPH_SETTLE_S})
+    return [dataclasses.replace(spec, parameters={**spec.parameters,
+                                                  **overrides.get(spec.label, {})})
+            for spec in specs]
+
+
+def _run_graph(session: _Session, log_dir: Path) -> tuple[_Watcher, dict[str, str]]:
+    domain = random.randrange(100, 200)
+    env = local_ros_environment(log_dir, domain)
+    env['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'
+    specs = _graph_specs(session)
+    watcher = _Watcher(domain)
+    graph = GraphProcesses([s for s in specs if s.label != 'source'], log_dir, env)
+    source = GraphProcesses([s for s in specs if s.label == 'source'], log_dir, env)
+    codes = {}
+    try:
+        with graph:
+            # The source starts once this watcher's own subscription has matched the solver.
+            if not watcher.spin_until([graph], lambda: watcher.joint_sub.get_publisher_count(),
+                                      STARTUP_TIMEOUT_S, 'the solver to match the watcher'):
+                pytest.fail(f'the watcher saw no solver within {STARTUP_TIMEOUT_S:g} s')
+            with source:
+                started = time.monotonic()
+                replay_s = len(session.stamps) / 30.0 / BAG_RATE
+                if not watcher.spin_until([graph, source],
+                                          lambda: 'replay finished' in source.log('source'),
+                                          STARTUP_TIMEOUT_S + replay_s, 'the replay to end'):
+                    pytest.fail('the replay did not finish:\n' + '\n'.join(
+                        f'--- {spec.label}\n{graph.log(spec.label)[-2000:]}' for spec in specs
+                        if spec.label != 'source'))
+                watcher.spin_until([graph], lambda: len(watcher.joint_states) >= len(
+                    session.stamps), 20.0, 'the last joint states')
+                print(f'\ngraph: {len(watcher.joint_states)} joint states in '
+                      f'{time.monotonic() - started:.1f} s')
+                codes.update(source.stop())
+            codes.update(graph.stop())
+    finally:
+        watcher.close()
+    logs = {spec.label: (source if spec.label == 'source' else graph).log(spec.label)
+            for spec in specs}
+    assert all(code == 0 for code in codes.values()), (codes, {
+        label: logs[label][-2000:] for label, code in codes.items() if code != 0})
+    return watcher, logs
+
+
+def test_graph_and_pipeline_give_the_same_joint_states(session, tmp_path):
+    watcher, logs = _run_graph(session, tmp_path / 'logs')
+    frames = len(session.stamps)
+    agree = np.zeros((frames, NUM_JOINTS), dtype=bool)
+    worst_position, worst_angle = 0.0, 0.0
+    state_mismatches = identical = 0
+    for f, stamp in enumerate(session.stamps):
+        if stamp not in watcher.joint_states or stamp not in watcher.points:
+            continue
+        points, states, angles = session.pipeline[stamp]
+        graph_points, graph_states = watcher.points[stamp]
+        same_state = graph_states == states
+        state_mismatches += int(np.count_nonzero(~same_state))
+        both_nan = np.all(np.isnan(points), axis=1) & np.all(np.isnan(graph_points), axis=1)
+        distance = np.linalg.norm(graph_points - points, axis=1)
+        close = both_nan | (distance <= POSITION_TOLERANCE_M)
+        angle_error = np.abs(watcher.joint_states[stamp] - angles)
+        joint_angle_error = np.zeros(NUM_JOINTS)
+        np.maximum.at(joint_angle_error, _DOF_JOINT, angle_error)
+        agree[f] = same_state & close & (joint_angle_error <= ANGLE_TOLERANCE_RAD)
+        worst_position = max(worst_position, float(np.nanmax(np.where(both_nan, 0.0, distance))))
+        worst_angle = max(worst_angle, float(angle_error.max()))
+        identical += int(np.array_equal(watcher.joint_states[stamp], angles))
+    share = agree.mean()
+    waits = [line for label in ('tracker_left', 'tracker_right')
+             for line in logs[label].splitlines() if 'waited for their hint' in line]
+    print(f'parity: {agree.sum()} of {agree.size} joint-frames agree ({share:.2%}); '
+          f'{len(watcher.joint_states)} of {frames} frames delivered; {state_mismatches} '
+          f'state mismatches; largest position difference {worst_position * 1e3:.4f} mm, '
+          f'angle difference {worst_angle:.3g} rad ({identical} frames bit-identical); '
+          f'persons received '
+          f'{len(watcher.persons)}, versions in-process {session.person_versions}')
+    print('\n'.join(waits))
+    first_bad = np.flatnonzero(~agree.all(axis=1))
+    assert share >= MIN_AGREEMENT, (
+        f'only {share:.2%} of the joint-frames agree (frames differing from index '
+        f'{first_bad[:10].tolist()}); trackers: {waits}\n'
+        + logs['triangulator'][-3000:])

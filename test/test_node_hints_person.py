@@ -1,0 +1,208 @@
+"""The nodes' share of the one code path, in process: the tracker's hint gate, the person
+topic from the triangulator to the solver, the triangulator's model, and the parameters file.
+
+The nodes run on a private rclpy context (no other process); messages are handed to their
+callbacks, or travel inside the process through the executor the nodes spin in.
+"""
+
+import math
+import random
+import time
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CameraInfo
+
+from stereo_mocap.core.body.skeleton import NUM_JOINTS, Skeleton
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
+from stereo_mocap.core.geometry.stereo import StereoRig
+from stereo_mocap.core.states import TrackState
+from stereo_mocap.core.tracking.observation import MarkerHints
+from stereo_mocap.nodes.run import make_executor
+from stereo_mocap.ros import conversions
+from stereo_mocap.ros.graph import DEFAULT_PARAMS_FILE
+
+STAMP0 = 1_000_000_000
+STEP = 50_000_000
+
+
+@pytest.fixture
+def context():
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=100 + random.randrange(100))
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def _infos(stamp_ns: int = STAMP0) -> tuple[CameraInfo, CameraInfo]:
+    left, right = stereo_camera_infos(StereoRig.parallel(640, 480, 500.0, 0.3))
+    return (conversions.camera_info_to_msg(left, stamp_ns, 'left_optical'),
+            conversions.camera_info_to_msg(right, stamp_ns, 'right_optical'))
+
+
+def _spin(executor, done, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        if time.monotonic() > deadline:
+            return False
+        executor.spin_once(timeout_sec=0.02)
+    return True
+
+
+# ------------------------------------------------------------------------------ the tracker
+
+
+def test_tracker_node_waits_for_the_hint_of_the_previous_image(context):
+    from stereo_mocap.nodes.lk_tracker import LkTracker
+
+    node = LkTracker(context=context, namespace='/stereo/left',
+                     parameter_overrides=[Parameter('hint_wait_s', value=0.3)])
+    executor = make_executor(context)         # the nodes' own executor (timers in callbacks)
+    executor.add_node(node)
+    published: list[int] = []
+    node._pub.publish = lambda msg: published.append(conversions.stamp_to_ns(msg.header.stamp))
+    image = np.full((480, 640), 16, np.uint8)
+
+    def image_msg(k: int):
+        return conversions.array_to_image(image, 'mono8', STAMP0 + k * STEP, 'left_optical')
+
+    def hint_msg(k: int):
+        hints = MarkerHints(np.full((NUM_JOINTS, 2), 100.0),
+                            np.full(NUM_JOINTS, TrackState.PREDICTED, np.uint8))
+        return conversions.hints_to_cloud(hints, STAMP0 + k * STEP, 'left_optical')
+
+    try:
+        node._on_image(image_msg(0))
+        assert published == [STAMP0]                       # the first image: no hint to wait for
+        node._on_image(image_msg(1))
+        assert published == [STAMP0]                       # waits for image 0's hint ...
+        node._on_hint(hint_msg(0))
+        assert published == [STAMP0, STAMP0 + STEP]        # ... and goes with it
+        node._on_image(image_msg(2))
+        started = time.monotonic()
+        assert _spin(executor, lambda: len(published) == 3, 5.0)   # the timer releases it
+        assert time.monotonic() - started >= 0.25
+        assert node._gate.timeouts == 1 and node._gate.waits == 2
+        # A stamp that goes back starts a new sequence at once (tracker reset).
+        node._on_image(image_msg(0))
+        assert published[-1] == STAMP0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
+# ------------------------------------------------------------------------------ the person
+
+
+@pytest.mark.parametrize('model', ['skeleton', 'points'])
+def test_triangulator_publishes_the_person_and_the_solver_uses_it(context, model):
+    from stereo_mocap.nodes.skeleton_solver import SkeletonSolver
+    from stereo_mocap.nodes.triangulator import Triangulator
+
+    triangulator = Triangulator(context=context, parameter_overrides=[
+        Parameter('model', value=model), Parameter('skeleton.body_height_m', value=1.9),
+        Parameter('body_height_m', value=1.6)])
+    solver = SkeletonSolver(context=context,
+                            parameter_overrides=[Parameter('body_height_m', value=1.75)])
+    executor = make_executor(context)
+    executor.add_node(triangulator)
+    executor.add_node(solver)
+    try:
+        assert solver.person is None
+        for side, info in zip(('left', 'right'), _infos(), strict=True):
+            triangulator._on_camera_info(side, info)
+        # Latched and reliable: the solver gets the prior as soon as the rig is known.
+        assert _spin(executor, lambda: solver.person is not None, 10.0)
+        person = solver.person
+        assert person.model == model and person.version == 0 and not person.calibrated
+        height = 1.9 if model == 'skeleton' else 1.6
+        expected = Skeleton.from_height(height)
+        np.testing.assert_array_equal(person.skeleton.offsets, expected.offsets)
+        np.testing.assert_array_equal(solver._solver.skeleton.offsets, expected.offsets)
+    finally:
+        executor.shutdown()
+        triangulator.destroy_node()
+        solver.destroy_node()
+
+
+def test_triangulator_model_is_validated(context):
+    from stereo_mocap.nodes.triangulator import Triangulator
+
+    with pytest.raises(StereoMocapError, match="model must be one of skeleton, points, got "
+                                               "'mesh'"):
+        Triangulator(context=context, parameter_overrides=[Parameter('model', value='mesh')])
+    with pytest.raises(StereoMocapError, match='lost_min_joints'):
+        Triangulator(context=context, parameter_overrides=[
+            Parameter('skeleton.lost_min_joints', value=40)])
+    node = Triangulator(context=context, parameter_overrides=[
+        Parameter('skeleton.fit.iterations', value=3),
+        Parameter('skeleton.motion.max_speed', value=[2.0, 5.0])])
+    try:
+        assert node._skeleton_config.fit.iterations == 3
+        assert node._skeleton_config.motion.max_speed == (2.0, 5.0)
+        descriptor = node.describe_parameter('model')
+        assert 'skeleton | points' in descriptor.description and descriptor.read_only
+    finally:
+        node.destroy_node()
+
+
+# ------------------------------------------------------------------------------ parameters
+
+
+# The parameters file's deliberate departures from a node's defaults.
+_YAML_DEPARTURES = {'triangulator': {'sync_buffer_size'}}
+
+
+@pytest.mark.parametrize('node_name, module, cls', [
+    ('lk_tracker', 'lk_tracker', 'LkTracker'),
+    ('triangulator', 'triangulator', 'Triangulator'),
+    ('skeleton_solver', 'skeleton_solver', 'SkeletonSolver'),
+])
+def test_yaml_lists_every_parameter_with_the_nodes_default(context, node_name, module, cls):
+    import importlib
+
+    config = yaml.safe_load(DEFAULT_PARAMS_FILE.read_text())[f'/**/{node_name}'][
+        'ros__parameters']
+
+    def flat(tree: dict, prefix: str = '') -> dict:
+        out = {}
+        for key, value in tree.items():
+            if key == 'qos_overrides':
+                continue
+            if isinstance(value, dict):
+                out.update(flat(value, f'{prefix}{key}.'))
+            else:
+                out[prefix + key] = value
+        return out
+
+    listed = flat(config)
+    node = getattr(importlib.import_module(f'stereo_mocap.nodes.{module}'), cls)(
+        context=context)
+    try:
+        declared = {name: node.get_parameter(name).value for name in node._parameters
+                    if name not in ('use_sim_time', 'start_type_description_service')
+                    and not name.startswith('qos_overrides.')}
+    finally:
+        node.destroy_node()
+    missing = sorted(set(declared) - set(listed))
+    assert not missing, (f'config/stereo_mocap.yaml lacks {node_name} parameters {missing} '
+                         f'(defaults: {[declared[m] for m in missing]})')
+    assert not sorted(set(listed) - set(declared)), 'the yaml lists undeclared parameters'
+    departures = _YAML_DEPARTURES.get(node_name, set())
+    for name, default in declared.items():
+        if name in departures:
+            continue
+        value = listed[name]
+        if isinstance(default, float):
+            # The yaml must not silently override a default tuned in code (the graph would
+            # then differ from StereoPipeline, which runs on the code's defaults).
+            assert isinstance(value, float) and math.isclose(value, default, rel_tol=1e-12), (
+                name, value, default)
+        else:
+            assert type(value) is type(default) and value == default, (name, value, default)
