@@ -520,10 +520,10 @@ class SkeletonTracker:
     def _result(self, stamp_s, positions, states, residuals, data, assigned, hints,
                 warnings) -> ReconstructionResult:
         points_world = np.where((states == TrackState.LOST)[:, None], np.nan, positions)
+        used = np.isfinite(residuals)
         with np.errstate(invalid='ignore'):
-            reprojection = np.nanmean(np.where(np.isfinite(residuals), residuals, np.nan),
-                                      axis=0) if np.any(np.isfinite(residuals)) else \
-                np.full(NUM_JOINTS, np.nan)
+            reprojection = (np.where(used, residuals, 0.0).sum(axis=0)
+                            / np.where(used.any(axis=0), used.sum(axis=0), np.nan))
         epipolar = np.full(NUM_JOINTS, np.nan)
         both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
         if both.size:

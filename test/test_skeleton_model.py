@@ -1,0 +1,252 @@
+"""The skeleton tracker's parts: kinematics, fit, assignment, occlusion, hypotheses, person."""
+
+import numpy as np
+import pytest
+
+from stereo_mocap.core.body.capsules import hidden_by_body, segment_radii
+from stereo_mocap.core.body.joint_angles import DOF_INDEX, dofs_to_local_rotations
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
+from stereo_mocap.core.geometry.stereo import StereoRig
+from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
+from stereo_mocap.core.skeleton.assignment import (
+    AssignmentConfig,
+    assign_view,
+    symmetric_epipolar_distance,
+)
+from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
+from stereo_mocap.core.skeleton.hypotheses import LimbSwapMonitor, swap_labels
+from stereo_mocap.core.skeleton.kinematics import (
+    BodyKinematics,
+    rotation_from_vector,
+    rotation_vector,
+)
+from stereo_mocap.core.skeleton.motion import MotionModel, default_joint_limits
+from stereo_mocap.core.skeleton.person import PersonModel, trimmed_mean
+from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
+
+J = JOINT_INDEX
+SKELETON = Skeleton.from_height(1.75)
+RNG = np.random.default_rng(7)
+
+
+def _pose(scale=0.4, seed=0) -> BodyPose:
+    rng = np.random.default_rng(seed)
+    dofs = np.clip(rng.normal(0.0, scale, 21), default_joint_limits()[:, 0],
+                   default_joint_limits()[:, 1])
+    return BodyPose(np.array([0.1, -0.2, 0.95]), rotation_from_vector(rng.normal(0, 0.3, 3)),
+                    dofs)
+
+
+def _views() -> CameraViews:
+    """The synthetic rig 3 m in front of a person at the origin (left optical frame pose)."""
+    scene = SyntheticStereoScene(SceneConfig(duration_s=0.1))
+    return CameraViews.from_stereo(scene.rig, (scene.world_from_left, scene.left_position))
+
+
+def test_forward_kinematics_is_the_skeletons():
+    pose = _pose()
+    positions, frames = BodyKinematics(SKELETON).forward(pose.root_position, pose.root_rotation,
+                                                         pose.dofs)
+    local = dofs_to_local_rotations(pose.dofs)
+    local[0] = pose.root_rotation
+    expected, expected_frames = SKELETON.forward_kinematics(pose.root_position, local)
+    np.testing.assert_allclose(positions, expected, atol=1e-12)
+    np.testing.assert_allclose(frames, expected_frames, atol=1e-12)
+
+
+def test_jacobian_matches_finite_differences():
+    kinematics = BodyKinematics(SKELETON)
+    pose = _pose(seed=3)
+    positions, _, jac = kinematics.forward(pose.root_position, pose.root_rotation, pose.dofs,
+                                           jacobian=True)
+    eps = 1e-7
+    for k in range(27):
+        step = np.zeros(27)
+        step[k] = eps
+        moved = pose.moved(step)
+        shifted, _ = kinematics.forward(moved.root_position, moved.root_rotation, moved.dofs)
+        np.testing.assert_allclose((shifted - positions) / eps, jac[:, :, k], atol=2e-6)
+
+
+@pytest.mark.parametrize('angle', [0.0, 1e-8, 0.7, np.pi - 1e-7, np.pi])
+def test_rotation_vector_round_trip(angle):
+    axis = np.array([0.3, -0.5, 0.8])
+    axis /= np.linalg.norm(axis)
+    rotation = rotation_from_vector(axis * angle)
+    np.testing.assert_allclose(rotation_from_vector(rotation_vector(rotation)), rotation,
+                               atol=1e-6)
+
+
+def test_fit_recovers_a_pose_from_two_views_and_respects_the_limits():
+    kinematics = BodyKinematics(SKELETON)
+    views = _views()
+    truth = _pose(seed=5)
+    joints, _ = kinematics.forward(truth.root_position, truth.root_rotation, truth.dofs)
+    pixels, _ = views.project(joints)
+    measured = pixels + RNG.normal(0.0, 0.2, pixels.shape)
+    weights = np.ones((2, NUM_JOINTS))
+    weights[1, J['r_wrist']] = 0.0        # a wrist seen by the left camera only
+    start = BodyPose(truth.root_position + [0.03, -0.02, 0.02],
+                     rotation_from_vector([0.05, 0.0, -0.05]) @ truth.root_rotation,
+                     truth.dofs + RNG.normal(0.0, 0.08, 21))
+    limits = default_joint_limits()
+    sigma = MotionModel().prior_sigma(1.0 / 30.0)
+    fit = fit_pose(kinematics, views, measured, weights, start, start, sigma, limits,
+                   FitConfig())
+    error_mm = 1000.0 * np.linalg.norm(fit.positions - joints, axis=1)
+    # 0.2 px of noise is ~12 mm of depth per joint at 3 m: the body fit averages it down.
+    assert np.median(error_mm) < 6.0 and error_mm.max() < 40.0
+    assert np.all(fit.pose.dofs >= limits[:, 0] - 1e-12)
+    assert np.all(fit.pose.dofs <= limits[:, 1] + 1e-12)
+    assert np.isnan(fit.residuals_px[1, J['r_wrist']])
+    assert np.nanmax(fit.residuals_px) < 1.5
+
+
+def test_fit_shrugs_off_a_wrong_marker():
+    kinematics = BodyKinematics(SKELETON)
+    views = _views()
+    truth = _pose(seed=9)
+    joints, _ = kinematics.forward(truth.root_position, truth.root_rotation, truth.dofs)
+    pixels, _ = views.project(joints)
+    measured = pixels.copy()
+    measured[0, J['l_wrist']] += [25.0, -15.0]    # another blob, in one view
+    fit = fit_pose(kinematics, views, measured, np.ones((2, NUM_JOINTS)), truth, truth,
+                   MotionModel().prior_sigma(1.0 / 30.0), default_joint_limits(), FitConfig())
+    error_mm = 1000.0 * np.linalg.norm(fit.positions - joints, axis=1)
+    assert error_mm.max() < 20.0
+    assert fit.residuals_px[0, J['l_wrist']] > 15.0     # left as an outlier, not absorbed
+
+
+def test_assignment_takes_near_blobs_and_leaves_hidden_joints_empty():
+    config = AssignmentConfig()
+    predicted = np.full((NUM_JOINTS, 2), np.nan)
+    predicted[0] = [100.0, 100.0]
+    predicted[1] = [200.0, 100.0]
+    predicted[2] = [300.0, 100.0]
+    candidates = np.array([[103.0, 100.0], [240.0, 100.0], [301.0, 102.0]])
+    gates = np.full(NUM_JOINTS, 10.0)
+    usable = np.ones(NUM_JOINTS, dtype=bool)
+    none = np.full(3, -1)
+    visible = np.zeros(NUM_JOINTS, dtype=bool)
+    result = assign_view(predicted, gates, candidates, none, usable, visible, config)
+    assert result.candidate[0] == 0 and result.candidate[2] == 2
+    assert result.candidate[1] == -1                  # 40 px away: outside its gate
+    # The blob LK followed as joint 1 is accepted well outside the gate.
+    lk = np.array([-1, 1, -1])
+    result = assign_view(predicted, gates, candidates, lk, usable, visible, config)
+    assert result.candidate[1] == 1
+    # A joint predicted hidden by the body does not take a blob half a gate away.
+    occluded = visible.copy()
+    occluded[0] = True
+    candidates[0] = [105.0, 100.0]
+    result = assign_view(predicted, gates, candidates, none, usable, occluded, config)
+    assert result.candidate[0] == -1
+
+
+def test_symmetric_epipolar_distance_on_a_parallel_rig():
+    rig = StereoRig.parallel(640, 480, 500.0, 0.3)
+    left = np.array([[300.0, 200.0], [300.0, 200.0]])
+    right = np.array([[250.0, 200.0], [250.0, 203.0]])
+    np.testing.assert_allclose(symmetric_epipolar_distance(rig.fundamental_matrix, left, right),
+                               [0.0, 3.0], atol=1e-9)
+
+
+def _standing_points(skeleton: Skeleton = SKELETON) -> np.ndarray:
+    pose = BodyPose(np.array([0.0, 0.0, skeleton.pelvis_height]), np.eye(3), np.zeros(21))
+    dofs = pose.dofs.copy()
+    dofs[DOF_INDEX['r_shoulder_x']] = 1.2       # arms down-ish, elbows bent
+    dofs[DOF_INDEX['l_shoulder_x']] = -1.2
+    dofs[DOF_INDEX['r_elbow_z']] = 0.9
+    dofs[DOF_INDEX['l_elbow_z']] = -0.9
+    dofs[DOF_INDEX['r_knee_y']] = 0.4
+    positions, _ = BodyKinematics(skeleton).forward(pose.root_position, np.eye(3), dofs)
+    return positions
+
+
+def test_swapped_legs_are_detected_over_frames_and_correct_labels_are_kept():
+    points = _standing_points()
+    swapped = points.copy()
+    swapped[[J['r_knee'], J['r_ankle'], J['l_knee'], J['l_ankle']]] = points[
+        [J['l_knee'], J['l_ankle'], J['r_knee'], J['r_ankle']]]
+    monitor = LimbSwapMonitor()
+    lengths = SKELETON.bone_lengths
+    for _ in range(30):
+        noisy = points + RNG.normal(0.0, 0.005, points.shape)
+        assert monitor.update(noisy, noisy, lengths) == []
+    decided, frames_needed = [], 0
+    while not decided and frames_needed < 10:
+        noisy = swapped + RNG.normal(0.0, 0.005, points.shape)
+        decided = monitor.update(noisy, noisy, lengths)
+        frames_needed += 1
+    assert decided == ['legs'] and 2 <= frames_needed <= 7
+    assigned = np.arange(32).reshape(2, 16)
+    swap_labels(assigned, 'legs')
+    assert assigned[0, J['r_knee']] == J['l_knee'] and assigned[1, J['l_ankle']] == 16 + J[
+        'r_ankle']
+
+
+def test_reacquire_unfolds_an_arm_with_elbow_and_wrist_exchanged():
+    points = _standing_points()
+    elbow, wrist = J['r_elbow'], J['r_wrist']
+    labelled = BlobPoints(points[[wrist, elbow]], np.array([10, 11]), np.array([20, 21]))
+    current = {elbow: 0, wrist: 1}        # the elbow holds the wrist's marker and vice versa
+    free = BlobPoints(np.zeros((0, 3)), np.zeros(0, int), np.zeros(0, int))
+    changes = reacquire_limbs(points, current, labelled, free, SKELETON.bone_lengths,
+                              ReacquireConfig())
+    assert changes == {elbow: 1, wrist: 0}
+
+
+def test_reacquire_takes_free_points_at_the_bone_lengths():
+    points = _standing_points()
+    knee, ankle = J['l_knee'], J['l_ankle']
+    decoy = points[J['r_ankle']] + [0.3, 0.0, 0.0]
+    free = BlobPoints(np.array([decoy, points[ankle], points[knee]]), np.array([5, 6, 7]),
+                      np.array([8, 9, 10]))
+    # The other limbs have their two-view markers; the left leg has lost both.
+    others = [J[n] for n in ('r_elbow', 'r_wrist', 'l_elbow', 'l_wrist', 'r_knee', 'r_ankle')]
+    labelled = BlobPoints(points[others], np.arange(len(others)), np.arange(len(others)))
+    current = {joint: row for row, joint in enumerate(others)}
+    predicted = points.copy()
+    predicted[[knee, ankle]] += [0.0, 0.1, 0.1]    # the leg's prediction 14 cm off
+    changes = reacquire_limbs(predicted, current, labelled, free, SKELETON.bone_lengths,
+                              ReacquireConfig())
+    offset = len(others)
+    assert changes == {knee: offset + 2, ankle: offset + 1}
+
+
+def test_person_model_trimmed_calibration_is_held():
+    assert trimmed_mean(np.array([[1.0], [1.1], [0.9], [10.0], [1.0]]), 0.2)[0] == \
+        pytest.approx(1.0333, abs=1e-3)
+    true = Skeleton.from_height(1.6)
+    person = PersonModel(SKELETON)
+    points = _standing_points(true)
+    _, frames = BodyKinematics(true).forward(points[0], np.eye(3), np.zeros(21))
+    measured = np.ones(NUM_JOINTS, dtype=bool)
+    for frame in range(person.config.frames):
+        noisy = points + RNG.normal(0.0, 0.003, points.shape)
+        if frame == 3:
+            noisy[J['l_knee']] += 0.3                  # one mislabelled frame
+        person.add_frame(noisy, measured, frames)
+    assert person.calibrated
+    np.testing.assert_allclose(person.skeleton.bone_lengths, true.bone_lengths, atol=0.006)
+    held = person.skeleton
+    person.add_frame(points * 2.0, measured, frames)
+    assert person.skeleton is held
+
+
+def test_capsules_predict_the_renderers_occlusion():
+    scene = SyntheticStereoScene(SceneConfig(motion='turn', duration_s=6.0))
+    radii = segment_radii(scene.skeleton)
+    centre = scene.left_position
+    predicted_hidden = truly_hidden = both = false_alarm = 0
+    for index in range(0, scene.num_frames, 6):
+        frame = scene.frame(index)
+        hidden = hidden_by_body(centre, frame.truth.joints_world, radii)
+        truth = frame.truth.visible_fraction_left < 0.5
+        predicted_hidden += hidden.sum()
+        truly_hidden += truth.sum()
+        both += (hidden & truth).sum()
+        false_alarm += (hidden & (frame.truth.visible_fraction_left > 0.99)).sum()
+    assert truly_hidden > 20
+    assert both >= 0.6 * truly_hidden
+    assert false_alarm <= 0.05 * predicted_hidden

@@ -1,0 +1,84 @@
+"""The skeleton tracker on realistic scenes, beside the single-frame oracle."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stereo_mocap.core.body.skeleton import Skeleton
+from stereo_mocap.core.evaluation import render_frames, run_scene, score
+from stereo_mocap.core.oracle import oracle_points, run_oracle
+from stereo_mocap.core.pipeline import PipelineConfig
+from stereo_mocap.core.scene.renderer import RenderOptions
+from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
+from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
+from stereo_mocap.core.skeleton.tracker import SkeletonTracker
+from stereo_mocap.core.states import TrackState
+from stereo_mocap.core.tracking.detection import detect_markers
+from stereo_mocap.core.tracking.lk_tracker import MarkerTracker
+
+CMU_DIR = Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'real' / 'cmu_mocap_bvh'
+CLIPS = ('02_01_walk', 'run_excerpt_npybvh_example', '01_01_forward_jumps_turn_around',
+         '131_01_start_walk_stop_mj_style')
+
+
+@pytest.mark.parametrize('clip', CLIPS)
+def test_the_a_pose_is_labelled_wherever_the_oracle_sees_a_marker(clip):
+    scene = SyntheticStereoScene(SceneConfig.realistic(CMU_DIR / f'{clip}.bvh', 0.1))
+    frame = scene.frame(0)
+    left, right = (detect_markers(image).centres
+                   for image in (frame.left_image, frame.right_image))
+    start = initialise(scene.rig, (scene.world_from_left, scene.left_position), left, right,
+                       Skeleton.from_height(1.75), True, InitialiseConfig())
+    assert start.ok, start.problems
+    seen = np.all(np.isfinite(oracle_points(scene, frame)), axis=1)
+    labelled = np.all(np.isfinite(start.points), axis=1)
+    assert np.all(labelled[seen]), f'seen in both views but not labelled: {~labelled & seen}'
+    error_mm = 1000.0 * np.linalg.norm(start.points[seen] - frame.truth.joints_world[seen],
+                                       axis=1)
+    assert error_mm.max() < 30.0                       # right labels, not just any blob
+
+
+def test_realistic_session_tracks_near_the_oracle():
+    scene = SyntheticStereoScene(SceneConfig.realistic(
+        CMU_DIR / '131_01_start_walk_stop_mj_style.bvh', duration_s=2.0))
+    frames = render_frames(scene)
+    run = run_scene(scene, PipelineConfig(model='skeleton'), frames)
+    scores = score(run)
+    oracle = np.stack([oracle_points(scene, frame) for frame in frames])
+    truth = np.stack([frame.truth.joints_world for frame in frames])
+    seen = np.all(np.isfinite(oracle), axis=2)
+    oracle_error = 1000.0 * np.linalg.norm(oracle - truth, axis=2)[seen]
+    oracle_coverage = 100.0 * np.mean(seen)
+    assert scores.coverage_pct >= oracle_coverage
+    assert scores.swaps == 0 and scores.longest_all_lost_frames == 0
+    assert scores.mpjpe_tracked_mm <= 1.5 * np.mean(oracle_error)
+    assert scores.mpjpe_mean_mm <= 4.0 * np.mean(oracle_error)
+
+
+def test_turn_beats_the_per_joint_reconstruction():
+    scene = SyntheticStereoScene(SceneConfig(motion='turn', duration_s=6.0,
+                                             render=RenderOptions(noise_sigma=5.0,
+                                                                  blur_sigma_px=1.0)))
+    frames = render_frames(scene)
+    skeleton = score(run_scene(scene, PipelineConfig(model='skeleton'), frames))
+    points = score(run_scene(scene, PipelineConfig(model='points'), frames))
+    assert skeleton.swaps == 0
+    assert skeleton.mpjpe_mean_mm < 0.6 * points.mpjpe_mean_mm
+    assert skeleton.coverage_pct >= score(run_oracle(scene, frames)).coverage_pct
+
+
+def test_a_stamp_going_back_resets_with_a_warning():
+    scene = SyntheticStereoScene(SceneConfig(duration_s=0.2))
+    tracker = SkeletonTracker(scene.rig, (scene.world_from_left, scene.left_position))
+    trackers = (MarkerTracker(), MarkerTracker())
+    hints = (None, None)
+    for frame in render_frames(scene):
+        left = trackers[0].update(frame.left_image, hints[0])
+        right = trackers[1].update(frame.right_image, hints[1])
+        result = tracker.update(frame.truth.stamp_s, left, right)
+        hints = (result.hints_left, result.hints_right)
+    assert tracker.initialised and not result.warnings
+    assert np.count_nonzero(result.states == TrackState.TRACKED) == 16
+    result = tracker.update(0.0, left, right)
+    assert any('not after the previous' in w for w in result.warnings)
