@@ -277,9 +277,9 @@ class SkeletonTracker:
             # A re-acquired limb may be far from its prediction: let the markers move it.
             sigma = sigma.copy()
             sigma[6:][np.any(_DOF_MOVES_LIMB_JOINT[:, changed], axis=1)] *= 5.0
-        seed = self._triangulated_seed(data, assigned, predicted, positions)
-        return self._fit_and_publish(stamp_s, dt, data, assigned, predicted, predicted, sigma,
-                                     warnings, seed=seed)
+        return self._fit_and_publish(
+            stamp_s, dt, data, assigned, predicted, predicted, sigma, warnings,
+            seed=lambda: self._triangulated_seed(data, assigned, predicted, positions))
 
     def _reacquire(self, data, assigned, root_points) -> list[int]:
         """Re-label limbs from blobs no joint took (``reacquire``); returns changed joints.
@@ -383,8 +383,7 @@ class SkeletonTracker:
         return self._fundamental
 
     def _fit_and_publish(self, stamp_s, dt, data, assigned, start, prior, sigma, warnings,
-                         first: bool = False, seed: BodyPose | None = None
-                         ) -> ReconstructionResult:
+                         first: bool = False, seed=None) -> ReconstructionResult:
         config = self.config
         measured = np.full((2, NUM_JOINTS, 2), np.nan)
         for v in range(2):
@@ -394,9 +393,12 @@ class SkeletonTracker:
         limits = self.motion.limits
         fit = fit_pose(self._kinematics, self.views, measured, weights, start, prior, sigma,
                        limits, config.fit)
-        if seed is not None and not (np.nanmax(fit.residuals_px, initial=0.0)
-                                     <= config.seed_below_px):
-            other = fit_pose(self._kinematics, self.views, measured, weights, seed, prior,
+        # The second start (``seed``: a function, it costs a joint-angle solve) only when
+        # the fit from the prediction left a marker off its joint.
+        second = (seed() if seed is not None
+                  and np.nanmax(fit.residuals_px, initial=0.0) > config.seed_below_px else None)
+        if second is not None:
+            other = fit_pose(self._kinematics, self.views, measured, weights, second, prior,
                              sigma, limits, config.fit)
             if other.cost < fit.cost:
                 fit = other
