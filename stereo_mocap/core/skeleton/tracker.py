@@ -82,7 +82,9 @@ class SkeletonTrackerConfig:
         max_residual_px: a marker farther than this from its fitted joint is an outlier.
         seed_below_px: the fit from the triangulated seed is tried only when the fit from
             the prediction leaves a marker farther than this from its joint, pixels.
-        predicted_timeout_s: a joint hidden in both views longer than this is LOST.
+        predicted_timeout_s: a joint the body hides in both views is LOST after this long.
+        unexplained_timeout_s: a joint unseen in both views that the body does not hide
+            (the model lost its marker) is LOST after this long.
         lost_min_joints: tracking is lost when fewer joints than this have a marker ...
         lost_after_frames: ... for this many consecutive frames (then re-initialise).
         start_prior_factor: the prior's sigmas are this much wider on the first frame.
@@ -99,6 +101,7 @@ class SkeletonTrackerConfig:
     max_residual_px: float = 8.0
     seed_below_px: float = 1.0
     predicted_timeout_s: float = 1.0
+    unexplained_timeout_s: float = 0.07
     lost_min_joints: int = 5
     lost_after_frames: int = 8
     start_prior_factor: float = 4.0
@@ -165,6 +168,7 @@ class SkeletonTracker:
         self._last_stamp: float | None = None
         self._last_seen = np.full((2, NUM_JOINTS), -np.inf)   # per view, stamp
         self._last_fitted_stamp = -np.inf
+        self._behind_body = np.zeros(NUM_JOINTS, dtype=bool)   # in both views, this frame
         self._last_any = np.full(NUM_JOINTS, -np.inf)
         self._weak_frames = 0
 
@@ -258,14 +262,16 @@ class SkeletonTracker:
         pixels, depth = self.views.project(positions)
         assigned = np.full((2, NUM_JOINTS), -1, dtype=np.intp)
         costs = np.full((2, NUM_JOINTS), np.inf)
+        self._behind_body = np.ones(NUM_JOINTS, dtype=bool)
         for v in range(2):
             motion = np.linalg.norm(pixels[v] - self._fitted_pixels[v], axis=1)
             gates = gate_radii(motion, stamp_s - self._last_seen[v], config.assignment)
             usable = depth[v] > config.fit.min_depth_m
             # Predicted occlusion only keeps a joint that is already hidden in this view
             # from taking a blob; one seen in the last frame is not dropped on a prediction.
-            occluded = (hidden_by_body(self._camera_centres[v], positions, self._radii)
-                        & (self._last_seen[v] < self._last_fitted_stamp))
+            behind = hidden_by_body(self._camera_centres[v], positions, self._radii)
+            self._behind_body &= behind
+            occluded = behind & (self._last_seen[v] < self._last_fitted_stamp)
             result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint, usable,
                                  occluded, config.assignment)
             assigned[v], costs[v] = result.candidate, result.cost
@@ -416,9 +422,16 @@ class SkeletonTracker:
 
         # TRACKED: measured, i.e. triangulated from both views. A joint seen in one view is
         # placed on its ray at the model's depth: an estimate, PREDICTED like a hidden one.
+        # A joint hidden in both views is PREDICTED while the body explains it (its capsules
+        # lie across both lines of sight) for up to predicted_timeout_s; a joint whose
+        # marker the model simply failed to find is PREDICTED only briefly: measured on the
+        # CMU sessions such predictions were 6-14 cm off from their first frame, so LOST is
+        # the honest state for them.
         states = np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8)
         hidden_for = stamp_s - self._last_any
-        states[any_view | (hidden_for <= config.predicted_timeout_s)] = TrackState.PREDICTED
+        timeout = np.where(self._behind_body, config.predicted_timeout_s,
+                           config.unexplained_timeout_s)
+        states[any_view | (hidden_for <= timeout)] = TrackState.PREDICTED
         states[np.all(seen, axis=0)] = TrackState.TRACKED
 
         # Velocity from the fitted poses; parameters no marker moved decay.
