@@ -1,11 +1,12 @@
 """The trackers' hints for the next image: the model's projections, and label corrections.
 
-Every joint the model can place gets a PREDICTED hint at its projection in the next frame
-(the constant-velocity prediction of the fitted pose): a tracker that lost the marker searches
-there. A TRACKED hint (a label) is sent only where the tracker's own labels disagree with the
-model's assignment: the blob the model gave the joint (moved by the predicted image motion),
-or, when the model rejected the blob the tracker follows, the joint's prediction, so the
-tracker drops the wrong track. Where the two agree no label is sent and LK keeps tracking.
+Every joint the model can place gets a PREDICTED hint at its projection, with the image
+velocity of the constant-velocity prediction of the fitted pose: a tracker that lost the
+marker searches where that puts it in its image. A TRACKED hint (a label) is sent only where
+the tracker's own labels disagree with the model's assignment: the blob the model gave the
+joint (carried by the same velocity), or, when the model rejected the blob the tracker
+follows, the joint's prediction, so the tracker drops the wrong track. Where the two agree
+no label is sent and LK keeps tracking.
 """
 
 import numpy as np
@@ -15,20 +16,28 @@ from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints
 
 
-def view_hints(next_pixels: np.ndarray, fitted_pixels: np.ndarray, candidates: np.ndarray,
-               assigned: np.ndarray, lk_joint: np.ndarray, lk_tracked: np.ndarray
-               ) -> MarkerHints:
-    """Hints for one view's tracker.
+def view_hints(stamp_s: float, dt_s: float, next_pixels: np.ndarray,
+               fitted_pixels: np.ndarray, candidates: np.ndarray, assigned: np.ndarray,
+               lk_joint: np.ndarray, lk_tracked: np.ndarray) -> MarkerHints:
+    """Hints for one view's tracker, stamped with this pair and carrying image velocities.
+
+    A hint's position is where the joint is at ``stamp_s`` (the fitted joint, or the blob
+    the model gave it) and its velocity the model's image motion to the next frame, so the
+    tracker carries it to its own image's stamp: the next frame's prediction when it comes
+    on time, further along when the hint is late.
 
     Args:
-        next_pixels: (16, 2) the joints' predicted raw pixels in the next image (NaN: none).
+        stamp_s: the pair's capture stamp, seconds.
+        dt_s: the frame interval the prediction spans, seconds (> 0).
+        next_pixels: (16, 2) the joints' predicted raw pixels ``dt_s`` later (NaN: none).
         fitted_pixels: (16, 2) the joints' fitted raw pixels in this image.
         candidates: (M, 2) this image's blobs, raw pixels.
         assigned: (16,) the candidate the model assigned each joint, -1 for none.
         lk_joint: (M,) the joint the tracker followed onto each candidate, -1 for none.
         lk_tracked: (16,) bool, joints the tracker reported TRACKED in this image.
     """
-    positions = np.array(next_pixels, dtype=np.float64)
+    velocities = np.nan_to_num((next_pixels - fitted_pixels) / dt_s)
+    positions = np.array(fitted_pixels, dtype=np.float64)
     states = np.where(np.all(np.isfinite(positions), axis=1), TrackState.PREDICTED,
                       TrackState.LOST).astype(np.uint8)
     for j in range(NUM_JOINTS):
@@ -36,11 +45,8 @@ def view_hints(next_pixels: np.ndarray, fitted_pixels: np.ndarray, candidates: n
         if c >= 0:
             if lk_joint[c] == j:
                 continue              # the tracker already follows this blob as j
-            motion = next_pixels[j] - fitted_pixels[j]
-            if not np.all(np.isfinite(motion)):
-                motion = np.zeros(2)
-            positions[j] = candidates[c] + motion
+            positions[j] = candidates[c]
             states[j] = TrackState.TRACKED
         elif lk_tracked[j] and np.all(np.isfinite(positions[j])):
             states[j] = TrackState.TRACKED   # drop the rejected track: re-find j here
-    return MarkerHints(positions, states)
+    return MarkerHints(positions, states, stamp_s, velocities)

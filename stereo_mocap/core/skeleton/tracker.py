@@ -448,7 +448,7 @@ class SkeletonTracker:
         if lost:
             warnings.append(f'only {count} joints had a marker for {self._weak_frames} '
                             f'frames: tracking lost, re-initialising from the blobs')
-        hints = self._hints(dt, data, assigned, fit.pixels)
+        hints = self._hints(stamp_s, dt, data, assigned, fit.pixels)
         result = self._result(stamp_s, self._measured_positions(fit, data, assigned), states,
                               fit.residuals_px, data, assigned, hints, warnings)
         if lost:
@@ -520,14 +520,15 @@ class SkeletonTracker:
             self._radii = segment_radii(self.person.skeleton)
             self._kinematics_version = self.person.version
 
-    def _hints(self, dt, data, assigned, fitted_pixels) -> tuple[MarkerHints, MarkerHints]:
+    def _hints(self, stamp_s, dt, data, assigned, fitted_pixels
+               ) -> tuple[MarkerHints, MarkerHints]:
         upcoming = self.motion.predict(self.pose, dt)
         positions, _ = self._kinematics.forward(upcoming.root_position,
                                                 upcoming.root_rotation, upcoming.dofs)
         next_ideal, _ = self.views.project(positions)
         out = []
         for v in range(2):
-            out.append(view_hints(self.views.raw_pixels(v, next_ideal[v]),
+            out.append(view_hints(stamp_s, dt, self.views.raw_pixels(v, next_ideal[v]),
                                   self.views.raw_pixels(v, fitted_pixels[v]), data[v].raw,
                                   assigned[v], data[v].lk_joint, data[v].lk_tracked))
         return out[0], out[1]
