@@ -95,60 +95,64 @@
     # rig_pose_in_world(3.0, 1.1, 0.3). Rotation row-major; translation in metres.
     world_from_left_rotation: [0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0]
     world_from_left_translation: [3.0, -0.15, 1.1]
-    # -- model skeleton: SkeletonTrackerConfig and its parts (core/skeleton/*.py docstrings).
-    # These are the code's defaults; test_node_parameters checks they stay equal.
-    skeleton:
-      fit:                       # the robust image-space fit
-        pixel_sigma_px: 1.0
-        robust_scale_px: 4.0
-        iterations: 6
-        tolerance: 0.01
-        damping: 0.001
-        min_depth_m: 0.2
-      motion:                    # constant-velocity prediction and the pose prior
-        velocity_smoothing: 0.7
-        hidden_velocity_decay: 0.6
-        position_sigma_m: 0.15
-        rotation_sigma_rad: 0.5
-        angle_sigma_rad: 1.0
-        nominal_dt_s: 0.03333333333333333
-        max_speed: [6.0, 25.0]   # root m/s, angles rad/s
-      assignment:                # gating and assignment with an "occluded" option, pixels
-        min_gate_px: 10.0
-        max_gate_px: 60.0
-        speed_gate_factor: 0.5
-        unseen_gate_px_per_s: 60.0
-        lk_cost_factor: 0.2
-        lk_gate_px: 80.0
-        null_cost: 1.0
-        occluded_null_cost: 0.05
-        epipolar_tolerance_px: 3.0
-      initialise:                # labelling of the start pose
-        epipolar_tolerance_px: 2.0
-        max_reprojection_px: 2.0
-        body_depth_m: 0.8
-        min_depth_m: 0.5
-        max_depth_m: 15.0
-        min_pairs: 10
-      person:                    # the person model's start-pose calibration
-        frames: 20
-        trim: 0.2
-        max_relative_change: 0.4
-      reacquire:
-        bone_tolerance: 0.1
-        max_root_distance_m: 1.2
-        prediction_scale_m: 0.3
-      hypotheses:                # left/right swap evidence
-        sigma_m: 0.02
-        decay: 0.8
-        threshold: 8.0
-      body_height_m: 1.75        # prior body height before labelling measures the person, m
-      max_residual_px: 8.0
-      predicted_timeout_s: 1.0
-      lost_min_joints: 5
-      lost_after_frames: 8
-      start_prior_factor: 4.0
-      seed_below_px: 1.0
+    # -- model skeleton: every SkeletonTrackerConfig field is a parameter skeleton.<field>, and
+    # every field of its parts skeleton.<part>.<field> (meanings: core/skeleton/*.py
+    # docstrings, or the node's parameter descriptions). None is set here, so the graph runs
+    # the code's defaults, as StereoPipeline does; they are listed below for reference (as
+    # of this file's last edit). Uncomment a line (with its parents) to override one.
+    # skeleton:
+    #   fit:                      # the robust image-space fit
+    #     pixel_sigma_px: 1.0
+    #     robust_scale_px: 4.0
+    #     iterations: 10
+    #     tolerance: 0.001
+    #     damping: 0.001
+    #     min_depth_m: 0.2
+    #   motion:                   # constant-velocity prediction and the pose prior
+    #     velocity_smoothing: 0.7
+    #     hidden_velocity_decay: 0.6
+    #     position_sigma_m: 0.15
+    #     rotation_sigma_rad: 0.5
+    #     angle_sigma_rad: 1.0
+    #     nominal_dt_s: 0.03333333333333333
+    #     max_speed: [6.0, 25.0]
+    #   assignment:               # gating and assignment with an "occluded" option, pixels
+    #     min_gate_px: 10.0
+    #     max_gate_px: 60.0
+    #     speed_gate_factor: 0.5
+    #     unseen_gate_px_per_s: 60.0
+    #     lk_cost_factor: 0.2
+    #     lk_gate_px: 80.0
+    #     null_cost: 1.0
+    #     occluded_null_cost: 0.05
+    #     epipolar_tolerance_px: 3.0
+    #   initialise:               # labelling of the start pose
+    #     epipolar_tolerance_px: 2.0
+    #     max_reprojection_px: 2.0
+    #     body_depth_m: 0.8
+    #     min_depth_m: 0.5
+    #     max_depth_m: 15.0
+    #     min_pairs: 10
+    #   person:                   # the person model's start-pose calibration
+    #     frames: 20
+    #     trim: 0.2
+    #     max_relative_change: 0.4
+    #   reacquire:                # re-acquisition of limbs from free blobs
+    #     bone_tolerance: 0.1
+    #     max_root_distance_m: 1.2
+    #     prediction_scale_m: 0.3
+    #   hypotheses:               # left/right swap evidence
+    #     sigma_m: 0.02
+    #     decay: 0.8
+    #     threshold: 8.0
+    #   body_height_m: 1.75
+    #   max_residual_px: 8.0
+    #   seed_below_px: 1.0
+    #   predicted_timeout_s: 1.0
+    #   unexplained_timeout_s: 0.07
+    #   lost_min_joints: 5
+    #   lost_after_frames: 8
+    #   start_prior_factor: 4.0
     # -- model points: ReconstructionConfig (core/reconstruction.py); body_height_m also
     # gives the solver's skeleton until the points model has measured the bone lengths.
     epipolar_tolerance_px: 2.0

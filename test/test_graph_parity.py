@@ -14,14 +14,15 @@ angles of ``/skeleton/joint_states`` within ``ANGLE_TOLERANCE_RAD``, in at least
 joint-frames (a frame the graph did not deliver counts as 16 disagreeing joint-frames).
 
 The pairs are stamped 30 fps apart and replayed at ``BAG_RATE`` (0.3) of that speed, so that
-this shared 2-core machine stays unsaturated: the skeleton tracker alone takes 45-48 ms of
-CPU a frame here (in the triangulator, under the other sessions' load), more than a 30 fps
-frame interval, and the five processes together about 80 ms. ``hint_wait_s`` is raised (10 s)
+this shared 2-core machine stays unsaturated: the triangulator (the skeleton tracker) took
+20-48 ms of CPU a frame here, under the other sessions' load, and the five processes together
+50-80 ms, more than a 30 fps frame interval on two cores. ``hint_wait_s`` is raised (10 s)
 for the same reason: a wait that ends before the triangulator answers is a timing effect, not
 what this test is about, and the trackers log every image that went on without its hint (the
 failure message quotes them). ``STEREO_MOCAP_PARITY_RATE`` and
 ``STEREO_MOCAP_PARITY_HINT_WAIT`` override the two, e.g. 1.0 and 0.05 for the graph's
-defaults at full speed (measured here: 86-100 % agreement, the graph saturated).
+defaults at full speed (measured here, the graph saturated: 86-95 % before the skeleton
+tracker's hints carried velocities, 100 % in two runs since).
 
 Own ``ROS_DOMAIN_ID``, DDS on localhost, ROS logs in ``tmp_path``, bounded waits; every
 process is stopped (SIGINT, then kill).

@@ -159,6 +159,30 @@ def test_triangulator_model_is_validated(context):
 _YAML_DEPARTURES = {'triangulator': {'sync_buffer_size'}}
 
 
+def _flat(tree: dict, prefix: str = '') -> dict:
+    out = {}
+    for key, value in tree.items():
+        if key == 'qos_overrides':
+            continue
+        if isinstance(value, dict):
+            out.update(_flat(value, f'{prefix}{key}.'))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _commented_skeleton_block(text: str) -> dict:
+    """The triangulator's ``# skeleton:`` block of the parameters file, uncommented."""
+    lines = text.splitlines()
+    start = lines.index('    # skeleton:')
+    block = []
+    for line in lines[start:]:
+        if not line.startswith('    # ') or (block and not line.startswith('    #  ')):
+            break
+        block.append(line[len('    # '):])
+    return _flat(yaml.safe_load('\n'.join(block)))
+
+
 @pytest.mark.parametrize('node_name, module, cls', [
     ('lk_tracker', 'lk_tracker', 'LkTracker'),
     ('triangulator', 'triangulator', 'Triangulator'),
@@ -167,21 +191,8 @@ _YAML_DEPARTURES = {'triangulator': {'sync_buffer_size'}}
 def test_yaml_lists_every_parameter_with_the_nodes_default(context, node_name, module, cls):
     import importlib
 
-    config = yaml.safe_load(DEFAULT_PARAMS_FILE.read_text())[f'/**/{node_name}'][
-        'ros__parameters']
-
-    def flat(tree: dict, prefix: str = '') -> dict:
-        out = {}
-        for key, value in tree.items():
-            if key == 'qos_overrides':
-                continue
-            if isinstance(value, dict):
-                out.update(flat(value, f'{prefix}{key}.'))
-            else:
-                out[prefix + key] = value
-        return out
-
-    listed = flat(config)
+    text = DEFAULT_PARAMS_FILE.read_text()
+    listed = _flat(yaml.safe_load(text)[f'/**/{node_name}']['ros__parameters'])
     node = getattr(importlib.import_module(f'stereo_mocap.nodes.{module}'), cls)(
         context=context)
     try:
@@ -190,18 +201,23 @@ def test_yaml_lists_every_parameter_with_the_nodes_default(context, node_name, m
                     and not name.startswith('qos_overrides.')}
     finally:
         node.destroy_node()
-    missing = sorted(set(declared) - set(listed))
+    # The skeleton tracker's parameters are listed commented out: the graph runs the code's
+    # defaults, which its owner tunes, exactly as StereoPipeline does.
+    documented = dict(listed)
+    if node_name == 'triangulator':
+        documented.update(_commented_skeleton_block(text))
+    missing = sorted(set(declared) - set(documented))
     assert not missing, (f'config/stereo_mocap.yaml lacks {node_name} parameters {missing} '
                          f'(defaults: {[declared[m] for m in missing]})')
-    assert not sorted(set(listed) - set(declared)), 'the yaml lists undeclared parameters'
+    assert not sorted(set(documented) - set(declared)), 'the yaml lists undeclared parameters'
     departures = _YAML_DEPARTURES.get(node_name, set())
-    for name, default in declared.items():
+    for name, value in listed.items():
         if name in departures:
             continue
-        value = listed[name]
+        default = declared[name]
         if isinstance(default, float):
-            # The yaml must not silently override a default tuned in code (the graph would
-            # then differ from StereoPipeline, which runs on the code's defaults).
+            # The yaml must not silently override a default set in code (the graph would then
+            # differ from StereoPipeline, which runs on the code's defaults).
             assert isinstance(value, float) and math.isclose(value, default, rel_tol=1e-12), (
                 name, value, default)
         else:

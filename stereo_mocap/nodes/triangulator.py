@@ -49,7 +49,9 @@ dataclasses):
   scene's rig pose ``rig_pose_in_world(3.0, 1.1, 0.3)``.
 - model 'skeleton': every ``SkeletonTrackerConfig`` field as ``skeleton.<field>``, its
   parts' fields as ``skeleton.<part>.<field>`` (``skeleton.body_height_m``,
-  ``skeleton.fit.iterations``, ``skeleton.person.frames``, ...; see ``core.skeleton``).
+  ``skeleton.fit.iterations``, ``skeleton.person.frames``, ...; see ``core.skeleton``),
+  declared from the dataclasses themselves, so a new field is a parameter at once; their
+  defaults are the code's (``config/stereo_mocap.yaml`` lists them commented out).
 - model 'points': every ``ReconstructionConfig`` field under its own name
   (``epipolar_tolerance_px``, ``max_reprojection_px``, ``bone_tolerance``, ``predictor``,
   ...; see ``core.reconstruction``).
