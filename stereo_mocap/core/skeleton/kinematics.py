@@ -60,16 +60,6 @@ PARAM_MOVES_JOINT = np.concatenate(
     [np.ones((NUM_JOINTS, 6), dtype=bool), DOF_MOVES.T], axis=1)
 
 
-def axis_rotation3(axis: int, angle: float) -> np.ndarray:
-    """(3, 3) right-handed rotation about principal axis 0, 1 or 2 by ``angle`` radians."""
-    c, s = math.cos(angle), math.sin(angle)
-    if axis == 0:
-        return np.array(((1.0, 0.0, 0.0), (0.0, c, -s), (0.0, s, c)))
-    if axis == 1:
-        return np.array(((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c)))
-    return np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
-
-
 def rotation_from_vector(vector: np.ndarray) -> np.ndarray:
     """(3, 3) rotation of a rotation vector (axis times angle, radians): Rodrigues' formula."""
     angle = float(np.linalg.norm(vector))
