@@ -35,9 +35,13 @@ class PersonCalibrationConfig:
         trim: share of the samples cut at each end before averaging (0.2 = 20 %).
         max_relative_change: a calibrated length differing from the prior by more than this
             share is refused (a mislabelled marker, not a person): the prior is kept.
+        max_frames: after this many frames offered the calibration ends whatever it has: a
+            segment with fewer samples keeps their trimmed mean (or the prior without any),
+            so a marker hidden through the start pose does not keep the person changing.
     """
 
     frames: int = 20
+    max_frames: int = 90
     trim: float = 0.2
     max_relative_change: float = 0.4
 
@@ -75,6 +79,7 @@ class PersonModel:
         self._samples: list[list[np.ndarray]] = [[] for _ in range(NUM_JOINTS)]
         self._fixed = np.zeros(NUM_JOINTS, dtype=bool)
         self._fixed[0] = True
+        self._offered = 0
         self.version = 0   # increments whenever ``skeleton`` changes
 
     @property
@@ -92,6 +97,7 @@ class PersonModel:
         """
         if self.calibrated:
             return
+        self._offered += 1
         for j in range(1, NUM_JOINTS):
             parent = PARENTS[j]
             if self._fixed[j] or not (measured[j] and measured[parent]):
@@ -102,6 +108,8 @@ class PersonModel:
             self._samples[j].append(sample)
             if len(self._samples[j]) >= self.config.frames:
                 self._fixed[j] = True
+        if self._offered >= self.config.max_frames:
+            self._fixed[:] = True
         self.skeleton = self._calibrated_skeleton()
         self.version += 1
 

@@ -23,7 +23,7 @@ Frames: observations are raw pixels; the fit works in ideal (undistorted) pixels
 frame (z up); results are given in the world and the left optical frame.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -87,6 +87,8 @@ class SkeletonTrackerConfig:
             (the model lost its marker) is LOST after this long.
         lost_min_joints: tracking is lost when fewer joints than this have a marker ...
         lost_after_frames: ... for this many consecutive frames (then re-initialise).
+        restart_gap_s: a pair this long after the previous one starts afresh (labelling,
+            or the last pose without velocity when the pose cannot be labelled), seconds.
         start_prior_factor: the prior's sigmas are this much wider on the first frame.
     """
 
@@ -104,6 +106,7 @@ class SkeletonTrackerConfig:
     unexplained_timeout_s: float = 0.07
     lost_min_joints: int = 5
     lost_after_frames: int = 8
+    restart_gap_s: float = 0.3
     start_prior_factor: float = 4.0
 
     def __post_init__(self):
@@ -211,6 +214,16 @@ class SkeletonTracker:
         dt = (stamp_s - self._last_stamp) if self._last_stamp is not None else 1.0 / 30.0
         self._last_stamp = stamp_s
         data = [self._view_data(v, obs, warnings) for v, obs in enumerate((left, right))]
+        if self.pose is not None and dt > self.config.restart_gap_s:
+            # A gap (a camera or its tracker restarted, frames dropped): the velocity says
+            # nothing about where the person went. Label afresh if the pose allows it, else
+            # go on from where the person was, standing still, with gates grown by the gap.
+            self.motion.reset()
+            restarted = self._start(stamp_s, data, [])
+            if restarted.initialised:
+                warnings.append(f'{dt:.2f} s without a pair: labelled afresh')
+                return replace(restarted, warnings=tuple(warnings) + restarted.warnings)
+            warnings.append(f'{dt:.2f} s without a pair: tracking on from the last pose')
         if self.pose is None:
             return self._start(stamp_s, data, warnings)
         return self._track(stamp_s, dt, data, warnings)
@@ -439,6 +452,7 @@ class SkeletonTracker:
             observed = np.any(PARAM_MOVES_JOINT[any_view], axis=0)
             self.motion.update(self.pose, fit.pose, dt, observed)
         self._calibrate(data, assigned, fit)
+        self._refresh_kinematics()      # ``skeleton`` is the person's from this frame on
         self.pose = fit.pose
         self._fitted_pixels = fit.pixels
 
