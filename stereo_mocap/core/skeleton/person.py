@@ -83,6 +83,11 @@ class PersonModel:
         self.version = 0   # increments whenever ``skeleton`` changes
 
     @property
+    def measured(self) -> np.ndarray:
+        """(16,) bool: segments (by child joint) with at least one sample (the root: True)."""
+        return np.array([j == 0 or bool(self._samples[j]) for j in range(NUM_JOINTS)])
+
+    @property
     def calibrated(self) -> bool:
         """Whether every segment's value is fixed."""
         return bool(np.all(self._fixed))

@@ -445,6 +445,8 @@ class SkeletonTracker:
         timeout = np.where(self._behind_body, config.predicted_timeout_s,
                            config.unexplained_timeout_s)
         states[any_view | (hidden_for <= timeout)] = TrackState.PREDICTED
+        # A joint whose segment was never measured sits at the prior's length: no estimate.
+        states[~self.person.measured] = TrackState.LOST
         states[np.all(seen, axis=0)] = TrackState.TRACKED
 
         # Velocity from the fitted poses; parameters no marker moved decay.
