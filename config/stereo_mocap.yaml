@@ -137,6 +137,7 @@
     #     frames: 20
     #     trim: 0.2
     #     max_relative_change: 0.4
+    #     max_frames: 90
     #   reacquire:                # re-acquisition of limbs from free blobs
     #     bone_tolerance: 0.1
     #     max_root_distance_m: 1.2
@@ -152,6 +153,7 @@
     #   unexplained_timeout_s: 0.07
     #   lost_min_joints: 5
     #   lost_after_frames: 8
+    #   restart_gap_s: 0.3
     #   start_prior_factor: 4.0
     # -- model points: ReconstructionConfig (core/reconstruction.py); body_height_m also
     # gives the solver's skeleton until the points model has measured the bone lengths.
