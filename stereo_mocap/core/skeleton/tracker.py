@@ -65,8 +65,6 @@ _LIMB_JOINTS = np.array([JOINT_INDEX[f'{side}_{name}'] for side in 'rl'
                          for name in ('elbow', 'wrist', 'knee', 'ankle')])
 _LIMB_DOFS = np.array([i for i, name in enumerate(DOF_NAMES)
                        if name.split('_')[1] in ('shoulder', 'elbow', 'hip', 'knee')])
-# (21, 16) bool: DOF j moves joint m, or is joint m's own (what a re-acquired joint frees).
-_DOF_MOVES_LIMB_JOINT = DOF_MOVES
 # A triangulated seed closer than this to the prediction (every angle) is not worth a fit.
 _SEED_MIN_CHANGE_RAD = 0.05
 
@@ -293,9 +291,10 @@ class SkeletonTracker:
         changed = self._reacquire(data, assigned, positions)
         changed += self._decide_left_right(data, assigned, positions, warnings)
         if changed:
-            # A re-acquired limb may be far from its prediction: let the markers move it.
+            # A re-acquired limb may be far from its prediction: the angles that move it
+            # (DOF_MOVES) get a wide prior, so its markers can move it.
             sigma = sigma.copy()
-            sigma[6:][np.any(_DOF_MOVES_LIMB_JOINT[:, changed], axis=1)] *= 5.0
+            sigma[6:][np.any(DOF_MOVES[:, changed], axis=1)] *= 5.0
         return self._fit_and_publish(
             stamp_s, dt, data, assigned, predicted, predicted, sigma, warnings,
             seed=lambda: self._triangulated_seed(data, assigned, predicted, positions))
