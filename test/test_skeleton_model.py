@@ -5,7 +5,7 @@ import pytest
 
 from stereo_mocap.core.body.capsules import hidden_by_body, segment_radii
 from stereo_mocap.core.body.joint_angles import DOF_INDEX, dofs_to_local_rotations
-from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS, Skeleton
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.skeleton.assignment import (
@@ -183,6 +183,29 @@ def test_swapped_legs_are_detected_over_frames_and_correct_labels_are_kept():
     swap_labels(assigned, 'legs')
     assert assigned[0, J['r_knee']] == J['l_knee'] and assigned[1, J['l_ankle']] == 16 + J[
         'r_ankle']
+
+
+def test_crossed_ankles_alone_are_swapped_and_the_knees_kept():
+    # Feet apart, knees right, only the ankles' labels crossed (CMU 01_01 after a jump):
+    # the shanks measure too long, the crossed ones right.
+    points = _standing_points()
+    points[J['l_ankle']] += [0.0, 0.15, 0.0]
+    points[J['r_ankle']] += [0.0, -0.15, 0.0]
+    crossed = points.copy()
+    crossed[[J['r_ankle'], J['l_ankle']]] = points[[J['l_ankle'], J['r_ankle']]]
+    lengths = np.linalg.norm(points - points[np.maximum(PARENTS, 0)], axis=1)
+    monitor = LimbSwapMonitor()
+    for _ in range(20):
+        assert monitor.update(points, points, lengths) == []
+    decided = []
+    for _ in range(10):
+        decided = monitor.update(crossed, crossed, lengths)
+        if decided:
+            break
+    assert decided == ['ankles']
+    assigned = np.arange(32).reshape(2, 16)
+    swap_labels(assigned, 'ankles')
+    assert assigned[0, J['r_ankle']] == J['l_ankle'] and assigned[0, J['r_knee']] == J['r_knee']
 
 
 def test_reacquire_unfolds_an_arm_with_elbow_and_wrist_exchanged():

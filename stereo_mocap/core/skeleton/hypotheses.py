@@ -7,8 +7,13 @@ What gives it away is the bone from each limb to its root: a knee on the other l
 ``sqrt(L^2 + d^2) - L`` too far from its hip (about 4 cm for a 0.4 m thigh and hips 0.18 m
 apart; 12 cm for an elbow and shoulders 0.3 m apart). One frame of that is noise; many are not.
 
+The same holds one joint further out: the ankles alone can cross while the knees stay right
+(feet together after a jump, then apart again: measured on CMU 01_01, where both shanks came
+out 4-6 cm too long for the rest of the clip while the crossed lengths matched). So the wrists
+and the ankles are pairs of their own, rooted at the elbows and the knees.
+
 So every frame each hypothesis (identity, swapped) of each pair is scored by the root-bone
-errors of the middle joints measured in both views, and the difference, in units of
+errors of its first joints measured in both views, and the difference, in units of
 ``sigma_m``, is accumulated with a decay. When the swapped hypothesis leads by ``threshold``,
 the pair's labels are exchanged and the evidence starts again.
 """
@@ -19,12 +24,38 @@ import numpy as np
 
 from stereo_mocap.core.body.skeleton import JOINT_INDEX
 
-J = JOINT_INDEX
-# name -> (right root, right middle, right end, left root, left middle, left end)
-PAIRS = {
-    'arms': tuple(J[n] for n in ('r_shoulder', 'r_elbow', 'r_wrist',
-                                 'l_shoulder', 'l_elbow', 'l_wrist')),
-    'legs': tuple(J[n] for n in ('r_hip', 'r_knee', 'r_ankle', 'l_hip', 'l_knee', 'l_ankle')),
+
+@dataclass(frozen=True)
+class LimbPair:
+    """A right and a left chain whose labels may be exchanged.
+
+    Attributes:
+        roots: (right, left) joints the chains hang from (their labels are not exchanged).
+        right, left: the chains' joints from the root outwards; the first is scored.
+    """
+
+    roots: tuple[int, int]
+    right: tuple[int, ...]
+    left: tuple[int, ...]
+
+    @property
+    def joints(self) -> tuple[int, ...]:
+        """Every joint whose label an exchange moves."""
+        return self.right + self.left
+
+
+def _pair(root: str, *chain: str) -> LimbPair:
+    j = JOINT_INDEX
+    return LimbPair((j['r_' + root], j['l_' + root]), tuple(j['r_' + n] for n in chain),
+                    tuple(j['l_' + n] for n in chain))
+
+
+# Whole limbs first: when a whole limb is crossed its end's evidence is the limb's.
+PAIRS: dict[str, LimbPair] = {
+    'arms': _pair('shoulder', 'elbow', 'wrist'),
+    'legs': _pair('hip', 'knee', 'ankle'),
+    'wrists': _pair('elbow', 'wrist'),
+    'ankles': _pair('knee', 'ankle'),
 }
 
 
@@ -69,8 +100,9 @@ class LimbSwapMonitor:
         """
         config = self.config
         out = []
-        for name, (rr, rm, _, lr, lm, _) in PAIRS.items():
+        for name, pair in PAIRS.items():
             frame = 0.0
+            (rr, lr), rm, lm = pair.roots, pair.right[0], pair.left[0]
             for middle, own, other in ((rm, rr, lr), (lm, lr, rr)):
                 if not np.all(np.isfinite(measured[middle])):
                     continue
@@ -88,6 +120,6 @@ class LimbSwapMonitor:
 
 
 def swap_labels(assigned: np.ndarray, pair: str) -> None:
-    """Exchange, in place, the (V, 16) blob labels of a pair's middle and end joints."""
-    rr, rm, re, lr, lm, le = PAIRS[pair]
-    assigned[:, [rm, re, lm, le]] = assigned[:, [lm, le, rm, re]]
+    """Exchange, in place, the (V, 16) blob labels of a pair's right and left chains."""
+    right, left = list(PAIRS[pair].right), list(PAIRS[pair].left)
+    assigned[:, right + left] = assigned[:, left + right]

@@ -347,7 +347,7 @@ class SkeletonTracker:
         changed = []
         for pair in self._swaps.update(roots, measured, self.skeleton.bone_lengths):
             swap_labels(assigned, pair)
-            changed += list(PAIRS[pair][1:3] + PAIRS[pair][4:6])   # middles and ends
+            changed += list(PAIRS[pair].joints)
             warnings.append(f'left and right {pair} were labelled the wrong way round: '
                             f'labels swapped')
         return changed
