@@ -146,11 +146,13 @@
     #     sigma_m: 0.02
     #     decay: 0.8
     #     threshold: 8.0
+    #   offsets:                  # markers' offsets from the model, for unmeasured joints
+    #     smoothing: 0.3
     #   body_height_m: 1.75
     #   max_residual_px: 8.0
     #   seed_below_px: 1.0
     #   predicted_timeout_s: 1.0
-    #   unexplained_timeout_s: 0.07
+    #   unexplained_timeout_s: 0.0
     #   lost_min_joints: 5
     #   lost_after_frames: 8
     #   restart_gap_s: 0.3

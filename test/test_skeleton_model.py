@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stereo_mocap.core.body.capsules import hidden_by_body, segment_radii
-from stereo_mocap.core.body.joint_angles import DOF_INDEX, dofs_to_local_rotations
+from stereo_mocap.core.body.joint_angles import DOF_INDEX, DOF_NAMES, dofs_to_local_rotations
 from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS, Skeleton
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
@@ -21,6 +21,7 @@ from stereo_mocap.core.skeleton.kinematics import (
     rotation_vector,
 )
 from stereo_mocap.core.skeleton.motion import MotionModel, default_joint_limits
+from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonModel, trimmed_mean
 from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
 
@@ -273,3 +274,34 @@ def test_capsules_predict_the_renderers_occlusion():
     assert truly_hidden > 20
     assert both >= 0.6 * truly_hidden
     assert false_alarm <= 0.05 * predicted_hidden
+
+
+def test_marker_offsets_follow_the_segment_and_fill_unmeasured_joints():
+    # The person's left wrist marker sits 8 cm off the model's, along the forearm's parent
+    # (elbow) frame's x axis; the model's head is 5 cm off its neck marker's subtree.
+    skeleton = SKELETON
+    kinematics = BodyKinematics(skeleton)
+    dofs = np.zeros(len(DOF_NAMES))
+    model, frames = kinematics.forward(np.zeros(3), np.eye(3), dofs)
+    offset_world = np.zeros((NUM_JOINTS, 3))
+    wrist, neck, head = J['l_wrist'], J['neck'], J['head']
+    offset_world[wrist] = frames[J['l_elbow']] @ [0.08, 0.0, 0.0]
+    offset_world[neck] = [0.0, 0.05, 0.0]
+    every = np.ones(NUM_JOINTS, dtype=bool)
+    every[head] = False                       # the head is never measured
+    offsets = MarkerOffsets(OffsetConfig(smoothing=1.0))
+    offsets.place(model, frames, model + offset_world, every)
+    # Turn the whole body 90 deg about z; now the wrist is hidden too.
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    model2, frames2 = kinematics.forward(np.zeros(3), turn, dofs)
+    seen = every.copy()
+    seen[wrist] = False
+    measured = model2 + offset_world @ turn.T
+    placed = offsets.place(model2, frames2, measured, seen)
+    np.testing.assert_allclose(placed[wrist], model2[wrist] + turn @ offset_world[wrist],
+                               atol=1e-12)
+    np.testing.assert_allclose(placed[head], model2[head] + turn @ offset_world[neck],
+                               atol=1e-12)
+    np.testing.assert_array_equal(placed[seen], measured[seen])
+    offsets.reset()
+    assert not offsets.known.any()

@@ -54,6 +54,7 @@ from stereo_mocap.core.skeleton.initialise import (
 )
 from stereo_mocap.core.skeleton.kinematics import DOF_MOVES, PARAM_MOVES_JOINT, BodyKinematics
 from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
+from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
 from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
 from stereo_mocap.core.states import TrackState
@@ -74,15 +75,15 @@ class SkeletonTrackerConfig:
     """Tunables of the skeleton tracker.
 
     Attributes:
-        fit, motion, assignment, initialise, person, reacquire, hypotheses: the parts'
-            tunables.
+        fit, motion, assignment, initialise, person, reacquire, hypotheses, offsets: the
+            parts' tunables.
         body_height_m: prior body height before labelling measures the person, metres.
         max_residual_px: a marker farther than this from its fitted joint is an outlier.
         seed_below_px: the fit from the triangulated seed is tried only when the fit from
             the prediction leaves a marker farther than this from its joint, pixels.
         predicted_timeout_s: a joint the body hides in both views is LOST after this long.
         unexplained_timeout_s: a joint unseen in both views that the body does not hide
-            (the model lost its marker) is LOST after this long.
+            (the model lost its marker) is LOST after this long (0: at once).
         lost_min_joints: tracking is lost when fewer joints than this have a marker ...
         lost_after_frames: ... for this many consecutive frames (then re-initialise).
         restart_gap_s: a pair this long after the previous one starts afresh (labelling,
@@ -97,11 +98,12 @@ class SkeletonTrackerConfig:
     person: PersonCalibrationConfig = field(default_factory=PersonCalibrationConfig)
     reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
     hypotheses: HypothesesConfig = field(default_factory=HypothesesConfig)
+    offsets: OffsetConfig = field(default_factory=OffsetConfig)
     body_height_m: float = 1.75
     max_residual_px: float = 8.0
     seed_below_px: float = 1.0
     predicted_timeout_s: float = 1.0
-    unexplained_timeout_s: float = 0.07
+    unexplained_timeout_s: float = 0.0
     lost_min_joints: int = 5
     lost_after_frames: int = 8
     restart_gap_s: float = 0.3
@@ -110,6 +112,8 @@ class SkeletonTrackerConfig:
     def __post_init__(self):
         if not self.max_residual_px > 0 or not self.predicted_timeout_s > 0:
             raise StereoMocapError('max_residual_px and predicted_timeout_s must be positive')
+        if not self.unexplained_timeout_s >= 0:
+            raise StereoMocapError('unexplained_timeout_s must be >= 0')
         if not 1 <= self.lost_min_joints <= NUM_JOINTS or self.lost_after_frames < 1:
             raise StereoMocapError('lost_min_joints must be 1-16, lost_after_frames >= 1')
 
@@ -155,6 +159,7 @@ class SkeletonTracker:
                                   self.config.person)
         self.motion = MotionModel(self.config.motion)
         self._swaps = LimbSwapMonitor(self.config.hypotheses)
+        self._offsets = MarkerOffsets(self.config.offsets)
         self.reset()
 
     def reset(self) -> None:
@@ -162,6 +167,7 @@ class SkeletonTracker:
         self.person.reset()
         self.motion.reset()
         self._swaps.reset()
+        self._offsets.reset()
         self._kinematics = BodyKinematics(self.person.skeleton)
         self._kinematics_version = -1
         self.pose: BodyPose | None = None
@@ -433,12 +439,13 @@ class SkeletonTracker:
         self._last_any[any_view] = stamp_s
 
         # TRACKED: measured, i.e. triangulated from both views. A joint seen in one view is
-        # placed on its ray at the model's depth: an estimate, PREDICTED like a hidden one.
+        # placed on its ray (depth from the model and the offsets): an estimate, PREDICTED
+        # like a hidden one.
         # A joint hidden in both views is PREDICTED while the body explains it (its capsules
         # lie across both lines of sight) for up to predicted_timeout_s; a joint whose
-        # marker the model simply failed to find is PREDICTED only briefly: measured on the
-        # CMU sessions such predictions were 6-14 cm off from their first frame, so LOST is
-        # the honest state for them.
+        # marker the model simply failed to find is LOST at once by default: measured on the
+        # CMU sessions such predictions were 9-25 cm off (mean) even in their first two
+        # frames, so LOST is the honest state for them.
         states = np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8)
         hidden_for = stamp_s - self._last_any
         timeout = np.where(self._behind_body, config.predicted_timeout_s,
@@ -478,15 +485,20 @@ class SkeletonTracker:
         A joint with a marker in both views is its triangulated marker: two views fix its
         depth to a few millimetres, while the body fit's depth is only as good as the model
         matches this person (a spine that bends where the model has two rigid bodies shifts
-        the fit in depth at little pixel cost). A joint seen in one view is the model's
-        point moved onto that view's ray (exact in the image, depth from the chain); a hidden
-        joint is the model's.
+        the fit in depth at little pixel cost). Any other joint is the model's, moved by the
+        offset its marker had from the model when last measured (``offsets``); one seen in
+        one view is then moved onto that view's ray (exact in the image, depth from the
+        chain).
         """
-        out = np.array(fit.positions)
-        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
-        if both.size:
-            out[both] = self._triangulate(data[0].ideal[assigned[0, both]],
-                                          data[1].ideal[assigned[1, both]])
+        both = (assigned[0] >= 0) & (assigned[1] >= 0)
+        measured = np.zeros((NUM_JOINTS, 3))
+        rows = np.flatnonzero(both)
+        if rows.size:
+            measured[rows] = self._triangulate(data[0].ideal[assigned[0, rows]],
+                                               data[1].ideal[assigned[1, rows]])
+        _, frames = self._kinematics.forward(fit.pose.root_position, fit.pose.root_rotation,
+                                             fit.pose.dofs)
+        out = self._offsets.place(np.asarray(fit.positions), frames, measured, both)
         for v in range(2):
             one = np.flatnonzero((assigned[v] >= 0) & (assigned[1 - v] < 0))
             if one.size == 0:
