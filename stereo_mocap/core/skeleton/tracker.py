@@ -379,6 +379,8 @@ class SkeletonTracker:
         limbs_seen = np.isin(both, _LIMB_JOINTS)
         if not np.any(limbs_seen):
             return None
+        if self._seed_solver is None:
+            self._seed_solver = JointAngleSolver(self.person.skeleton)
         self._seed_solver.hold(predicted.dofs)
         pose = self._seed_solver.solve(points, states)
         dofs = predicted.dofs.copy()
@@ -543,7 +545,7 @@ class SkeletonTracker:
     def _refresh_kinematics(self) -> None:
         if self._kinematics_version != self.person.version:
             self._kinematics = BodyKinematics(self.person.skeleton)
-            self._seed_solver = JointAngleSolver(self.person.skeleton)
+            self._seed_solver = None    # built when first needed (it costs ~1 ms)
             self._radii = segment_radii(self.person.skeleton)
             self._kinematics_version = self.person.version
 
