@@ -13,7 +13,8 @@ from stereo_mocap.core.skeleton.assignment import (
     assign_view,
     symmetric_epipolar_distance,
 )
-from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
+from stereo_mocap.core.skeleton.cameras import CameraViews
+from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, fit_pose
 from stereo_mocap.core.skeleton.hypotheses import LimbSwapMonitor, swap_labels
 from stereo_mocap.core.skeleton.kinematics import (
     BodyKinematics,
@@ -305,3 +306,14 @@ def test_marker_offsets_follow_the_segment_and_fill_unmeasured_joints():
     np.testing.assert_array_equal(placed[seen], measured[seen])
     offsets.reset()
     assert not offsets.known.any()
+
+
+def test_camera_views_triangulate_and_move_points_onto_rays():
+    views = _views()
+    points = np.array([[0.3, -0.2, 1.1], [-0.4, 0.5, 0.2]])
+    pixels, _ = views.project(points)
+    np.testing.assert_allclose(views.triangulate(pixels[0], pixels[1]), points, atol=1e-9)
+    # A point 10 cm off in depth and 2 cm sideways ends up where the pixel says.
+    moved = views.onto_rays(1, pixels[1], points + [[0.1, 0.02, 0.0], [-0.1, 0.0, 0.02]])
+    np.testing.assert_allclose(views.project(moved)[0][1], pixels[1], atol=1e-9)
+    assert views.triangulate(np.zeros((0, 2)), np.zeros((0, 2))).shape == (0, 3)

@@ -27,11 +27,8 @@ from stereo_mocap.core.body.joint_angles import JointAngleSolver, SkeletonPose
 from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
-from stereo_mocap.core.reconstruction import (
-    ReconstructionConfig,
-    ReconstructionResult,
-    StereoReconstructor,
-)
+from stereo_mocap.core.reconstruction import ReconstructionConfig, StereoReconstructor
+from stereo_mocap.core.result import ReconstructionResult
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker, SkeletonTrackerConfig
 from stereo_mocap.core.sync import (
     SIDES,

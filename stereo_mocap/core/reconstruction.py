@@ -24,7 +24,7 @@ Frames: observations are raw (distorted) pixels; 3D points are metres, given bot
 optical frame and in the world frame (z up) through ``world_from_left``.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,6 +37,7 @@ from stereo_mocap.core.geometry.epipolar import match_candidates, search_along_e
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.geometry.triangulation import ray_sphere_point, triangulate
 from stereo_mocap.core.labelling import label_candidates
+from stereo_mocap.core.result import ReconstructionResult
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 from stereo_mocap.core.tracking.prediction import make_predictor
@@ -132,37 +133,6 @@ class ReconstructionConfig:
                                    ' at least 1')
         if self.bone_length_frames < 1:
             raise StereoMocapError('bone_length_frames must be at least 1')
-
-
-@dataclass(frozen=True)
-class ReconstructionResult:
-    """The reconstruction of one stereo frame.
-
-    Attributes:
-        stamp_s: capture time, seconds.
-        points_left: (16, 3) metres, left optical frame; NaN where LOST.
-        points_world: (16, 3) metres, world frame (z up); NaN where LOST.
-        states: (16,) uint8 ``TrackState``.
-        reprojection_error_px: (16,) mean reprojection error of triangulated joints (NaN
-            for joints not triangulated this frame).
-        epipolar_residual_px: (16,) symmetric epipolar distance of the joint's pair (NaN
-            when it was not seen in both views).
-        hints_left, hints_right: where each joint is expected in each view's next image.
-        initialised: whether labels exist (False until the first successful labelling).
-        warnings: human-readable problems found in this frame (bad input, calibration or
-            synchronisation trouble, failure to initialise).
-    """
-
-    stamp_s: float
-    points_left: np.ndarray
-    points_world: np.ndarray
-    states: np.ndarray
-    reprojection_error_px: np.ndarray
-    epipolar_residual_px: np.ndarray
-    hints_left: MarkerHints
-    hints_right: MarkerHints
-    initialised: bool
-    warnings: tuple[str, ...] = field(default_factory=tuple)
 
 
 class StereoReconstructor:

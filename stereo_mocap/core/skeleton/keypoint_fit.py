@@ -66,7 +66,8 @@ from stereo_mocap.core.body.joint_angles import JointAngleSolver
 from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.views import CalibratedView
-from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
+from stereo_mocap.core.skeleton.cameras import CameraViews
+from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, fit_pose
 from stereo_mocap.core.skeleton.kinematics import (
     DOFS,
     NUM_PARAMS,

@@ -32,35 +32,34 @@ from stereo_mocap.core.body.joint_angles import DOF_NAMES, JointAngleSolver
 from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
-from stereo_mocap.core.reconstruction import ReconstructionResult
+from stereo_mocap.core.result import ReconstructionResult
 from stereo_mocap.core.skeleton.assignment import (
     AssignmentConfig,
     assign_view,
     gate_radii,
     symmetric_epipolar_distance,
 )
-from stereo_mocap.core.skeleton.fit import BodyPose, CameraViews, FitConfig, fit_pose
+from stereo_mocap.core.skeleton.cameras import CameraViews
+from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, fit_pose
 from stereo_mocap.core.skeleton.hints import view_hints
-from stereo_mocap.core.skeleton.hypotheses import (
-    PAIRS,
-    HypothesesConfig,
-    LimbSwapMonitor,
-    swap_labels,
-)
-from stereo_mocap.core.skeleton.initialise import (
-    InitialiseConfig,
-    initialise,
-    one_to_one_pairs,
-)
+from stereo_mocap.core.skeleton.hypotheses import HypothesesConfig, LimbSwapMonitor
+from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
 from stereo_mocap.core.skeleton.kinematics import DOF_MOVES, PARAM_MOVES_JOINT, BodyKinematics
+from stereo_mocap.core.skeleton.labels import (
+    ViewCandidates,
+    check_epipolar,
+    decide_left_right,
+    reacquire,
+    two_view_markers,
+    view_candidates,
+)
 from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
 from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
-from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
+from stereo_mocap.core.skeleton.reacquire import ReacquireConfig
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
-_VIEWS = ('left', 'right')
 # The limbs' joints and angles (shoulders, elbows, hips, knees, and what they move).
 _LIMB_JOINTS = np.array([JOINT_INDEX[f'{side}_{name}'] for side in 'rl'
                          for name in ('elbow', 'wrist', 'knee', 'ankle')])
@@ -118,16 +117,6 @@ class SkeletonTrackerConfig:
             raise StereoMocapError('lost_min_joints must be 1-16, lost_after_frames >= 1')
 
 
-@dataclass(frozen=True)
-class _ViewData:
-    """One view's candidates this frame: raw and ideal pixels, and the tracker's labels."""
-
-    raw: np.ndarray        # (M, 2) raw pixels
-    ideal: np.ndarray      # (M, 2) ideal pixels
-    lk_joint: np.ndarray   # (M,) joint the tracker followed onto it, -1 for none
-    lk_tracked: np.ndarray  # (16,) bool
-
-
 class SkeletonTracker:
     """Stateful per-frame skeleton tracking of one person seen by a stereo rig.
 
@@ -148,11 +137,6 @@ class SkeletonTracker:
                                    'position in metres')
         self._world = (rotation, position)
         self.views = CameraViews.from_stereo(rig, self._world)
-        # (3, 4) K [R | t] of each camera, for linear triangulation of ideal pixels.
-        self._projections = [self.views.cameras[v].camera_matrix @ np.hstack(
-            [self.views.rotations[v], self.views.translations[v][:, None]]) for v in range(2)]
-        self._camera_centres = [-r.T @ t for r, t in zip(self.views.rotations,
-                                                        self.views.translations, strict=True)]
         # F for ideal pixels of both views (the cameras' own K, distortion removed).
         self._fundamental = rig.fundamental_matrix
         self.person = PersonModel(Skeleton.from_height(self.config.body_height_m),
@@ -217,7 +201,8 @@ class SkeletonTracker:
             self.reset()
         dt = (stamp_s - self._last_stamp) if self._last_stamp is not None else 1.0 / 30.0
         self._last_stamp = stamp_s
-        data = [self._view_data(v, obs, warnings) for v, obs in enumerate((left, right))]
+        data = [view_candidates(self.views, v, obs, warnings)
+                for v, obs in enumerate((left, right))]
         if self.pose is not None and dt > self.config.restart_gap_s:
             # A gap (a camera or its tracker restarted, frames dropped): the velocity says
             # nothing about where the person went. Label afresh if the pose allows it, else
@@ -232,26 +217,14 @@ class SkeletonTracker:
             return self._start(stamp_s, data, warnings)
         return self._track(stamp_s, dt, data, warnings)
 
-    def _view_data(self, view: int, observation: ViewObservation,
-                   warnings: list[str]) -> _ViewData:
-        tracked = observation.tracked & np.all(np.isfinite(observation.positions), axis=1)
-        if np.any(observation.tracked & ~tracked):
-            warnings.append(f'{_VIEWS[view]} observation has tracked joints with NaN/inf '
-                            f'pixels: ignored (check the {_VIEWS[view]} tracker)')
-        blobs = observation.blobs[np.all(np.isfinite(observation.blobs), axis=1)]
-        joints = np.flatnonzero(tracked)
-        raw = np.concatenate([observation.positions[joints], blobs])
-        lk_joint = np.concatenate([joints, np.full(len(blobs), -1)]).astype(np.intp)
-        return _ViewData(raw, self.views.ideal_pixels(view, raw), lk_joint, tracked)
-
-    def _start(self, stamp_s: float, data: list[_ViewData],
+    def _start(self, stamp_s: float, data: list[ViewCandidates],
                warnings: list[str]) -> ReconstructionResult:
         config = self.config
         start = initialise(self.rig, self._world, data[0].raw, data[1].raw,
                            self.person.skeleton, not self.person.calibrated, config.initialise)
         if not start.ok:
             warnings.append('cannot initialise: ' + '; '.join(start.problems))
-            return self._lost_result(stamp_s, warnings)
+            return ReconstructionResult.lost(stamp_s, tuple(warnings))
         if not self.person.calibrated and start.skeleton is not None:
             # The labelled frame is the calibration's first sample.
             self.person.prior = start.skeleton
@@ -269,7 +242,7 @@ class SkeletonTracker:
         self._weak_frames = 0
         return result
 
-    def _track(self, stamp_s: float, dt: float, data: list[_ViewData],
+    def _track(self, stamp_s: float, dt: float, data: list[ViewCandidates],
                warnings: list[str]) -> ReconstructionResult:
         config = self.config
         self._refresh_kinematics()
@@ -286,16 +259,20 @@ class SkeletonTracker:
             usable = depth[v] > config.fit.min_depth_m
             # Predicted occlusion only keeps a joint that is already hidden in this view
             # from taking a blob; one seen in the last frame is not dropped on a prediction.
-            behind = hidden_by_body(self._camera_centres[v], positions, self._radii)
+            behind = hidden_by_body(self.views.centres[v], positions, self._radii)
             self._behind_body &= behind
             occluded = behind & (self._last_seen[v] < self._last_fitted_stamp)
             result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint, usable,
                                  occluded, config.assignment)
             assigned[v], costs[v] = result.candidate, result.cost
-        self._check_epipolar(data, assigned, costs)
+        check_epipolar(self._fundamental, data, assigned, costs,
+                       config.assignment.epipolar_tolerance_px)
         sigma = self.motion.prior_sigma(dt)
-        changed = self._reacquire(data, assigned, positions)
-        changed += self._decide_left_right(data, assigned, positions, warnings)
+        lengths = self.skeleton.bone_lengths
+        changed = reacquire(self.rig, self.views, data, assigned, positions, lengths,
+                            config.initialise, config.reacquire)
+        changed += decide_left_right(self._swaps, self.views, data, assigned, positions,
+                                     lengths, warnings)
         if changed:
             # A re-acquired limb may be far from its prediction: the angles that move it
             # (DOF_MOVES) get a wide prior, so its markers can move it.
@@ -304,59 +281,6 @@ class SkeletonTracker:
         return self._fit_and_publish(
             stamp_s, dt, data, assigned, predicted, predicted, sigma, warnings,
             seed=lambda: self._triangulated_seed(data, assigned, predicted, positions))
-
-    def _reacquire(self, data, assigned, root_points) -> list[int]:
-        """Re-label limbs from blobs no joint took (``reacquire``); returns changed joints.
-
-        "Free" here means not part of a two-view marker: the blob of a joint seen in one view
-        only is offered too (a limb drifting in depth keeps its blob in one view and loses
-        the other view's, which the wrong depth projects away from).
-        """
-        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
-        free = [np.setdiff1d(np.arange(len(data[v].raw)), assigned[v, both]) for v in range(2)]
-        pairs = np.zeros((0, 2), dtype=int)
-        if free[0].size and free[1].size:
-            pairs = one_to_one_pairs(self.rig, data[0].raw[free[0]], data[1].raw[free[1]],
-                                     self.config.initialise)
-        if len(pairs) == 0:
-            return []
-        free_points = BlobPoints(
-            self._triangulate(data[0].ideal[free[0][pairs[:, 0]]],
-                              data[1].ideal[free[1][pairs[:, 1]]]),
-            free[0][pairs[:, 0]], free[1][pairs[:, 1]])
-        labelled = BlobPoints(
-            self._triangulate(data[0].ideal[assigned[0, both]],
-                              data[1].ideal[assigned[1, both]]),
-            assigned[0, both], assigned[1, both])
-        current = {int(j): row for row, j in enumerate(both)}
-        changes = reacquire_limbs(root_points, current, labelled, free_points,
-                                  self.skeleton.bone_lengths, self.config.reacquire)
-        offset = len(both)
-        for joint in changes:
-            assigned[:, joint] = -1
-        for joint, row in changes.items():
-            if row is None:
-                continue
-            source, k = (labelled, row) if row < offset else (free_points, row - offset)
-            for v, blob in enumerate((source.left[k], source.right[k])):
-                assigned[v][assigned[v] == blob] = -1      # a one-view joint gives it up
-                assigned[v, joint] = blob
-        return sorted(changes)
-
-    def _decide_left_right(self, data, assigned, predicted_positions, warnings) -> list[int]:
-        """Swap the arms' or the legs' labels when the evidence says so (``hypotheses``)."""
-        measured = np.full((NUM_JOINTS, 3), np.nan)
-        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
-        measured[both] = self._triangulate(data[0].ideal[assigned[0, both]],
-                                           data[1].ideal[assigned[1, both]])
-        roots = np.where(np.isfinite(measured), measured, predicted_positions)
-        changed = []
-        for pair in self._swaps.update(roots, measured, self.skeleton.bone_lengths):
-            swap_labels(assigned, pair)
-            changed += list(PAIRS[pair].joints)
-            warnings.append(f'left and right {pair} were labelled the wrong way round: '
-                            f'labels swapped')
-        return changed
 
     def _triangulated_seed(self, data, assigned, predicted: BodyPose,
                            predicted_positions: np.ndarray) -> BodyPose | None:
@@ -368,13 +292,12 @@ class SkeletonTracker:
         Root and chest stay predicted; the limbs' angles come from the joint-angle solver on
         the triangulated joints (the predicted angles held where a limb has none).
         """
-        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+        both, markers = two_view_markers(self.views, data, assigned)
         if both.size == 0:
             return None
         points = predicted_positions.copy()
         states = np.full(NUM_JOINTS, TrackState.PREDICTED, dtype=np.uint8)
-        points[both] = self._triangulate(data[0].ideal[assigned[0, both]],
-                                         data[1].ideal[assigned[1, both]])
+        points[both] = markers
         states[both] = TrackState.TRACKED
         limbs_seen = np.isin(both, _LIMB_JOINTS)
         if not np.any(limbs_seen):
@@ -389,24 +312,6 @@ class SkeletonTracker:
         if np.max(np.abs(dofs - predicted.dofs)) < _SEED_MIN_CHANGE_RAD:
             return None
         return BodyPose(predicted.root_position, predicted.root_rotation, dofs)
-
-    def _check_epipolar(self, data, assigned, costs) -> None:
-        """Drop the worse view of a joint whose two blobs are off their epipolar lines."""
-        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
-        if both.size == 0:
-            return
-        left = data[0].ideal[assigned[0, both]]
-        right = data[1].ideal[assigned[1, both]]
-        residual = symmetric_epipolar_distance(self._ideal_fundamental(), left, right)
-        bad = both[~(residual <= self.config.assignment.epipolar_tolerance_px)]
-        for j in bad:
-            worse = 0 if costs[0, j] >= costs[1, j] else 1
-            assigned[worse, j] = -1
-
-    def _ideal_fundamental(self) -> np.ndarray:
-        # rig.fundamental_matrix is for undistorted pixels with each camera's own K: the
-        # ideal pixels used here.
-        return self._fundamental
 
     def _fit_and_publish(self, stamp_s, dt, data, assigned, start, prior, sigma, warnings,
                          first: bool = False, seed=None) -> ReconstructionResult:
@@ -461,7 +366,14 @@ class SkeletonTracker:
         if not first:
             observed = np.any(PARAM_MOVES_JOINT[any_view], axis=0)
             self.motion.update(self.pose, fit.pose, dt, observed)
-        self._calibrate(data, assigned, fit)
+        # The markers measured in both views, and the fitted joints' frames (rotations only:
+        # the same whatever the person model's lengths).
+        both, markers = two_view_markers(self.views, data, assigned)
+        measured = np.full((NUM_JOINTS, 3), np.nan)
+        measured[both] = markers
+        _, frames = self._kinematics.forward(fit.pose.root_position, fit.pose.root_rotation,
+                                             fit.pose.dofs)
+        self._calibrate(measured, frames)
         self._refresh_kinematics()      # ``skeleton`` is the person's from this frame on
         self.pose = fit.pose
         self._fitted_pixels = fit.pixels
@@ -473,15 +385,16 @@ class SkeletonTracker:
             warnings.append(f'only {count} joints had a marker for {self._weak_frames} '
                             f'frames: tracking lost, re-initialising from the blobs')
         hints = self._hints(stamp_s, dt, data, assigned, fit.pixels)
-        result = self._result(stamp_s, self._measured_positions(fit, data, assigned), states,
-                              fit.residuals_px, data, assigned, hints, warnings)
+        positions = self._published_positions(fit, frames, measured, data, assigned)
+        result = self._result(stamp_s, positions, states, fit.residuals_px, data, assigned,
+                              hints, warnings)
         if lost:
             self.pose = None
             self.motion.reset()
             self._weak_frames = 0
         return result
 
-    def _measured_positions(self, fit, data, assigned) -> np.ndarray:
+    def _published_positions(self, fit, frames, measured, data, assigned) -> np.ndarray:
         """(16, 3) the published joints: the markers where measured, the model elsewhere.
 
         A joint with a marker in both views is its triangulated marker: two views fix its
@@ -492,55 +405,19 @@ class SkeletonTracker:
         one view is then moved onto that view's ray (exact in the image, depth from the
         chain).
         """
-        both = (assigned[0] >= 0) & (assigned[1] >= 0)
-        measured = np.zeros((NUM_JOINTS, 3))
-        rows = np.flatnonzero(both)
-        if rows.size:
-            measured[rows] = self._triangulate(data[0].ideal[assigned[0, rows]],
-                                               data[1].ideal[assigned[1, rows]])
-        _, frames = self._kinematics.forward(fit.pose.root_position, fit.pose.root_rotation,
-                                             fit.pose.dofs)
-        out = self._offsets.place(np.asarray(fit.positions), frames, measured, both)
+        is_measured = np.all(np.isfinite(measured), axis=1)
+        out = self._offsets.place(np.asarray(fit.positions), frames, measured, is_measured)
         for v in range(2):
             one = np.flatnonzero((assigned[v] >= 0) & (assigned[1 - v] < 0))
-            if one.size == 0:
-                continue
-            pixels = data[v].ideal[assigned[v, one]]
-            k_inv = np.linalg.inv(self.views.cameras[v].camera_matrix)
-            rays_cam = np.concatenate([pixels, np.ones((one.size, 1))], axis=1) @ k_inv.T
-            rays = rays_cam @ self.views.rotations[v]          # R^T d, row-wise
-            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-            centre = -self.views.rotations[v].T @ self.views.translations[v]
-            along = np.sum((out[one] - centre) * rays, axis=1)
-            out[one] = centre + along[:, None] * rays
+            if one.size:
+                out[one] = self.views.onto_rays(v, data[v].ideal[assigned[v, one]], out[one])
         return out
 
-    def _calibrate(self, data, assigned, fit) -> None:
-        """Feed the person model joints measured in both views (triangulated)."""
-        if self.person.calibrated:
-            return
-        both = (assigned[0] >= 0) & (assigned[1] >= 0)
-        if np.count_nonzero(both) < 4:
-            return
-        points = np.full((NUM_JOINTS, 3), np.nan)
-        rows = np.flatnonzero(both)
-        points[rows] = self._triangulate(data[0].ideal[assigned[0, rows]],
-                                         data[1].ideal[assigned[1, rows]])
-        _, frames = self._kinematics.forward(fit.pose.root_position, fit.pose.root_rotation,
-                                             fit.pose.dofs)
-        self.person.add_frame(points, both & np.all(np.isfinite(points), axis=1), frames)
-
-    def _triangulate(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """(N, 3) world points from ideal pixel pairs (linear, two views)."""
-        if left.shape[0] == 0:
-            return np.zeros((0, 3))
-        rows = []
-        for v, pixels in enumerate((left, right)):
-            p = self._projections[v]
-            rows.append(pixels[:, 0, None] * p[2] - p[0])
-            rows.append(pixels[:, 1, None] * p[2] - p[1])
-        _, _, vt = np.linalg.svd(np.stack(rows, axis=1))       # (N, 4, 4)
-        return vt[:, -1, :3] / vt[:, -1, 3:]
+    def _calibrate(self, measured: np.ndarray, frames: np.ndarray) -> None:
+        """Feed the person model the joints measured in both views (NaN rows: not)."""
+        is_measured = np.all(np.isfinite(measured), axis=1)
+        if not self.person.calibrated and np.count_nonzero(is_measured) >= 4:
+            self.person.add_frame(measured, is_measured, frames)
 
     def _refresh_kinematics(self) -> None:
         if self._kinematics_version != self.person.version:
@@ -573,20 +450,10 @@ class SkeletonTracker:
         both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
         if both.size:
             epipolar[both] = symmetric_epipolar_distance(
-                self._ideal_fundamental(), data[0].ideal[assigned[0, both]],
+                self._fundamental, data[0].ideal[assigned[0, both]],
                 data[1].ideal[assigned[1, both]])
         return ReconstructionResult(
             stamp_s=stamp_s, points_left=self.to_left(points_world), points_world=points_world,
             states=states, reprojection_error_px=reprojection, epipolar_residual_px=epipolar,
             hints_left=hints[0], hints_right=hints[1], initialised=self.pose is not None,
-            warnings=tuple(warnings))
-
-    def _lost_result(self, stamp_s, warnings) -> ReconstructionResult:
-        nan3 = np.full((NUM_JOINTS, 3), np.nan)
-        nan = np.full(NUM_JOINTS, np.nan)
-        return ReconstructionResult(
-            stamp_s=stamp_s, points_left=nan3, points_world=nan3.copy(),
-            states=np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8),
-            reprojection_error_px=nan, epipolar_residual_px=nan.copy(),
-            hints_left=MarkerHints.none(), hints_right=MarkerHints.none(), initialised=False,
             warnings=tuple(warnings))

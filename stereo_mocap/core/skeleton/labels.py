@@ -1,0 +1,145 @@
+"""One frame's labels: each view's candidate blobs, and the corrections across both views.
+
+The tracker assigns each view's candidates to the joints (``assignment``) as a (2, 16) array
+``assigned`` (candidate index per view and joint, -1 for none). The functions here read and
+correct it in place, in the order the tracker calls them: the epipolar check of each joint's
+two blobs, re-acquisition of limbs from the free blobs (``reacquire``), and the left/right
+decision (``hypotheses``). Pixels are ideal (undistorted) unless called raw; points are in
+the world frame, metres.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import NUM_JOINTS
+from stereo_mocap.core.geometry.stereo import StereoRig
+from stereo_mocap.core.skeleton.assignment import symmetric_epipolar_distance
+from stereo_mocap.core.skeleton.cameras import CameraViews
+from stereo_mocap.core.skeleton.hypotheses import PAIRS, LimbSwapMonitor, swap_labels
+from stereo_mocap.core.skeleton.initialise import InitialiseConfig, one_to_one_pairs
+from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
+from stereo_mocap.core.tracking.observation import ViewObservation
+
+VIEW_NAMES = ('left', 'right')
+
+
+@dataclass(frozen=True)
+class ViewCandidates:
+    """One view's candidates this frame: the tracker's joints first, then its other blobs.
+
+    Attributes:
+        raw: (M, 2) raw pixels.
+        ideal: (M, 2) ideal pixels.
+        lk_joint: (M,) the joint the view's LK tracker followed onto each, -1 for none.
+        lk_tracked: (16,) bool, joints the view's LK tracker holds.
+    """
+
+    raw: np.ndarray
+    ideal: np.ndarray
+    lk_joint: np.ndarray
+    lk_tracked: np.ndarray
+
+
+def view_candidates(cameras: CameraViews, view: int, observation: ViewObservation,
+                    warnings: list[str]) -> ViewCandidates:
+    """A view's candidates from its tracker's observation; non-finite pixels are dropped."""
+    tracked = observation.tracked & np.all(np.isfinite(observation.positions), axis=1)
+    if np.any(observation.tracked & ~tracked):
+        name = VIEW_NAMES[view]
+        warnings.append(f'{name} observation has tracked joints with NaN/inf pixels: ignored '
+                        f'(check the {name} tracker)')
+    blobs = observation.blobs[np.all(np.isfinite(observation.blobs), axis=1)]
+    joints = np.flatnonzero(tracked)
+    raw = np.concatenate([observation.positions[joints], blobs])
+    lk_joint = np.concatenate([joints, np.full(len(blobs), -1)]).astype(np.intp)
+    return ViewCandidates(raw, cameras.ideal_pixels(view, raw), lk_joint, tracked)
+
+
+def two_view_markers(cameras: CameraViews, data: list[ViewCandidates],
+                     assigned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The joints with a marker in both views (K,) and those markers triangulated (K, 3)."""
+    both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+    return both, cameras.triangulate(data[0].ideal[assigned[0, both]],
+                                     data[1].ideal[assigned[1, both]])
+
+
+def check_epipolar(fundamental: np.ndarray, data: list[ViewCandidates], assigned: np.ndarray,
+                   costs: np.ndarray, tolerance_px: float) -> None:
+    """Drop the worse view of a joint whose two blobs are off each other's epipolar lines.
+
+    The worse view is the one with the higher assignment cost (``costs``, (2, 16)); off means
+    more than ``tolerance_px`` (``fundamental``: F for ideal pixels).
+    """
+    both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
+    if both.size == 0:
+        return
+    residual = symmetric_epipolar_distance(fundamental, data[0].ideal[assigned[0, both]],
+                                           data[1].ideal[assigned[1, both]])
+    for j in both[~(residual <= tolerance_px)]:
+        assigned[0 if costs[0, j] >= costs[1, j] else 1, j] = -1
+
+
+def reacquire(rig: StereoRig, cameras: CameraViews, data: list[ViewCandidates],
+              assigned: np.ndarray, root_points: np.ndarray, bone_lengths: np.ndarray,
+              pairing: InitialiseConfig, config: ReacquireConfig) -> list[int]:
+    """Re-label limbs from blobs no joint took (``reacquire``); returns the changed joints.
+
+    "Free" here means not part of a two-view marker: the blob of a joint seen in one view
+    only is offered too (a limb drifting in depth keeps its blob in one view and loses the
+    other view's, which the wrong depth projects away from).
+
+    Args:
+        rig: the stereo pair (for pairing the free blobs under the epipolar constraint).
+        cameras: the same cameras in the world frame.
+        data: both views' candidates.
+        assigned: (2, 16) the labels, changed in place.
+        root_points: (16, 3) where each joint is predicted (limb roots come from here).
+        bone_lengths: (16,) the person's segment lengths, metres.
+        pairing: the epipolar pairing's tunables.
+        config: re-acquisition's tunables.
+    """
+    both, markers = two_view_markers(cameras, data, assigned)
+    free = [np.setdiff1d(np.arange(len(data[v].raw)), assigned[v, both]) for v in range(2)]
+    pairs = np.zeros((0, 2), dtype=int)
+    if free[0].size and free[1].size:
+        pairs = one_to_one_pairs(rig, data[0].raw[free[0]], data[1].raw[free[1]], pairing)
+    if len(pairs) == 0:
+        return []
+    left, right = free[0][pairs[:, 0]], free[1][pairs[:, 1]]
+    free_points = BlobPoints(cameras.triangulate(data[0].ideal[left], data[1].ideal[right]),
+                             left, right)
+    labelled = BlobPoints(markers, assigned[0, both], assigned[1, both])
+    current = {int(j): row for row, j in enumerate(both)}
+    changes = reacquire_limbs(root_points, current, labelled, free_points, bone_lengths, config)
+    for joint in changes:
+        assigned[:, joint] = -1
+    for joint, row in changes.items():
+        if row is None:
+            continue
+        source, k = (labelled, row) if row < len(both) else (free_points, row - len(both))
+        for v, blob in enumerate((source.left[k], source.right[k])):
+            assigned[v][assigned[v] == blob] = -1      # a one-view joint gives it up
+            assigned[v, joint] = blob
+    return sorted(changes)
+
+
+def decide_left_right(monitor: LimbSwapMonitor, cameras: CameraViews,
+                      data: list[ViewCandidates], assigned: np.ndarray,
+                      predicted_positions: np.ndarray, bone_lengths: np.ndarray,
+                      warnings: list[str]) -> list[int]:
+    """Swap a left/right pair's labels (in place) when the evidence says so (``hypotheses``).
+
+    Returns the joints whose labels moved.
+    """
+    measured = np.full((NUM_JOINTS, 3), np.nan)
+    both, markers = two_view_markers(cameras, data, assigned)
+    measured[both] = markers
+    roots = np.where(np.isfinite(measured), measured, predicted_positions)
+    changed = []
+    for pair in monitor.update(roots, measured, bone_lengths):
+        swap_labels(assigned, pair)
+        changed += list(PAIRS[pair].joints)
+        warnings.append(f'left and right {pair} were labelled the wrong way round: labels '
+                        f'swapped')
+    return changed
