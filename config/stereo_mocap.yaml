@@ -148,6 +148,18 @@
     #     threshold: 8.0
     #   offsets:                  # markers' offsets from the model, for unmeasured joints
     #     smoothing: 0.3
+    #   search:                   # the pose searched afresh after a gap, rival headings
+    #     yaw_steps: 8
+    #     rounds: 3
+    #     gate_px: 40.0
+    #     inlier_px: 3.0
+    #     position_sigma_m: 0.5
+    #     rotation_sigma_rad: 1.0
+    #     angle_sigma_rad: 1.5
+    #     min_markers: 10
+    #     rivals: 2
+    #     rival_frames: 10
+    #     heading_cost: 1.0
     #   body_height_m: 1.75
     #   max_residual_px: 8.0
     #   seed_below_px: 1.0

@@ -25,6 +25,7 @@ from stereo_mocap.core.skeleton.motion import MotionModel, default_joint_limits
 from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonModel, trimmed_mean
 from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
+from stereo_mocap.core.skeleton.search import SearchConfig, search_pose
 
 J = JOINT_INDEX
 SKELETON = Skeleton.from_height(1.75)
@@ -317,3 +318,31 @@ def test_camera_views_triangulate_and_move_points_onto_rays():
     moved = views.onto_rays(1, pixels[1], points + [[0.1, 0.02, 0.0], [-0.1, 0.0, 0.02]])
     np.testing.assert_allclose(views.project(moved)[0][1], pixels[1], atol=1e-9)
     assert views.triangulate(np.zeros((0, 2)), np.zeros((0, 2))).shape == (0, 3)
+
+
+def test_search_finds_a_body_turned_while_unseen():
+    # A person with bent knees and elbows (no front/back mirror explains them) turned by
+    # 40 deg and moved 30 cm since the last pose: the best heading is the nearest step.
+    # (Side-on to the rig, 100 deg, no heading explains every marker in one frame: the
+    # limbs overlap in the images. The tracker's rivals settle that over frames.)
+    views = _views()
+    kinematics = BodyKinematics(SKELETON)
+    limits = default_joint_limits()
+    dofs = np.zeros(len(DOF_NAMES))
+    for name, angle in (('r_knee_y', 0.6), ('l_knee_y', 0.3), ('r_elbow_z', 0.8),
+                        ('l_elbow_z', -0.7), ('r_hip_y', -0.4)):
+        dofs[DOF_INDEX[name]] = angle
+    last = BodyPose(np.array([0.0, 0.0, 0.95]), np.eye(3), dofs)
+    turn = rotation_from_vector(np.array([0.0, 0.0, np.radians(40.0)]))
+    truth = BodyPose(np.array([0.3, 0.1, 0.95]), turn, dofs)
+    positions, _ = kinematics.forward(truth.root_position, truth.root_rotation, truth.dofs)
+    pixels, _ = views.project(positions)
+    candidates = [pixels[v][np.all(np.isfinite(pixels[v]), axis=1)] for v in range(2)]
+    lk = [np.full(len(c), -1, dtype=np.intp) for c in candidates]
+    found = search_pose(kinematics, views, candidates, lk, positions, last, limits,
+                        FitConfig(), AssignmentConfig(), SearchConfig())
+    assert found and found[0].explained == 32               # every marker in both views
+    assert np.degrees(found[0].yaw_rad) == pytest.approx(45.0)
+    fitted, _ = kinematics.forward(found[0].fit.pose.root_position,
+                                   found[0].fit.pose.root_rotation, found[0].fit.pose.dofs)
+    assert np.max(np.linalg.norm(fitted - positions, axis=1)) < 0.01

@@ -82,3 +82,18 @@ def test_a_stamp_going_back_resets_with_a_warning():
     assert np.count_nonzero(result.states == TrackState.TRACKED) == 16
     result = tracker.update(0.0, left, right)
     assert any('not after the previous' in w for w in result.warnings)
+
+
+def test_after_a_gap_mid_turn_the_turned_body_is_found():
+    # 1 s without pairs while the person turns about 36 deg: going on from the last pose
+    # labels the turned markers with an unturned body and stays wrong (about 35 cm); the
+    # search's rival headings find the turned body within its 10 frames.
+    scene = SyntheticStereoScene(SceneConfig.realistic('turn', 10.0))
+    frames = render_frames(scene, [i for i in range(170) if not 100 <= i < 130])
+    run = run_scene(scene, PipelineConfig(model='skeleton'), frames)
+    assert any('switched to it' in text for _, text in run.warnings), run.warnings
+    after = slice(-20, None)                       # frames 150-169
+    tracked = run.states[after] == TrackState.TRACKED
+    error_mm = 1000.0 * np.linalg.norm(run.points[after] - run.truth_points[after], axis=2)
+    assert tracked.mean() > 0.8
+    assert np.mean(error_mm[tracked]) < 10.0

@@ -22,7 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from stereo_mocap.core.evaluation import Scores, core_costs, render_frames, run_scene, score
+from stereo_mocap.core.evaluation import (
+    Scores,
+    after_frame,
+    core_costs,
+    render_frames,
+    run_scene,
+    score,
+)
 from stereo_mocap.core.oracle import detection_by_depth, run_oracle
 from stereo_mocap.core.pipeline import PipelineConfig
 from stereo_mocap.core.scene.renderer import RenderOptions
@@ -35,6 +42,7 @@ from stereo_mocap.core.scene.session import (
     REALISTIC_RENDER,
 )
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
+from stereo_mocap.core.skeleton.search import SearchConfig
 from stereo_mocap.core.states import TrackState
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -44,6 +52,17 @@ PROCEDURAL_DURATION_S = 10.0
 QUICK_DURATION_S = 3.0
 # Scenes whose per-frame core cost is measured (a walk and the hardest motion).
 COST_SCENES = ('CMU 02_01_walk, realistic', 'CMU 01_01_forward_jumps_turn_around, realistic')
+# Gaps in the input (frames first..last-1 never arrive: both cameras out) per scene, to
+# measure what the search after a gap recovers. Every gap tried while building it is here.
+GAPS = {
+    'turn 360, realistic': ((60, 90), (100, 130), (150, 190), (200, 230), (240, 270)),
+    'CMU 02_01_walk, realistic': ((60, 80),),
+    'CMU 01_01_forward_jumps_turn_around, realistic': ((150, 180), (300, 340), (400, 430),
+                                                       (500, 530), (600, 630)),
+    'CMU 131_01_start_walk_stop_mj_style, realistic': ((100, 130), (200, 230)),
+}
+# The search switched off: no heading can explain this many markers.
+NO_SEARCH = SearchConfig(min_markers=10 ** 6)
 CMU_CLIPS = ('02_01_walk', 'run_excerpt_npybvh_example', '01_01_forward_jumps_turn_around',
              '131_01_start_walk_stop_mj_style')
 ORACLE = 'oracle'
@@ -147,6 +166,7 @@ class SceneResult:
     scene_row: str
     markers_by_depth: np.ndarray | None = None
     found_by_depth: np.ndarray | None = None
+    gap_rows: tuple[str, ...] = ()
 
 
 def _first_tracked(states: np.ndarray) -> str:
@@ -174,8 +194,28 @@ def measure(bench: BenchScene, base: PipelineConfig) -> SceneResult:
                  f'{labelled}{"" if start.hold_frames else " (frame 0, no hold)"} | {first} |')
     detection = (detection_by_depth(frames[::DETECTION_FRAME_STEP], DEPTH_EDGES_M)
                  if bench.realistic else (None, None))
+    gap_rows = tuple(_gap_row(bench.name, scene, frames, gap, base)
+                     for gap in GAPS.get(bench.name, ()))
     return SceneResult(bench, len(frames), {name: score(run) for name, run in runs.items()},
-                       scene_row, *detection)
+                       scene_row, *detection, gap_rows=gap_rows)
+
+
+def _gap_row(name: str, scene: SyntheticStereoScene, frames: list, gap: tuple[int, int],
+             base: PipelineConfig) -> str:
+    """The skeleton tracker after a gap in the input, with and without the search."""
+    first, last = gap
+    kept = [f for f in frames if not first <= f.truth.frame_index < last]
+    after = next(i for i, f in enumerate(kept) if f.truth.frame_index >= last)
+    cells = []
+    for search in (NO_SEARCH, base.skeleton.search):
+        config = replace(base, model='skeleton', skeleton=replace(base.skeleton, search=search))
+        run = after_frame(run_scene(scene, config, kept), after)
+        s = score(run)
+        cells.append(f'{_number(s.mpjpe_mean_mm)} / {_number(s.mpjpe_tracked_mm)} / '
+                     f'{_number(s.coverage_pct)}')
+    switched = any('switched to it' in text for _, text in run.warnings)
+    return (f'| {name} | {first}-{last - 1} ({(last - first) / scene.fps:.1f} s) | {cells[0]} | '
+            f'{cells[1]} | {"yes" if switched else "no"} |')
 
 
 def detection_table(results: list[SceneResult]) -> list[str]:
@@ -338,6 +378,10 @@ def main(argv=None) -> int:
     print('\n' + '\n'.join(scene_rows))
     targets = targets_table(results, next(iter(VARIANTS))) if results else []
     detection = detection_table(results)
+    gap_rows = ['| scene | gap frames (s) | without the search: MPJPE / tracked mm / coverage % '
+                '| with the search | switched to a rival |', '|---|---|---|---|---|']
+    gap_rows += [row for result in results for row in result.gap_rows]
+    print('\n' + '\n'.join(gap_rows))
     print('\n' + '\n'.join(detection))
     print('\n' + '\n'.join(targets))
     print(f'\nbench-accuracy took {elapsed:.0f} s', flush=True)
@@ -374,6 +418,18 @@ def main(argv=None) -> int:
         'median <= 5 ms, p99 <= 15 ms.',
         '',
         *cost_rows,
+        '',
+        '## Recovery after a gap in the input',
+        '',
+        'Both cameras out for the frames given (they never reach the pipeline), then back; '
+        'figures over the frames after the gap, to the end of the scene. Without the search '
+        'the tracker goes on from the last pose; with it (`core/skeleton/search.py`) it also '
+        'follows the best headings found about the last pose as rivals for '
+        f'{SearchConfig().rival_frames} frames and keeps the one that explained the most '
+        'markers (less a cost per radian of turn). Every gap tried while building the '
+        'search is listed.',
+        '',
+        *gap_rows,
         '',
         '## The marker detector at distance',
         '',

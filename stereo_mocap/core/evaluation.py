@@ -181,6 +181,18 @@ def score(run: SequenceRun) -> Scores:
         ms_per_frame_p99=float(np.percentile(milliseconds, 99)) if milliseconds.size else nan)
 
 
+def after_frame(run: SequenceRun, first: int) -> SequenceRun:
+    """The part of a run from its ``first``-th frame on (to score what follows a gap)."""
+    rows = slice(first, None)
+    return replace(run, truth_points=run.truth_points[rows],
+                   truth_rotations=run.truth_rotations[rows],
+                   truth_visible=run.truth_visible[rows], points=run.points[rows],
+                   states=run.states[rows], rotations=run.rotations[rows],
+                   dof_positions=run.dof_positions[rows],
+                   seconds_per_frame=run.seconds_per_frame[rows],
+                   warnings=tuple((f, w) for f, w in run.warnings if f >= first))
+
+
 @dataclass(frozen=True)
 class CoreCost:
     """Time per stereo frame of the per-frame core alone (trackers' work excluded).

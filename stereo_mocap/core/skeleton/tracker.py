@@ -23,6 +23,7 @@ Frames: observations are raw pixels; the fit works in ideal (undistorted) pixels
 frame (z up); results are given in the world and the left optical frame.
 """
 
+import copy
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -43,7 +44,7 @@ from stereo_mocap.core.skeleton.cameras import CameraViews
 from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, fit_pose
 from stereo_mocap.core.skeleton.hints import view_hints
 from stereo_mocap.core.skeleton.hypotheses import HypothesesConfig, LimbSwapMonitor
-from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
+from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise, one_to_one_pairs
 from stereo_mocap.core.skeleton.kinematics import DOF_MOVES, PARAM_MOVES_JOINT, BodyKinematics
 from stereo_mocap.core.skeleton.labels import (
     ViewCandidates,
@@ -57,6 +58,7 @@ from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
 from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
 from stereo_mocap.core.skeleton.reacquire import ReacquireConfig
+from stereo_mocap.core.skeleton.search import SearchConfig, search_pose
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
@@ -74,8 +76,8 @@ class SkeletonTrackerConfig:
     """Tunables of the skeleton tracker.
 
     Attributes:
-        fit, motion, assignment, initialise, person, reacquire, hypotheses, offsets: the
-            parts' tunables.
+        fit, motion, assignment, initialise, person, reacquire, hypotheses, offsets, search:
+            the parts' tunables.
         body_height_m: prior body height before labelling measures the person, metres.
         max_residual_px: a marker farther than this from its fitted joint is an outlier.
         seed_below_px: the fit from the triangulated seed is tried only when the fit from
@@ -98,6 +100,7 @@ class SkeletonTrackerConfig:
     reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
     hypotheses: HypothesesConfig = field(default_factory=HypothesesConfig)
     offsets: OffsetConfig = field(default_factory=OffsetConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
     body_height_m: float = 1.75
     max_residual_px: float = 8.0
     seed_below_px: float = 1.0
@@ -162,6 +165,12 @@ class SkeletonTracker:
         self._behind_body = np.zeros(NUM_JOINTS, dtype=bool)   # in both views, this frame
         self._last_any = np.full(NUM_JOINTS, -np.inf)
         self._weak_frames = 0
+        self._explained = 0           # marker-views the last fit explained (``search``)
+        self._rivals: list[SkeletonTracker] = []   # other headings after a gap
+        self._rival_results: list[ReconstructionResult] = []
+        self._rival_frames_left = 0
+        self._score = 0               # marker-views explained while rivals are followed
+        self._heading_change = 0.0    # a rival's heading from the last pose, radians
 
     @property
     def initialised(self) -> bool:
@@ -184,6 +193,11 @@ class SkeletonTracker:
                right: ViewObservation) -> ReconstructionResult:
         """Track one stereo frame.
 
+        After a gap the pose is searched afresh (``search``) and the best headings are
+        followed as rival trackers for ``search.rival_frames`` frames beside this one; the
+        one whose fits explained the most markers over them is kept. Meanwhile this
+        tracker's own result is published.
+
         Args:
             stamp_s: the pair's capture stamp, seconds (a stamp that is not after the
                 previous one resets the tracker: a bag loop).
@@ -193,7 +207,48 @@ class SkeletonTracker:
         Returns:
             The frame's joints, states, diagnostics and the hints for the next frame.
         """
-        stamp_s = float(stamp_s)
+        had_rivals = bool(self._rivals)
+        result = self._update_one(float(stamp_s), left, right)
+        if had_rivals and self._rivals:
+            self._rival_results = [r.update(stamp_s, left, right) for r in self._rivals]
+        if not self._rivals:
+            return result
+        self._score += self._explained
+        for rival in self._rivals:
+            rival._score += rival._explained
+        self._rival_frames_left -= 1
+        if self._rival_frames_left > 0:
+            return result
+        return self._keep_best_rival(result)
+
+    def _keep_best_rival(self, own: ReconstructionResult) -> ReconstructionResult:
+        """End the rivalry: become the rival whose evidence wins, if one's does.
+
+        Evidence is the marker-views explained over the frames, less ``heading_cost`` per
+        frame and radian of the rival's turn from the last pose: a body turned by 180 deg
+        with left and right exchanged explains the markers of a straight-limbed person
+        about as well as the true one, and people rarely turn that far in a gap.
+        """
+        config = self.config.search
+        frames = config.rival_frames
+
+        def evidence(tracker):
+            turn = abs(np.angle(np.exp(1j * tracker._heading_change)))
+            return tracker._score - config.heading_cost * frames * turn
+
+        best = max(range(len(self._rivals)), key=lambda k: evidence(self._rivals[k]))
+        rival, result, own_score = self._rivals[best], self._rival_results[best], self._score
+        self._rivals, self._rival_results = [], []
+        if evidence(rival) <= own_score:
+            return own
+        self.__dict__.update(rival.__dict__)      # its whole state: pose, motion, labels
+        return replace(result, warnings=result.warnings + (
+            f'after the gap, a body turned {np.degrees(rival._heading_change):.0f} deg '
+            f'explained {rival._score} marker-views over {frames} frames against '
+            f'{own_score} going on from the last pose: switched to it',))
+
+    def _update_one(self, stamp_s: float, left: ViewObservation,
+                    right: ViewObservation) -> ReconstructionResult:
         warnings: list[str] = []
         if self._last_stamp is not None and stamp_s <= self._last_stamp:
             warnings.append(f'stamp {stamp_s:.6f} s is not after the previous '
@@ -212,10 +267,33 @@ class SkeletonTracker:
             if restarted.initialised:
                 warnings.append(f'{dt:.2f} s without a pair: labelled afresh')
                 return replace(restarted, warnings=tuple(warnings) + restarted.warnings)
-            warnings.append(f'{dt:.2f} s without a pair: tracking on from the last pose')
+            self._start_rivals(stamp_s, dt, data)
+            warnings.append(f'{dt:.2f} s without a pair: tracking on from the last pose, '
+                            f'{len(self._rivals)} other headings followed beside it')
         if self.pose is None:
             return self._start(stamp_s, data, warnings)
         return self._track(stamp_s, dt, data, warnings)
+
+    def _start_rivals(self, stamp_s: float, dt: float, data: list[ViewCandidates]) -> None:
+        """Search the pose afresh about the last one; follow the best headings as rivals."""
+        config = self.config.search
+        pairs = one_to_one_pairs(self.rig, data[0].raw, data[1].raw, self.config.initialise)
+        markers = self.views.triangulate(data[0].ideal[pairs[:, 0]], data[1].ideal[pairs[:, 1]])
+        found = search_pose(self._kinematics, self.views, [d.ideal for d in data],
+                            [d.lk_joint for d in data], markers, self.pose, self.motion.limits,
+                            self.config.fit, self.config.assignment, config)
+        self._rivals, self._rival_results = [], []
+        self._score, self._rival_frames_left = 0, config.rival_frames
+        for hypothesis in found[:config.rivals]:
+            rival = copy.copy(self)
+            rival.__dict__ = copy.deepcopy({k: v for k, v in self.__dict__.items()
+                                            if k not in ('_rivals', '_rival_results')})
+            rival._rivals, rival._rival_results = [], []
+            rival.pose = hypothesis.fit.pose
+            rival._fitted_pixels = hypothesis.fit.pixels
+            rival._heading_change = hypothesis.yaw_rad
+            self._rival_results.append(rival._track(stamp_s, dt, data, []))
+            self._rivals.append(rival)
 
     def _start(self, stamp_s: float, data: list[ViewCandidates],
                warnings: list[str]) -> ReconstructionResult:
@@ -339,6 +417,7 @@ class SkeletonTracker:
             weights = np.where(outliers, 0.0, weights)
             fit = fit_pose(self._kinematics, self.views, measured, weights, fit.pose, prior,
                            sigma, limits, config.fit)
+        self._explained = int(np.count_nonzero(fit.residuals_px <= config.search.inlier_px))
         seen = assigned >= 0
         self._last_seen[seen] = stamp_s
         self._last_fitted_stamp = stamp_s

@@ -1,0 +1,159 @@
+"""Global re-search of the pose when the tracked one cannot be trusted (after a gap).
+
+Frame-to-frame tracking only looks near the prediction. After a gap in the input (a camera or
+its tracker restarted, frames dropped) the person may have turned or walked on; going on from
+the last pose then labels the markers of a turned body with the joints of an unturned one,
+and the labels stay wrong (measured: a 1.3 s gap in the middle of the 360 deg turn left the
+tracked joints 20 cm off for the rest of the clip). The start-pose labelling only helps if
+the person happens to stand in the A-pose again.
+
+So the search tries the root yaw (``yaw_steps`` headings about the vertical) with the body
+otherwise as last seen, each hypothesis moved so that its joints' centre sits on the centre
+of the markers triangulated from both views. Each is refined by a few rounds of "assign each
+view's blobs to the projected joints (the LK trackers' labels as evidence), then fit the
+pose" (``assignment``, ``fit``), with a wide prior, and scored by the markers it explains
+(residual under ``inlier_px`` in a view).
+
+One frame does not decide: side-on, a body explains about as many markers turned by 135 deg
+as unturned, and wrong labels explain markers too. The tracker keeps the best few headings
+as rival trackers for some frames and keeps the one that explained the most markers over
+them (``tracker``); left and right within a heading are the left/right evidence's
+(``hypotheses``).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_mocap.core.body.skeleton import NUM_JOINTS
+from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.skeleton.assignment import AssignmentConfig, assign_view
+from stereo_mocap.core.skeleton.cameras import CameraViews
+from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, FitResult, fit_pose
+from stereo_mocap.core.skeleton.kinematics import NUM_PARAMS, ROOT_POS, ROOT_ROT, BodyKinematics
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Tunables of the global re-search.
+
+    Attributes:
+        yaw_steps: headings tried, evenly spaced over 360 deg (1: only the last heading).
+        rounds: assign-and-fit rounds per heading.
+        gate_px: a blob farther than this from a joint's projection is not assigned to it,
+            ideal pixels.
+        inlier_px: a marker within this of its fitted joint counts as explained, pixels.
+        position_sigma_m, rotation_sigma_rad, angle_sigma_rad: the prior's standard
+            deviations about each hypothesis (wide: the hypothesis is a guess).
+        min_markers: a heading that explains fewer marker-views than this is dropped.
+        rivals: how many headings (the best first) the tracker follows besides going on
+            from the last pose.
+        rival_frames: for how many frames the rivals are followed before the one that
+            explained the most markers is kept.
+        heading_cost: evidence (marker-views per frame) a rival must give per radian of
+            its turn from the last pose.
+    """
+
+    yaw_steps: int = 8
+    rounds: int = 3
+    gate_px: float = 40.0
+    inlier_px: float = 3.0
+    position_sigma_m: float = 0.5
+    rotation_sigma_rad: float = 1.0
+    angle_sigma_rad: float = 1.5
+    min_markers: int = 10
+    rivals: int = 2
+    rival_frames: int = 10
+    heading_cost: float = 1.0
+
+    def __post_init__(self):
+        if min(self.yaw_steps, self.rounds, self.min_markers, self.rival_frames) < 1:
+            raise StereoMocapError('skeleton.search: yaw_steps, rounds, min_markers and '
+                                   'rival_frames must be at least 1')
+        if not (self.gate_px > 0 and self.inlier_px > 0):
+            raise StereoMocapError('skeleton.search: gate_px and inlier_px must be positive')
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """One heading's hypothesis.
+
+    Attributes:
+        fit: its final fit.
+        assigned: (2, 16) candidate index per view and joint, -1 for none.
+        explained: marker-views within ``inlier_px`` of their fitted joints.
+        yaw_rad: the heading change that found it, radians.
+    """
+
+    fit: FitResult
+    assigned: np.ndarray
+    explained: int
+    yaw_rad: float
+
+
+def _yawed(pose: BodyPose, yaw: float) -> BodyPose:
+    c, s = np.cos(yaw), np.sin(yaw)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return BodyPose(pose.root_position.copy(), turn @ pose.root_rotation, pose.dofs.copy())
+
+
+def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list[np.ndarray],
+                lk_joints: list[np.ndarray], markers: np.ndarray, last: BodyPose,
+                limits: np.ndarray, fit: FitConfig, assignment: AssignmentConfig,
+                config: SearchConfig) -> list[SearchResult]:
+    """Search the root heading for poses that explain the markers.
+
+    Args:
+        kinematics: the person's forward kinematics.
+        views: the cameras (two: assignments are per view).
+        candidates: per view, (M_v, 2) ideal pixels of the blobs.
+        lk_joints: per view, (M_v,) the joint the view's LK tracker followed onto each blob,
+            -1 for none (its labels are evidence here as in tracking).
+        markers: (K, 3) blob pairs triangulated from both views (any labels), metres,
+            world frame; their centre places each hypothesis.
+        last: the last trusted pose.
+        limits: (21, 2) joint-angle limits, radians.
+        fit: the fit's tunables.
+        assignment: the assignment's tunables (its null cost).
+        config: the search's tunables.
+
+    Returns:
+        The headings' hypotheses that explain at least ``min_markers`` marker-views, the
+        most explaining first (ties: the lower robust cost).
+    """
+    sigma = np.full(NUM_PARAMS, config.angle_sigma_rad)
+    sigma[ROOT_POS] = config.position_sigma_m
+    sigma[ROOT_ROT] = config.rotation_sigma_rad
+    gates = np.full(NUM_JOINTS, config.gate_px)
+    found = []
+    for step in range(config.yaw_steps):
+        yaw = 2.0 * np.pi * step / config.yaw_steps
+        pose = _yawed(last, yaw)
+        if len(markers):
+            positions, _ = kinematics.forward(pose.root_position, pose.root_rotation,
+                                              pose.dofs)
+            shift = markers.mean(axis=0) - positions.mean(axis=0)
+            pose = BodyPose(pose.root_position + shift, pose.root_rotation, pose.dofs)
+        hypothesis = pose
+        result, assigned = None, None
+        for _ in range(config.rounds):
+            positions, _ = kinematics.forward(pose.root_position, pose.root_rotation,
+                                              pose.dofs)
+            pixels, depth = views.project(positions)
+            assigned = np.full((2, NUM_JOINTS), -1, dtype=np.intp)
+            measured = np.full((2, NUM_JOINTS, 2), np.nan)
+            for v in range(2):
+                usable = depth[v] > fit.min_depth_m
+                labels = assign_view(pixels[v], gates, candidates[v], lk_joints[v], usable,
+                                     np.zeros(NUM_JOINTS, dtype=bool), assignment)
+                assigned[v] = labels.candidate
+                rows = assigned[v] >= 0
+                measured[v, rows] = candidates[v][assigned[v, rows]]
+            result = fit_pose(kinematics, views, measured, (assigned >= 0).astype(float),
+                              pose, hypothesis, sigma, limits, fit)
+            pose = result.pose
+        explained = int(np.count_nonzero(result.residuals_px <= config.inlier_px))
+        if explained >= config.min_markers:
+            found.append(SearchResult(result, np.where(result.residuals_px <= config.inlier_px,
+                                                       assigned, -1), explained, yaw))
+    return sorted(found, key=lambda h: (-h.explained, h.fit.cost))
