@@ -48,7 +48,10 @@ from stereo_mocap.ros.graph import (
     stereo_graph,
 )
 
-SCENE_S, SCENE_FPS = 2.0, 15.0
+# 10 fps keeps the seven processes' graph unsaturated on 2 cores (the synthetic source renders
+# each pair on the fly): at 15 fps the trackers' hints came late in some runs, and late hints
+# make the angles depend on timing, which this test must not measure.
+SCENE_S, SCENE_FPS = 3.0, 10.0
 NUM_FRAMES = round(SCENE_S * SCENE_FPS)
 STARTUP_TIMEOUT_S = 60.0
 STORAGES = ('mcap', 'sqlite3')

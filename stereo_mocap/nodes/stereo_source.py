@@ -300,12 +300,12 @@ class StereoSource(Node):
         stamp = conversions.ns_to_stamp(self._stamp_ns(number))
         for side, pixels in (('left', frame.left_image), ('right', frame.right_image)):
             frame_id = self._frame_ids[side]
-            self._info_pubs[side].publish(conversions.camera_info_to_msg(
-                self._camera_infos[side], stamp, frame_id))
             # Reusing the previous message's buffer is safe: publish() serialises at once.
             self._images[side] = conversions.array_to_image(
                 pixels, 'mono8', stamp, frame_id, out=self._images[side])
             self._image_pubs[side].publish(self._images[side])
+            self._info_pubs[side].publish(conversions.camera_info_to_msg(
+                self._camera_infos[side], stamp, frame_id))
         if self._ground_truth:
             self._publish_truth(frame.truth, stamp)
         self.frames_published += 1
