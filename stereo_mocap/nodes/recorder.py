@@ -436,6 +436,13 @@ def main(args: list[str] | None = None) -> int:
     except StereoMocapError as exc:
         rclpy.logging.get_logger('recorder').error(str(exc))
         status = 1
+    except RuntimeError:
+        # A SIGTERM that shuts the context down while the executor builds its wait set
+        # surfaces as RCLError ("the given context is not valid"), a RuntimeError, instead of
+        # ExternalShutdownException (seen once in about fifteen suite runs): that is the
+        # shutdown asked for. Anything else with the context still valid is a real error.
+        if rclpy.ok():
+            raise
     finally:
         _ignore_sigint()
         if node is not None:
