@@ -97,3 +97,16 @@ def test_after_a_gap_mid_turn_the_turned_body_is_found():
     error_mm = 1000.0 * np.linalg.norm(run.points[after] - run.truth_points[after], axis=2)
     assert tracked.mean() > 0.8
     assert np.mean(error_mm[tracked]) < 10.0
+
+
+def test_a_second_gap_during_the_rivalry_starts_it_again():
+    scene = SyntheticStereoScene(SceneConfig.realistic('turn', 10.0))
+    frames = render_frames(scene, [i for i in range(190)
+                                   if not (100 <= i < 130 or 134 <= i < 150)])
+    run = run_scene(scene, PipelineConfig(model='skeleton'), frames)
+    gaps = [text for _, text in run.warnings if 'other headings followed' in text]
+    assert len(gaps) == 2
+    after = slice(-20, None)
+    tracked = run.states[after] == TrackState.TRACKED
+    error_mm = 1000.0 * np.linalg.norm(run.points[after] - run.truth_points[after], axis=2)
+    assert tracked.mean() > 0.5 and np.mean(error_mm[tracked]) < 10.0

@@ -207,9 +207,10 @@ class SkeletonTracker:
         Returns:
             The frame's joints, states, diagnostics and the hints for the next frame.
         """
-        had_rivals = bool(self._rivals)
+        rivals = self._rivals
         result = self._update_one(float(stamp_s), left, right)
-        if had_rivals and self._rivals:
+        if rivals and self._rivals is rivals:
+            # (Rivals started by this frame's gap, or dropped by a reset, are not run again.)
             self._rival_results = [r.update(stamp_s, left, right) for r in self._rivals]
         if not self._rivals:
             return result
