@@ -102,6 +102,7 @@ class FitResult:
     Attributes:
         pose: the fitted pose.
         positions: (16, 3) the fitted joints, metres, world frame.
+        frames: (16, 3, 3) the fitted joints' frames in the world.
         residuals_px: (V, 16) distance of each used marker from the fitted joint's
             projection, ideal pixels (NaN where the joint had no marker in that view).
         pixels: (V, 16, 2) the fitted joints' projections, ideal pixels.
@@ -110,6 +111,7 @@ class FitResult:
 
     pose: BodyPose
     positions: np.ndarray
+    frames: np.ndarray
     residuals_px: np.ndarray
     pixels: np.ndarray
     cost: float
@@ -143,8 +145,8 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
     c2 = config.robust_scale_px ** 2
 
     def evaluate(pose: BodyPose):
-        positions, _, jac = kinematics.forward(pose.root_position, pose.root_rotation,
-                                               pose.dofs, jacobian=True)
+        positions, frames, jac = kinematics.forward(pose.root_position, pose.root_rotation,
+                                                    pose.dofs, jacobian=True)
         pixels, depth, pix_jac = views.project_with_jacobian(positions, jac)
         residual = pixels - measured                                     # (V, 16, 2)
         squared = np.sum(residual ** 2, axis=-1)
@@ -152,14 +154,15 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
         prior_residual = pose.difference(prior)
         cost = (float(np.sum(w * c2 * np.log1p(squared / c2)))
                 + float(prior_residual ** 2 @ prior_info))
-        return cost, (positions, pixels, pix_jac, residual, squared, w, prior_residual)
+        return cost, (positions, frames, pixels, pix_jac, residual, squared, w,
+                      prior_residual)
 
     pose = start
     cost, state = evaluate(pose)
     damping = config.damping
     accepted = 0
     for _ in range(4 * config.iterations):
-        positions, pixels, pix_jac, residual, squared, w, prior_residual = state
+        _, _, pixels, pix_jac, residual, squared, w, prior_residual = state
         # Cauchy IRLS weights at the current point.
         w_robust = np.repeat((w / (1.0 + squared / c2)).reshape(-1), 2)
         flat_jac = pix_jac.reshape(-1, NUM_PARAMS)
@@ -197,6 +200,6 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
             damping *= 10.0
             if damping > 1e3:
                 break
-    positions, pixels, _, _, squared, w, _ = state
+    positions, frames, pixels, _, _, squared, w, _ = state
     residual_px = np.where(usable & (w > 0), np.sqrt(squared), np.nan)
-    return FitResult(pose, positions, residual_px, pixels, cost)
+    return FitResult(pose, positions, frames, residual_px, pixels, cost)

@@ -30,7 +30,13 @@ from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.skeleton.assignment import AssignmentConfig, assign_view
 from stereo_mocap.core.skeleton.cameras import CameraViews
 from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, FitResult, fit_pose
-from stereo_mocap.core.skeleton.kinematics import NUM_PARAMS, ROOT_POS, ROOT_ROT, BodyKinematics
+from stereo_mocap.core.skeleton.kinematics import (
+    NUM_PARAMS,
+    ROOT_POS,
+    ROOT_ROT,
+    BodyKinematics,
+    rotation_from_vector,
+)
 
 
 @dataclass(frozen=True)
@@ -80,21 +86,18 @@ class SearchResult:
 
     Attributes:
         fit: its final fit.
-        assigned: (2, 16) candidate index per view and joint, -1 for none.
         explained: marker-views within ``inlier_px`` of their fitted joints.
         yaw_rad: the heading change that found it, radians.
     """
 
     fit: FitResult
-    assigned: np.ndarray
     explained: int
     yaw_rad: float
 
 
-def _yawed(pose: BodyPose, yaw: float) -> BodyPose:
-    c, s = np.cos(yaw), np.sin(yaw)
-    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return BodyPose(pose.root_position.copy(), turn @ pose.root_rotation, pose.dofs.copy())
+def explained_markers(fit: FitResult, config: SearchConfig) -> int:
+    """Marker-views of a fit within ``inlier_px`` of their fitted joints: a hypothesis's score."""
+    return int(np.count_nonzero(fit.residuals_px <= config.inlier_px))
 
 
 def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list[np.ndarray],
@@ -128,14 +131,16 @@ def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list
     found = []
     for step in range(config.yaw_steps):
         yaw = 2.0 * np.pi * step / config.yaw_steps
-        pose = _yawed(last, yaw)
+        pose = BodyPose(last.root_position,
+                        rotation_from_vector(np.array([0.0, 0.0, yaw])) @ last.root_rotation,
+                        last.dofs)
         if len(markers):
             positions, _ = kinematics.forward(pose.root_position, pose.root_rotation,
                                               pose.dofs)
             shift = markers.mean(axis=0) - positions.mean(axis=0)
             pose = BodyPose(pose.root_position + shift, pose.root_rotation, pose.dofs)
         hypothesis = pose
-        result, assigned = None, None
+        result = None
         for _ in range(config.rounds):
             positions, _ = kinematics.forward(pose.root_position, pose.root_rotation,
                                               pose.dofs)
@@ -152,8 +157,7 @@ def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list
             result = fit_pose(kinematics, views, measured, (assigned >= 0).astype(float),
                               pose, hypothesis, sigma, limits, fit)
             pose = result.pose
-        explained = int(np.count_nonzero(result.residuals_px <= config.inlier_px))
+        explained = explained_markers(result, config)
         if explained >= config.min_markers:
-            found.append(SearchResult(result, np.where(result.residuals_px <= config.inlier_px,
-                                                       assigned, -1), explained, yaw))
+            found.append(SearchResult(result, explained, yaw))
     return sorted(found, key=lambda h: (-h.explained, h.fit.cost))

@@ -58,7 +58,7 @@ from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
 from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
 from stereo_mocap.core.skeleton.reacquire import ReacquireConfig
-from stereo_mocap.core.skeleton.search import SearchConfig, search_pose
+from stereo_mocap.core.skeleton.search import SearchConfig, explained_markers, search_pose
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
@@ -418,7 +418,7 @@ class SkeletonTracker:
             weights = np.where(outliers, 0.0, weights)
             fit = fit_pose(self._kinematics, self.views, measured, weights, fit.pose, prior,
                            sigma, limits, config.fit)
-        self._explained = int(np.count_nonzero(fit.residuals_px <= config.search.inlier_px))
+        self._explained = explained_markers(fit, config.search)
         seen = assigned >= 0
         self._last_seen[seen] = stamp_s
         self._last_fitted_stamp = stamp_s
@@ -446,14 +446,14 @@ class SkeletonTracker:
         if not first:
             observed = np.any(PARAM_MOVES_JOINT[any_view], axis=0)
             self.motion.update(self.pose, fit.pose, dt, observed)
-        # The markers measured in both views, and the fitted joints' frames (rotations only:
-        # the same whatever the person model's lengths).
+        # The markers measured in both views feed the person model's calibration (with the
+        # fitted frames: rotations only, the same whatever lengths it gives this frame).
         both, markers = two_view_markers(self.views, data, assigned)
         measured = np.full((NUM_JOINTS, 3), np.nan)
         measured[both] = markers
-        _, frames = self._kinematics.forward(fit.pose.root_position, fit.pose.root_rotation,
-                                             fit.pose.dofs)
-        self._calibrate(measured, frames)
+        is_measured = np.all(np.isfinite(measured), axis=1)
+        if not self.person.calibrated and np.count_nonzero(is_measured) >= 4:
+            self.person.add_frame(measured, is_measured, fit.frames)
         self._refresh_kinematics()      # ``skeleton`` is the person's from this frame on
         self.pose = fit.pose
         self._fitted_pixels = fit.pixels
@@ -465,16 +465,16 @@ class SkeletonTracker:
             warnings.append(f'only {count} joints had a marker for {self._weak_frames} '
                             f'frames: tracking lost, re-initialising from the blobs')
         hints = self._hints(stamp_s, dt, data, assigned, fit.pixels)
-        positions = self._published_positions(fit, frames, measured, data, assigned)
+        positions = self._published_positions(fit, measured, is_measured, data, assigned)
         result = self._result(stamp_s, positions, states, fit.residuals_px, data, assigned,
-                              hints, warnings)
+                              both, hints, warnings)
         if lost:
             self.pose = None
             self.motion.reset()
             self._weak_frames = 0
         return result
 
-    def _published_positions(self, fit, frames, measured, data, assigned) -> np.ndarray:
+    def _published_positions(self, fit, measured, is_measured, data, assigned) -> np.ndarray:
         """(16, 3) the published joints: the markers where measured, the model elsewhere.
 
         A joint with a marker in both views is its triangulated marker: two views fix its
@@ -485,19 +485,12 @@ class SkeletonTracker:
         one view is then moved onto that view's ray (exact in the image, depth from the
         chain).
         """
-        is_measured = np.all(np.isfinite(measured), axis=1)
-        out = self._offsets.place(np.asarray(fit.positions), frames, measured, is_measured)
+        out = self._offsets.place(np.asarray(fit.positions), fit.frames, measured, is_measured)
         for v in range(2):
             one = np.flatnonzero((assigned[v] >= 0) & (assigned[1 - v] < 0))
             if one.size:
                 out[one] = self.views.onto_rays(v, data[v].ideal[assigned[v, one]], out[one])
         return out
-
-    def _calibrate(self, measured: np.ndarray, frames: np.ndarray) -> None:
-        """Feed the person model the joints measured in both views (NaN rows: not)."""
-        is_measured = np.all(np.isfinite(measured), axis=1)
-        if not self.person.calibrated and np.count_nonzero(is_measured) >= 4:
-            self.person.add_frame(measured, is_measured, frames)
 
     def _refresh_kinematics(self) -> None:
         if self._kinematics_version != self.person.version:
@@ -519,7 +512,7 @@ class SkeletonTracker:
                                   assigned[v], data[v].lk_joint, data[v].lk_tracked))
         return out[0], out[1]
 
-    def _result(self, stamp_s, positions, states, residuals, data, assigned, hints,
+    def _result(self, stamp_s, positions, states, residuals, data, assigned, both, hints,
                 warnings) -> ReconstructionResult:
         points_world = np.where((states == TrackState.LOST)[:, None], np.nan, positions)
         used = np.isfinite(residuals)
@@ -527,7 +520,6 @@ class SkeletonTracker:
             reprojection = (np.where(used, residuals, 0.0).sum(axis=0)
                             / np.where(used.any(axis=0), used.sum(axis=0), np.nan))
         epipolar = np.full(NUM_JOINTS, np.nan)
-        both = np.flatnonzero((assigned[0] >= 0) & (assigned[1] >= 0))
         if both.size:
             epipolar[both] = symmetric_epipolar_distance(
                 self._fundamental, data[0].ideal[assigned[0, both]],
