@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stereo_mocap.core.body.skeleton import Skeleton
-from stereo_mocap.core.evaluation import SequenceRun, score
+from stereo_mocap.core.evaluation import SequenceRun, after_frame, score
 from stereo_mocap.core.metrics import (
     coverage_pct,
     longest_all_lost_run,
@@ -72,3 +72,19 @@ def test_score_reports_the_new_columns():
         'truth_points', 'truth_rotations', 'truth_visible', 'points', 'states', 'rotations',
         'dof_positions', 'seconds_per_frame', 'warnings', 'skeleton')]))
     assert unknown.longest_all_lost_frames == 3 and np.isnan(unknown.longest_all_lost_s)
+
+
+def test_after_frame_cuts_at_a_scene_frame_not_a_row():
+    # Frames 2-4 never arrived: row 2 is scene frame 5.
+    indices = np.array([0, 1, 5, 6])
+    frames = len(indices)
+    truth = np.zeros((frames, 16, 3))
+    rotations = np.broadcast_to(np.eye(3), (frames, 16, 3, 3)).copy()
+    states = np.full((frames, 16), T, dtype=np.uint8)
+    run = SequenceRun(truth, rotations, np.ones((frames, 16), dtype=bool), truth.copy(),
+                      states, rotations, np.zeros((frames, 21)), np.zeros(frames),
+                      ((1, 'before the gap'), (5, 'after the gap')),
+                      Skeleton.from_height(1.75), fps=30.0, frame_indices=indices)
+    after = after_frame(run, 5)
+    assert list(after.frame_indices) == [5, 6] and after.points.shape[0] == 2
+    assert after.warnings == ((5, 'after the gap'),)

@@ -205,15 +205,14 @@ def _gap_row(name: str, scene: SyntheticStereoScene, frames: list, gap: tuple[in
     """The skeleton tracker after a gap in the input, with and without the search."""
     first, last = gap
     kept = [f for f in frames if not first <= f.truth.frame_index < last]
-    after = next(i for i, f in enumerate(kept) if f.truth.frame_index >= last)
-    cells = []
+    cells, switched = [], False
     for search in (NO_SEARCH, base.skeleton.search):
         config = replace(base, model='skeleton', skeleton=replace(base.skeleton, search=search))
-        run = after_frame(run_scene(scene, config, kept), after)
+        run = after_frame(run_scene(scene, config, kept), last)
         s = score(run)
         cells.append(f'{_number(s.mpjpe_mean_mm)} / {_number(s.mpjpe_tracked_mm)} / '
                      f'{_number(s.coverage_pct)}')
-    switched = any('switched to it' in text for _, text in run.warnings)
+        switched = any('switched to it' in text for _, text in run.warnings)   # with it
     return (f'| {name} | {first}-{last - 1} ({(last - first) / scene.fps:.1f} s) | {cells[0]} | '
             f'{cells[1]} | {"yes" if switched else "no"} |')
 

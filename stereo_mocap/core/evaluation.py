@@ -48,6 +48,8 @@ class SequenceRun:
         skeleton: the true skeleton (for the observable-rotation metric).
         fps: the scene's frame rate, frames per second (None if unknown: durations in
             seconds are then NaN).
+        frame_indices: (F,) the scene frame index of each row (the one ``warnings`` give),
+            None if unknown; rows and frame indices differ when frames were left out.
     """
 
     truth_points: np.ndarray
@@ -61,6 +63,7 @@ class SequenceRun:
     warnings: tuple[tuple[int, str], ...]
     skeleton: Skeleton
     fps: float | None = None
+    frame_indices: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -129,7 +132,8 @@ def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
                               scene.skeleton)
     truth_points, truth_rotations, truth_visible = [], [], []
     points, states, rotations, dofs, seconds, warnings = [], [], [], [], [], []
-    for frame in (render_frames(scene) if frames is None else frames):
+    frames = render_frames(scene) if frames is None else frames
+    for frame in frames:
         started = time.perf_counter()
         result = pipeline.process(frame.truth.stamp_s, frame.left_image, frame.right_image)
         seconds.append(time.perf_counter() - started)
@@ -145,7 +149,8 @@ def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
     return SequenceRun(np.stack(truth_points), np.stack(truth_rotations),
                        np.stack(truth_visible), np.stack(points), np.stack(states),
                        np.stack(rotations), np.stack(dofs), np.asarray(seconds),
-                       tuple(warnings), scene.skeleton, fps=scene.fps)
+                       tuple(warnings), scene.skeleton, fps=scene.fps,
+                       frame_indices=np.array([f.truth.frame_index for f in frames]))
 
 
 def score(run: SequenceRun) -> Scores:
@@ -182,15 +187,18 @@ def score(run: SequenceRun) -> Scores:
 
 
 def after_frame(run: SequenceRun, first: int) -> SequenceRun:
-    """The part of a run from its ``first``-th frame on (to score what follows a gap)."""
-    rows = slice(first, None)
+    """The part of a run from scene frame ``first`` on (to score what follows a gap)."""
+    if run.frame_indices is None:
+        raise ValueError('after_frame needs the run\'s frame_indices')
+    rows = slice(int(np.searchsorted(run.frame_indices, first)), None)
     return replace(run, truth_points=run.truth_points[rows],
                    truth_rotations=run.truth_rotations[rows],
                    truth_visible=run.truth_visible[rows], points=run.points[rows],
                    states=run.states[rows], rotations=run.rotations[rows],
                    dof_positions=run.dof_positions[rows],
                    seconds_per_frame=run.seconds_per_frame[rows],
-                   warnings=tuple((f, w) for f, w in run.warnings if f >= first))
+                   warnings=tuple((f, w) for f, w in run.warnings if f >= first),
+                   frame_indices=run.frame_indices[rows])
 
 
 @dataclass(frozen=True)
