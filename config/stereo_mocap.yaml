@@ -137,6 +137,7 @@
     #     frames: 20
     #     trim: 0.2
     #     max_relative_change: 0.4
+    #     max_torso_change_m: 0.2
     #     max_frames: 90
     #   reacquire:                # re-acquisition of limbs from free blobs
     #     bone_tolerance: 0.1

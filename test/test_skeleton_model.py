@@ -260,6 +260,24 @@ def test_person_model_trimmed_calibration_is_held():
     assert person.skeleton is held
 
 
+def test_person_model_takes_a_high_pelvis_and_refuses_a_torso_marker_on_another_joint():
+    # The CMU run's pelvis joint sits 19 cm above its hip joints (the default: 5 cm).
+    offsets = np.array(SKELETON.offsets)
+    for hip in (J['r_hip'], J['l_hip']):
+        offsets[hip, 2] = -0.19
+    true = Skeleton(offsets=offsets, pelvis_height=SKELETON.pelvis_height + 0.14)
+    points = _standing_points(true)
+    _, frames = BodyKinematics(true).forward(points[0], np.eye(3), np.zeros(21))
+    wrong = points.copy()
+    wrong[J['r_shoulder']] = points[J['r_elbow']]      # a shoulder labelled on its elbow
+    person = PersonModel(SKELETON)
+    person.add_frame(wrong, np.ones(NUM_JOINTS, dtype=bool), frames)
+    np.testing.assert_allclose(person.skeleton.offsets[J['r_hip']], offsets[J['r_hip']],
+                               atol=1e-9)
+    np.testing.assert_array_equal(person.skeleton.offsets[J['r_shoulder']],
+                                  SKELETON.offsets[J['r_shoulder']])
+
+
 def test_capsules_predict_the_renderers_occlusion():
     scene = SyntheticStereoScene(SceneConfig(motion='turn', duration_s=6.0))
     radii = segment_radii(scene.skeleton)

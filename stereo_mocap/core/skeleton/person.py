@@ -33,8 +33,14 @@ class PersonCalibrationConfig:
     Attributes:
         frames: samples per segment before its value is fixed.
         trim: share of the samples cut at each end before averaging (0.2 = 20 %).
-        max_relative_change: a calibrated length differing from the prior by more than this
-            share is refused (a mislabelled marker, not a person): the prior is kept.
+        max_relative_change: a calibrated limb or head length differing from the prior by
+            more than this share is refused (a mislabelled marker, not a person): the prior
+            is kept.
+        max_torso_change_m: the same for a torso offset, as the distance between the
+            calibrated and the prior vector, metres. Absolute, because where a marker set
+            puts its torso joints differs by more than any share of the short torso
+            segments: the CMU run's pelvis joint is 19 cm above its hip joints, twice the
+            default's pelvis-hip offset.
         max_frames: after this many frames offered the calibration ends whatever it has: a
             segment with fewer samples keeps their trimmed mean (or the prior without any),
             so a marker hidden through the start pose does not keep the person changing.
@@ -44,6 +50,7 @@ class PersonCalibrationConfig:
     max_frames: int = 90
     trim: float = 0.2
     max_relative_change: float = 0.4
+    max_torso_change_m: float = 0.2
 
     def __post_init__(self):
         if int(self.frames) != self.frames or self.frames < 1:
@@ -127,8 +134,12 @@ class PersonModel:
             prior = offsets[j]
             prior_length = float(np.linalg.norm(prior))
             candidate = value if j in TORSO_SEGMENTS else prior / prior_length * value[0]
-            length = float(np.linalg.norm(candidate))
-            if abs(length - prior_length) <= self.config.max_relative_change * prior_length:
+            if j in TORSO_SEGMENTS:
+                plausible = np.linalg.norm(candidate - prior) <= self.config.max_torso_change_m
+            else:
+                plausible = (abs(value[0] - prior_length)
+                             <= self.config.max_relative_change * prior_length)
+            if plausible:
                 offsets[j] = candidate
         pelvis_height = self.prior.pelvis_height * (
             float(np.sum(np.linalg.norm(offsets[[J['r_hip'], J['r_knee'], J['r_ankle']]],
