@@ -149,7 +149,8 @@
     #     threshold: 8.0
     #   offsets:                  # markers' offsets from the model, for unmeasured joints
     #     smoothing: 0.3
-    #   search:                   # the pose searched afresh after a gap, rival headings
+    #   search:                   # the pose searched afresh (after a gap, or when markers
+    #                             # stay unexplained), rivals followed
     #     yaw_steps: 8
     #     rounds: 3
     #     gate_px: 40.0
@@ -161,6 +162,11 @@
     #     rivals: 2
     #     rival_frames: 10
     #     heading_cost: 1.0
+    #     min_gain: 1.0
+    #     free_blobs: 2
+    #     free_frames: 5
+    #     cooldown_s: 1.0
+    #     tracked_turn_deg: 45.0
     #   body_height_m: 1.75
     #   max_residual_px: 8.0
     #   seed_below_px: 1.0

@@ -1,17 +1,19 @@
 """The skeleton tracker on realistic scenes, beside the single-frame oracle."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from stereo_mocap.core.body.skeleton import Skeleton
+from stereo_mocap.core.body.skeleton import JOINT_INDEX, Skeleton
 from stereo_mocap.core.evaluation import render_frames, run_scene, score
 from stereo_mocap.core.oracle import oracle_points, run_oracle
 from stereo_mocap.core.pipeline import PipelineConfig
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
+from stereo_mocap.core.skeleton.search import SearchConfig
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.detection import detect_markers
@@ -97,6 +99,29 @@ def test_after_a_gap_mid_turn_the_turned_body_is_found():
     error_mm = 1000.0 * np.linalg.norm(run.points[after] - run.truth_points[after], axis=2)
     assert tracked.mean() > 0.8
     assert np.mean(error_mm[tracked]) < 10.0
+
+
+def test_a_wrist_on_its_elbows_marker_is_undone_by_the_search_while_tracking():
+    # CMU 01_01, no gap: at frame ~90 the left wrist takes its elbow's marker (the LK
+    # trackers follow the wrong labels) and its own marker stays free in both views; going
+    # on from the prediction keeps it there for a second (about 20 cm off). Five frames
+    # with free blobs start the search, and its rival, explaining every marker, wins.
+    scene = SyntheticStereoScene(SceneConfig.realistic(
+        CMU_DIR / '01_01_forward_jumps_turn_around.bvh', duration_s=4.5))
+    frames = render_frames(scene)
+    wrist = JOINT_INDEX['l_wrist']
+    errors = {}
+    for name, search in (('off', SearchConfig(min_markers=10 ** 6)), ('on', SearchConfig())):
+        config = PipelineConfig(model='skeleton')
+        config = replace(config, skeleton=replace(config.skeleton, search=search))
+        run = run_scene(scene, config, frames)
+        errors[name] = 1000.0 * np.linalg.norm(run.points[110:126, wrist]
+                                               - run.truth_points[110:126, wrist], axis=1)
+        if name == 'on':
+            assert any('markers the pose does not explain' in text
+                       for _, text in run.warnings), run.warnings
+    assert np.nanmean(errors['off']) > 100.0          # the failure the search is for
+    assert np.nanmean(errors['on']) < 10.0
 
 
 def test_a_second_gap_during_the_rivalry_starts_it_again():

@@ -1,4 +1,4 @@
-"""Global re-search of the pose when the tracked one cannot be trusted (after a gap).
+"""Global re-search of the pose when the tracked one cannot be trusted.
 
 Frame-to-frame tracking only looks near the prediction. After a gap in the input (a camera or
 its tracker restarted, frames dropped) the person may have turned or walked on; going on from
@@ -14,10 +14,15 @@ view's blobs to the projected joints (the LK trackers' labels as evidence), then
 pose" (``assignment``, ``fit``), with a wide prior, and scored by the markers it explains
 (residual under ``inlier_px`` in a view).
 
-One frame does not decide: side-on, a body explains about as many markers turned by 135 deg
-as unturned, and wrong labels explain markers too. The tracker keeps the best few headings
-as rival trackers for some frames and keeps the one that explained the most markers over
-them (``tracker``); left and right within a heading are the left/right evidence's
+The tracker searches after a gap, and while tracking when blobs are left to no joint frame
+after frame (``free_blobs``, ``free_frames``): a limb folded onto the wrong markers, a body
+turned under the model. Tracking near the prediction cannot undo such labels; measured on
+CMU 01_01, a wrist sat on its elbow's marker for a second, its own marker unclaimed in both
+views. Then only headings near the tracked one are tried (``tracked_turn_deg``): the body
+was tracked until a few frames ago.
+
+One frame does not decide: the best hypotheses are followed as rival trackers
+(``rivalry``); left and right within a heading are the left/right evidence's
 (``hypotheses``).
 """
 
@@ -52,12 +57,20 @@ class SearchConfig:
         position_sigma_m, rotation_sigma_rad, angle_sigma_rad: the prior's standard
             deviations about each hypothesis (wide: the hypothesis is a guess).
         min_markers: a heading that explains fewer marker-views than this is dropped.
-        rivals: how many headings (the best first) the tracker follows besides going on
-            from the last pose.
-        rival_frames: for how many frames the rivals are followed before the one that
-            explained the most markers is kept.
+        rivals: how many hypotheses (the best first) the tracker follows besides its own
+            pose (``rivalry``).
+        rival_frames: for how many frames the rivals are followed before the evidence
+            decides.
         heading_cost: evidence (marker-views per frame) a rival must give per radian of
-            its turn from the last pose.
+            its turn from the pose searched about.
+        min_gain: after a search while tracking, a rival replaces the tracked pose only if
+            its evidence beats it by more than this many marker-views per frame.
+        free_blobs, free_frames: the search runs while tracking when at least
+            ``free_blobs`` blobs (both views together) are left to no joint for
+            ``free_frames`` consecutive frames ...
+        cooldown_s: ... and the last search is at least this long ago, seconds.
+        tracked_turn_deg: that search only tries headings within this of the tracked one,
+            degrees.
     """
 
     yaw_steps: int = 8
@@ -71,13 +84,25 @@ class SearchConfig:
     rivals: int = 2
     rival_frames: int = 10
     heading_cost: float = 1.0
+    min_gain: float = 1.0
+    free_blobs: int = 2
+    free_frames: int = 5
+    cooldown_s: float = 1.0
+    tracked_turn_deg: float = 45.0
 
     def __post_init__(self):
         if min(self.yaw_steps, self.rounds, self.min_markers, self.rival_frames) < 1:
             raise StereoMocapError('skeleton.search: yaw_steps, rounds, min_markers and '
                                    'rival_frames must be at least 1')
-        if not (self.gate_px > 0 and self.inlier_px > 0):
-            raise StereoMocapError('skeleton.search: gate_px and inlier_px must be positive')
+        if min(self.free_blobs, self.free_frames) < 1:
+            raise StereoMocapError('skeleton.search: free_blobs and free_frames must be at '
+                                   'least 1')
+        if not (self.gate_px > 0 and self.inlier_px > 0 and 0 < self.tracked_turn_deg <= 180):
+            raise StereoMocapError('skeleton.search: gate_px and inlier_px must be positive, '
+                                   'tracked_turn_deg in (0, 180]')
+        if not (self.min_gain >= 0 and self.cooldown_s >= 0 and self.heading_cost >= 0):
+            raise StereoMocapError('skeleton.search: min_gain, cooldown_s and heading_cost '
+                                   'must be >= 0')
 
 
 @dataclass(frozen=True)
@@ -103,7 +128,7 @@ def explained_markers(fit: FitResult, config: SearchConfig) -> int:
 def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list[np.ndarray],
                 lk_joints: list[np.ndarray], markers: np.ndarray, last: BodyPose,
                 limits: np.ndarray, fit: FitConfig, assignment: AssignmentConfig,
-                config: SearchConfig) -> list[SearchResult]:
+                config: SearchConfig, max_turn_rad: float = np.pi) -> list[SearchResult]:
     """Search the root heading for poses that explain the markers.
 
     Args:
@@ -119,6 +144,7 @@ def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list
         fit: the fit's tunables.
         assignment: the assignment's tunables (its null cost).
         config: the search's tunables.
+        max_turn_rad: only headings within this of the last pose's are tried, radians.
 
     Returns:
         The headings' hypotheses that explain at least ``min_markers`` marker-views, the
@@ -131,6 +157,8 @@ def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list
     found = []
     for step in range(config.yaw_steps):
         yaw = 2.0 * np.pi * step / config.yaw_steps
+        if abs(np.angle(np.exp(1j * yaw))) > max_turn_rad + 1e-9:
+            continue
         pose = BodyPose(last.root_position,
                         rotation_from_vector(np.array([0.0, 0.0, yaw])) @ last.root_rotation,
                         last.dofs)

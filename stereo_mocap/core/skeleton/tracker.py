@@ -58,6 +58,7 @@ from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
 from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
 from stereo_mocap.core.skeleton.reacquire import ReacquireConfig
+from stereo_mocap.core.skeleton.rivalry import Rival, Rivalry
 from stereo_mocap.core.skeleton.search import SearchConfig, explained_markers, search_pose
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
@@ -166,16 +167,19 @@ class SkeletonTracker:
         self._last_any = np.full(NUM_JOINTS, -np.inf)
         self._weak_frames = 0
         self._explained = 0           # marker-views the last fit explained (``search``)
-        self._rivals: list[SkeletonTracker] = []   # other headings after a gap
-        self._rival_results: list[ReconstructionResult] = []
-        self._rival_frames_left = 0
-        self._score = 0               # marker-views explained while rivals are followed
-        self._heading_change = 0.0    # a rival's heading from the last pose, radians
+        self._rivalry: Rivalry | None = None    # poses the last search found, followed
+        self._free_frames = 0         # consecutive frames with blobs no joint explains
+        self._last_search = -np.inf   # stamp of the last search
 
     @property
     def initialised(self) -> bool:
         """Whether a pose is being tracked."""
         return self.pose is not None
+
+    @property
+    def explained(self) -> int:
+        """Marker-views the last frame's fit explained (``search.explained_markers``)."""
+        return self._explained
 
     @property
     def skeleton(self) -> Skeleton:
@@ -207,46 +211,23 @@ class SkeletonTracker:
         Returns:
             The frame's joints, states, diagnostics and the hints for the next frame.
         """
-        rivals = self._rivals
+        rivalry = self._rivalry
         result = self._update_one(float(stamp_s), left, right)
-        if rivals and self._rivals is rivals:
-            # (Rivals started by this frame's gap, or dropped by a reset, are not run again.)
-            self._rival_results = [r.update(stamp_s, left, right) for r in self._rivals]
-        if not self._rivals:
+        if rivalry is not None and self._rivalry is rivalry:
+            # (Rivals started by this frame's search, or dropped by a reset, are not run.)
+            rivalry.follow(stamp_s, left, right)
+        if self._rivalry is None:
             return result
-        self._score += self._explained
-        for rival in self._rivals:
-            rival._score += rival._explained
-        self._rival_frames_left -= 1
-        if self._rival_frames_left > 0:
+        self._rivalry.count(self._explained)
+        if not self._rivalry.decided:
             return result
-        return self._keep_best_rival(result)
-
-    def _keep_best_rival(self, own: ReconstructionResult) -> ReconstructionResult:
-        """End the rivalry: become the rival whose evidence wins, if one's does.
-
-        Evidence is the marker-views explained over the frames, less ``heading_cost`` per
-        frame and radian of the rival's turn from the last pose: a body turned by 180 deg
-        with left and right exchanged explains the markers of a straight-limbed person
-        about as well as the true one, and people rarely turn that far in a gap.
-        """
-        config = self.config.search
-        frames = config.rival_frames
-
-        def evidence(tracker):
-            turn = abs(np.angle(np.exp(1j * tracker._heading_change)))
-            return tracker._score - config.heading_cost * frames * turn
-
-        best = max(range(len(self._rivals)), key=lambda k: evidence(self._rivals[k]))
-        rival, result, own_score = self._rivals[best], self._rival_results[best], self._score
-        self._rivals, self._rival_results = [], []
-        if evidence(rival) <= own_score:
-            return own
-        self.__dict__.update(rival.__dict__)      # its whole state: pose, motion, labels
-        return replace(result, warnings=result.warnings + (
-            f'after the gap, a body turned {np.degrees(rival._heading_change):.0f} deg '
-            f'explained {rival._score} marker-views over {frames} frames against '
-            f'{own_score} going on from the last pose: switched to it',))
+        rivalry, self._rivalry = self._rivalry, None
+        winner = rivalry.winner()
+        if winner is None:
+            return result
+        self.__dict__.update(winner.tracker.__dict__)   # its whole state: pose, motion, labels
+        return replace(winner.result,
+                       warnings=winner.result.warnings + (rivalry.verdict(winner),))
 
     def _update_one(self, stamp_s: float, left: ViewObservation,
                     right: ViewObservation) -> ReconstructionResult:
@@ -268,33 +249,48 @@ class SkeletonTracker:
             if restarted.initialised:
                 warnings.append(f'{dt:.2f} s without a pair: labelled afresh')
                 return replace(restarted, warnings=tuple(warnings) + restarted.warnings)
-            self._start_rivals(stamp_s, dt, data)
+            self._start_rivals(stamp_s, dt, data, np.pi, 0.0)
             warnings.append(f'{dt:.2f} s without a pair: tracking on from the last pose, '
-                            f'{len(self._rivals)} other headings followed beside it')
+                            f'{len(self._rivalry.rivals)} other headings followed beside it')
         if self.pose is None:
             return self._start(stamp_s, data, warnings)
-        return self._track(stamp_s, dt, data, warnings)
+        result = self._track(stamp_s, dt, data, warnings)
+        search = self.config.search
+        if (self.pose is not None and self._rivalry is None
+                and self._free_frames >= search.free_frames
+                and stamp_s - self._last_search >= search.cooldown_s):
+            # Blobs no joint explains, frame after frame: labels may have gone wrong
+            # (a limb folded onto the wrong markers, a body turned under the model) where
+            # tracking near the prediction cannot undo them.
+            frames = self._free_frames
+            self._start_rivals(stamp_s, dt, data, np.radians(search.tracked_turn_deg),
+                               search.min_gain)
+            if self._rivalry.rivals:
+                result = replace(result, warnings=result.warnings + (
+                    f'{frames} frames with markers the pose does not explain: '
+                    f'{len(self._rivalry.rivals)} other poses followed beside it',))
+            else:
+                self._rivalry = None
+        return result
 
-    def _start_rivals(self, stamp_s: float, dt: float, data: list[ViewCandidates]) -> None:
-        """Search the pose afresh about the last one; follow the best headings as rivals."""
+    def _start_rivals(self, stamp_s: float, dt: float, data: list[ViewCandidates],
+                      max_turn_rad: float, margin_per_frame: float) -> None:
+        """Search the pose afresh about the current one; follow the best found as rivals."""
         config = self.config.search
         pairs = one_to_one_pairs(self.rig, data[0].raw, data[1].raw, self.config.initialise)
         markers = self.views.triangulate(data[0].ideal[pairs[:, 0]], data[1].ideal[pairs[:, 1]])
         found = search_pose(self._kinematics, self.views, [d.ideal for d in data],
                             [d.lk_joint for d in data], markers, self.pose, self.motion.limits,
-                            self.config.fit, self.config.assignment, config)
-        self._rivals, self._rival_results = [], []
-        self._score, self._rival_frames_left = 0, config.rival_frames
+                            self.config.fit, self.config.assignment, config, max_turn_rad)
+        self._free_frames, self._last_search, self._rivalry = 0, stamp_s, None
+        rivals = []
         for hypothesis in found[:config.rivals]:
-            rival = copy.copy(self)
-            rival.__dict__ = copy.deepcopy({k: v for k, v in self.__dict__.items()
-                                            if k not in ('_rivals', '_rival_results')})
-            rival._rivals, rival._rival_results = [], []
-            rival.pose = hypothesis.fit.pose
-            rival._fitted_pixels = hypothesis.fit.pixels
-            rival._heading_change = hypothesis.yaw_rad
-            self._rival_results.append(rival._track(stamp_s, dt, data, []))
-            self._rivals.append(rival)
+            twin = copy.copy(self)
+            twin.__dict__ = copy.deepcopy(self.__dict__)
+            twin.motion.reset()
+            twin.pose, twin._fitted_pixels = hypothesis.fit.pose, hypothesis.fit.pixels
+            rivals.append(Rival(twin, hypothesis.yaw_rad, twin._track(stamp_s, dt, data, [])))
+        self._rivalry = Rivalry(rivals, config, margin_per_frame)
 
     def _start(self, stamp_s: float, data: list[ViewCandidates],
                warnings: list[str]) -> ReconstructionResult:
@@ -419,6 +415,8 @@ class SkeletonTracker:
             fit = fit_pose(self._kinematics, self.views, measured, weights, fit.pose, prior,
                            sigma, limits, config.fit)
         self._explained = explained_markers(fit, config.search)
+        free = sum(len(data[v].ideal) - np.count_nonzero(assigned[v] >= 0) for v in range(2))
+        self._free_frames = self._free_frames + 1 if free >= config.search.free_blobs else 0
         seen = assigned >= 0
         self._last_seen[seen] = stamp_s
         self._last_fitted_stamp = stamp_s
