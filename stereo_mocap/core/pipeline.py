@@ -29,7 +29,8 @@ from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.reconstruction import ReconstructionConfig, StereoReconstructor
 from stereo_mocap.core.result import ReconstructionResult
-from stereo_mocap.core.skeleton.tracker import SkeletonTracker, SkeletonTrackerConfig
+from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
+from stereo_mocap.core.skeleton.tracker import SkeletonTracker
 from stereo_mocap.core.sync import (
     SIDES,
     HintGate,

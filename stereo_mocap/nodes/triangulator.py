@@ -74,7 +74,7 @@ from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.pipeline import MODELS, check_model, make_reconstructor, person_of
 from stereo_mocap.core.reconstruction import PREDICTOR_CHOICES, ReconstructionConfig
 from stereo_mocap.core.scene.synthetic import rig_pose_in_world
-from stereo_mocap.core.skeleton.tracker import SkeletonTrackerConfig
+from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
 from stereo_mocap.core.sync import SIDES, PersonWatch, StampPair, StampPairer
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node

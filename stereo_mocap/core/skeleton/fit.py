@@ -203,3 +203,44 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
     positions, frames, pixels, _, _, squared, w, _ = state
     residual_px = np.where(usable & (w > 0), np.sqrt(squared), np.nan)
     return FitResult(pose, positions, frames, residual_px, pixels, cost)
+
+
+def fit_labelled(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarray,
+                 start: BodyPose, prior: BodyPose, sigma: np.ndarray, limits: np.ndarray,
+                 config: FitConfig, max_residual_px: float, seed=None,
+                 seed_below_px: float = np.inf) -> tuple[FitResult, np.ndarray]:
+    """Fit a frame's labelled markers: a second start if needed, then without the outliers.
+
+    Args:
+        kinematics: the person's forward kinematics.
+        views: the cameras.
+        measured: (V, 16, 2) ideal pixels of the labelled markers, NaN where unlabelled.
+        start: the first linearisation point (usually the prediction).
+        prior: the prior mean (the motion model's prediction).
+        sigma: (27,) standard deviation of each parameter about the prior.
+        limits: (21, 2) lower and upper bound of each joint angle, radians.
+        config: the fit's tunables.
+        max_residual_px: a marker farther than this from its fitted joint is an outlier:
+            it is dropped and the pose refitted.
+        seed: a function giving a second start (a ``BodyPose`` or None), called only when
+            the fit from ``start`` leaves a marker farther than ``seed_below_px`` from its
+            joint (a seed costs a joint-angle solve); the lower-cost fit is kept.
+        seed_below_px: see ``seed``, pixels.
+
+    Returns:
+        The fit, and (V, 16) bool: the labels it rejected as outliers.
+    """
+    weights = np.isfinite(measured[..., 0]).astype(np.float64)
+    fit = fit_pose(kinematics, views, measured, weights, start, prior, sigma, limits, config)
+    second = (seed() if seed is not None
+              and np.nanmax(fit.residuals_px, initial=0.0) > seed_below_px else None)
+    if second is not None:
+        other = fit_pose(kinematics, views, measured, weights, second, prior, sigma, limits,
+                         config)
+        if other.cost < fit.cost:
+            fit = other
+    outliers = fit.residuals_px > max_residual_px
+    if np.any(outliers):
+        fit = fit_pose(kinematics, views, measured, np.where(outliers, 0.0, weights), fit.pose,
+                       prior, sigma, limits, config)
+    return fit, outliers

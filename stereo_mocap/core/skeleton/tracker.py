@@ -4,47 +4,49 @@ Per frame (``SkeletonTracker.update``):
 
 1. **Predict** the pose with constant velocity (``motion``) and project its joints into both
    views.
-2. **Assign** each view's blobs to the joints, with an "occluded" option and gates about the
-   predictions (``assignment``); a joint assigned in both views must satisfy the epipolar
-   constraint.
-3. **Fit** the pose to the assigned markers in image space (``fit``: robust Gauss-Newton,
-   analytic Jacobian, joint limits, the prediction as prior). A marker far off the fitted
-   joint afterwards is an outlier: it is dropped and the pose refitted.
-4. **States**: a joint with a marker in at least one view is TRACKED; one hidden in both is
-   PREDICTED (placed by the chain and the motion model) until ``predicted_timeout_s``, then
-   LOST.
-5. **Hints** for the trackers' next images (``hints``), the person model's calibration in the
-   first frames (``person``), the motion model's velocity.
+2. **Label**: assign each view's blobs to the joints, with an "occluded" option (from the
+   body's capsules) and gates about the predictions (``assignment``); check joints assigned
+   in both views against the epipolar constraint, re-acquire limbs from blobs no joint took,
+   and weigh the left/right evidence (``labels``).
+3. **Fit** the pose to the labelled markers in image space (``fit``: robust Levenberg-
+   Marquardt, analytic Jacobian, joint limits, the prediction as prior), from the prediction
+   and, when that leaves a marker off, from the limbs posed on the triangulated joints
+   (``seed``); outliers are dropped and the pose refitted.
+4. **States** from when each joint was last seen and what hides it (``visibility``).
+5. **Publish** the triangulated markers where measured and the model, moved by the markers'
+   last offsets, elsewhere (``offsets``); hints for the trackers' next images (``hints``);
+   the person model's calibration in the first frames (``person``).
 
-Tracking starts (and restarts after it was lost: too few markers assigned for a while) by
-labelling the blobs in the start pose (``initialise``).
+Tracking starts (and restarts after it was lost) by labelling the blobs in the start pose
+(``initialise``). After a gap, or when blobs stay free while tracking, the pose is searched
+afresh (``search``) and the best hypotheses are followed as rival trackers (``rivalry``).
+The tunables are ``config.SkeletonTrackerConfig``.
 
 Frames: observations are raw pixels; the fit works in ideal (undistorted) pixels and the world
 frame (z up); results are given in the world and the left optical frame.
 """
 
 import copy
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 
 from stereo_mocap.core.body.capsules import hidden_by_body, segment_radii
-from stereo_mocap.core.body.joint_angles import DOF_NAMES, JointAngleSolver
-from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, Skeleton
+from stereo_mocap.core.body.skeleton import NUM_JOINTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.result import ReconstructionResult
 from stereo_mocap.core.skeleton.assignment import (
-    AssignmentConfig,
     assign_view,
     gate_radii,
     symmetric_epipolar_distance,
 )
 from stereo_mocap.core.skeleton.cameras import CameraViews
-from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, fit_pose
+from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
+from stereo_mocap.core.skeleton.fit import BodyPose, fit_labelled
 from stereo_mocap.core.skeleton.hints import view_hints
-from stereo_mocap.core.skeleton.hypotheses import HypothesesConfig, LimbSwapMonitor
-from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise, one_to_one_pairs
+from stereo_mocap.core.skeleton.hypotheses import LimbSwapMonitor
+from stereo_mocap.core.skeleton.initialise import initialise, one_to_one_pairs
 from stereo_mocap.core.skeleton.kinematics import DOF_MOVES, PARAM_MOVES_JOINT, BodyKinematics
 from stereo_mocap.core.skeleton.labels import (
     ViewCandidates,
@@ -54,71 +56,15 @@ from stereo_mocap.core.skeleton.labels import (
     two_view_markers,
     view_candidates,
 )
-from stereo_mocap.core.skeleton.motion import MotionConfig, MotionModel
-from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
-from stereo_mocap.core.skeleton.person import PersonCalibrationConfig, PersonModel
-from stereo_mocap.core.skeleton.reacquire import ReacquireConfig
+from stereo_mocap.core.skeleton.motion import MotionModel
+from stereo_mocap.core.skeleton.offsets import MarkerOffsets
+from stereo_mocap.core.skeleton.person import PersonModel
 from stereo_mocap.core.skeleton.rivalry import Rival, Rivalry
-from stereo_mocap.core.skeleton.search import SearchConfig, explained_markers, search_pose
+from stereo_mocap.core.skeleton.search import explained_markers, search_pose
+from stereo_mocap.core.skeleton.seed import TriangulatedSeed
+from stereo_mocap.core.skeleton.visibility import JointVisibility
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
-
-# The limbs' joints and angles (shoulders, elbows, hips, knees, and what they move).
-_LIMB_JOINTS = np.array([JOINT_INDEX[f'{side}_{name}'] for side in 'rl'
-                         for name in ('elbow', 'wrist', 'knee', 'ankle')])
-_LIMB_DOFS = np.array([i for i, name in enumerate(DOF_NAMES)
-                       if name.split('_')[1] in ('shoulder', 'elbow', 'hip', 'knee')])
-# A triangulated seed closer than this to the prediction (every angle) is not worth a fit.
-_SEED_MIN_CHANGE_RAD = 0.05
-
-
-@dataclass(frozen=True)
-class SkeletonTrackerConfig:
-    """Tunables of the skeleton tracker.
-
-    Attributes:
-        fit, motion, assignment, initialise, person, reacquire, hypotheses, offsets, search:
-            the parts' tunables.
-        body_height_m: prior body height before labelling measures the person, metres.
-        max_residual_px: a marker farther than this from its fitted joint is an outlier.
-        seed_below_px: the fit from the triangulated seed is tried only when the fit from
-            the prediction leaves a marker farther than this from its joint, pixels.
-        predicted_timeout_s: a joint the body hides in both views is LOST after this long.
-        unexplained_timeout_s: a joint unseen in both views that the body does not hide
-            (the model lost its marker) is LOST after this long (0: at once).
-        lost_min_joints: tracking is lost when fewer joints than this have a marker ...
-        lost_after_frames: ... for this many consecutive frames (then re-initialise).
-        restart_gap_s: a pair this long after the previous one starts afresh (labelling,
-            or the last pose without velocity when the pose cannot be labelled), seconds.
-        start_prior_factor: the prior's sigmas are this much wider on the first frame.
-    """
-
-    fit: FitConfig = field(default_factory=FitConfig)
-    motion: MotionConfig = field(default_factory=MotionConfig)
-    assignment: AssignmentConfig = field(default_factory=AssignmentConfig)
-    initialise: InitialiseConfig = field(default_factory=InitialiseConfig)
-    person: PersonCalibrationConfig = field(default_factory=PersonCalibrationConfig)
-    reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
-    hypotheses: HypothesesConfig = field(default_factory=HypothesesConfig)
-    offsets: OffsetConfig = field(default_factory=OffsetConfig)
-    search: SearchConfig = field(default_factory=SearchConfig)
-    body_height_m: float = 1.75
-    max_residual_px: float = 8.0
-    seed_below_px: float = 1.0
-    predicted_timeout_s: float = 1.0
-    unexplained_timeout_s: float = 0.0
-    lost_min_joints: int = 5
-    lost_after_frames: int = 8
-    restart_gap_s: float = 0.3
-    start_prior_factor: float = 4.0
-
-    def __post_init__(self):
-        if not self.max_residual_px > 0 or not self.predicted_timeout_s > 0:
-            raise StereoMocapError('max_residual_px and predicted_timeout_s must be positive')
-        if not self.unexplained_timeout_s >= 0:
-            raise StereoMocapError('unexplained_timeout_s must be >= 0')
-        if not 1 <= self.lost_min_joints <= NUM_JOINTS or self.lost_after_frames < 1:
-            raise StereoMocapError('lost_min_joints must be 1-16, lost_after_frames >= 1')
 
 
 class SkeletonTracker:
@@ -148,6 +94,9 @@ class SkeletonTracker:
         self.motion = MotionModel(self.config.motion)
         self._swaps = LimbSwapMonitor(self.config.hypotheses)
         self._offsets = MarkerOffsets(self.config.offsets)
+        self._visibility = JointVisibility(self.config.predicted_timeout_s,
+                                           self.config.unexplained_timeout_s)
+        self._seed = TriangulatedSeed()
         self.reset()
 
     def reset(self) -> None:
@@ -156,15 +105,12 @@ class SkeletonTracker:
         self.motion.reset()
         self._swaps.reset()
         self._offsets.reset()
+        self._visibility.reset()
         self._kinematics = BodyKinematics(self.person.skeleton)
         self._kinematics_version = -1
         self.pose: BodyPose | None = None
         self._fitted_pixels = None            # (2, 16, 2) ideal pixels of the last fit
         self._last_stamp: float | None = None
-        self._last_seen = np.full((2, NUM_JOINTS), -np.inf)   # per view, stamp
-        self._last_fitted_stamp = -np.inf
-        self._behind_body = np.zeros(NUM_JOINTS, dtype=bool)   # in both views, this frame
-        self._last_any = np.full(NUM_JOINTS, -np.inf)
         self._weak_frames = 0
         self._explained = 0           # marker-views the last fit explained (``search``)
         self._rivalry: Rivalry | None = None    # poses the last search found, followed
@@ -197,9 +143,9 @@ class SkeletonTracker:
                right: ViewObservation) -> ReconstructionResult:
         """Track one stereo frame.
 
-        After a gap the pose is searched afresh (``search``) and the best headings are
-        followed as rival trackers for ``search.rival_frames`` frames beside this one; the
-        one whose fits explained the most markers over them is kept. Meanwhile this
+        After a search (a gap, or blobs left free while tracking) the best hypotheses are
+        followed as rival trackers for ``search.rival_frames`` frames beside this one, and
+        the evidence decides whether one replaces it (``rivalry``). Meanwhile this
         tracker's own result is published.
 
         Args:
@@ -327,16 +273,14 @@ class SkeletonTracker:
         pixels, depth = self.views.project(positions)
         assigned = np.full((2, NUM_JOINTS), -1, dtype=np.intp)
         costs = np.full((2, NUM_JOINTS), np.inf)
-        self._behind_body = np.ones(NUM_JOINTS, dtype=bool)
+        self._visibility.start_frame()
         for v in range(2):
             motion = np.linalg.norm(pixels[v] - self._fitted_pixels[v], axis=1)
-            gates = gate_radii(motion, stamp_s - self._last_seen[v], config.assignment)
+            unseen_s = stamp_s - self._visibility.last_seen[v]
+            gates = gate_radii(motion, unseen_s, config.assignment)
             usable = depth[v] > config.fit.min_depth_m
-            # Predicted occlusion only keeps a joint that is already hidden in this view
-            # from taking a blob; one seen in the last frame is not dropped on a prediction.
-            behind = hidden_by_body(self.views.centres[v], positions, self._radii)
-            self._behind_body &= behind
-            occluded = behind & (self._last_seen[v] < self._last_fitted_stamp)
+            occluded = self._visibility.hidden_in_view(
+                v, hidden_by_body(self.views.centres[v], positions, self._radii))
             result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint, usable,
                                  occluded, config.assignment)
             assigned[v], costs[v] = result.candidate, result.cost
@@ -355,38 +299,9 @@ class SkeletonTracker:
             sigma[6:][np.any(DOF_MOVES[:, changed], axis=1)] *= 5.0
         return self._fit_and_publish(
             stamp_s, dt, data, assigned, predicted, predicted, sigma, warnings,
-            seed=lambda: self._triangulated_seed(data, assigned, predicted, positions))
-
-    def _triangulated_seed(self, data, assigned, predicted: BodyPose,
-                           predicted_positions: np.ndarray) -> BodyPose | None:
-        """A second start for the fit: the limbs posed on the joints seen in both views.
-
-        A limb swinging towards or away from the cameras moves its markers mostly in depth,
-        where the forward and the backward swing look alike in each image and the fit from
-        the prediction may settle on the mirror one; the triangulated points tell them apart.
-        Root and chest stay predicted; the limbs' angles come from the joint-angle solver on
-        the triangulated joints (the predicted angles held where a limb has none).
-        """
-        both, markers = two_view_markers(self.views, data, assigned)
-        if both.size == 0:
-            return None
-        points = predicted_positions.copy()
-        states = np.full(NUM_JOINTS, TrackState.PREDICTED, dtype=np.uint8)
-        points[both] = markers
-        states[both] = TrackState.TRACKED
-        limbs_seen = np.isin(both, _LIMB_JOINTS)
-        if not np.any(limbs_seen):
-            return None
-        if self._seed_solver is None:
-            self._seed_solver = JointAngleSolver(self.person.skeleton)
-        self._seed_solver.hold(predicted.dofs)
-        pose = self._seed_solver.solve(points, states)
-        dofs = predicted.dofs.copy()
-        dofs[_LIMB_DOFS] = np.asarray(pose.dof_positions)[_LIMB_DOFS]
-        dofs = np.clip(dofs, self.motion.limits[:, 0], self.motion.limits[:, 1])
-        if np.max(np.abs(dofs - predicted.dofs)) < _SEED_MIN_CHANGE_RAD:
-            return None
-        return BodyPose(predicted.root_position, predicted.root_rotation, dofs)
+            seed=lambda: self._seed(self.person.skeleton,
+                                    *two_view_markers(self.views, data, assigned),
+                                    predicted, positions, self.motion.limits))
 
     def _fit_and_publish(self, stamp_s, dt, data, assigned, start, prior, sigma, warnings,
                          first: bool = False, seed=None) -> ReconstructionResult:
@@ -395,50 +310,16 @@ class SkeletonTracker:
         for v in range(2):
             rows = assigned[v] >= 0
             measured[v, rows] = data[v].ideal[assigned[v, rows]]
-        weights = (assigned >= 0).astype(np.float64)
-        limits = self.motion.limits
-        fit = fit_pose(self._kinematics, self.views, measured, weights, start, prior, sigma,
-                       limits, config.fit)
-        # The second start (``seed``: a function, it costs a joint-angle solve) only when
-        # the fit from the prediction left a marker off its joint.
-        second = (seed() if seed is not None
-                  and np.nanmax(fit.residuals_px, initial=0.0) > config.seed_below_px else None)
-        if second is not None:
-            other = fit_pose(self._kinematics, self.views, measured, weights, second, prior,
-                             sigma, limits, config.fit)
-            if other.cost < fit.cost:
-                fit = other
-        outliers = fit.residuals_px > config.max_residual_px
-        if np.any(outliers):
-            assigned = np.where(outliers, -1, assigned)
-            weights = np.where(outliers, 0.0, weights)
-            fit = fit_pose(self._kinematics, self.views, measured, weights, fit.pose, prior,
-                           sigma, limits, config.fit)
+        fit, outliers = fit_labelled(self._kinematics, self.views, measured, start, prior, sigma,
+                                     self.motion.limits, config.fit, config.max_residual_px,
+                                     seed, config.seed_below_px)
+        assigned = np.where(outliers, -1, assigned)
         self._explained = explained_markers(fit, config.search)
         free = sum(len(data[v].ideal) - np.count_nonzero(assigned[v] >= 0) for v in range(2))
         self._free_frames = self._free_frames + 1 if free >= config.search.free_blobs else 0
         seen = assigned >= 0
-        self._last_seen[seen] = stamp_s
-        self._last_fitted_stamp = stamp_s
         any_view = np.any(seen, axis=0)
-        self._last_any[any_view] = stamp_s
-
-        # TRACKED: measured, i.e. triangulated from both views. A joint seen in one view is
-        # placed on its ray (depth from the model and the offsets): an estimate, PREDICTED
-        # like a hidden one.
-        # A joint hidden in both views is PREDICTED while the body explains it (its capsules
-        # lie across both lines of sight) for up to predicted_timeout_s; a joint whose
-        # marker the model simply failed to find is LOST at once by default: measured on the
-        # CMU sessions such predictions were 9-25 cm off (mean) even in their first two
-        # frames, so LOST is the honest state for them.
-        states = np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8)
-        hidden_for = stamp_s - self._last_any
-        timeout = np.where(self._behind_body, config.predicted_timeout_s,
-                           config.unexplained_timeout_s)
-        states[any_view | (hidden_for <= timeout)] = TrackState.PREDICTED
-        # A joint whose segment was never measured sits at the prior's length: no estimate.
-        states[~self.person.measured] = TrackState.LOST
-        states[np.all(seen, axis=0)] = TrackState.TRACKED
+        states = self._visibility.states(stamp_s, seen, self.person.measured)
 
         # Velocity from the fitted poses; parameters no marker moved decay.
         if not first:
@@ -493,7 +374,6 @@ class SkeletonTracker:
     def _refresh_kinematics(self) -> None:
         if self._kinematics_version != self.person.version:
             self._kinematics = BodyKinematics(self.person.skeleton)
-            self._seed_solver = None    # built when first needed (it costs ~1 ms)
             self._radii = segment_radii(self.person.skeleton)
             self._kinematics_version = self.person.version
 
@@ -502,13 +382,12 @@ class SkeletonTracker:
         upcoming = self.motion.predict(self.pose, dt)
         positions, _ = self._kinematics.forward(upcoming.root_position,
                                                 upcoming.root_rotation, upcoming.dofs)
-        next_ideal, _ = self.views.project(positions)
-        out = []
-        for v in range(2):
-            out.append(view_hints(stamp_s, dt, self.views.raw_pixels(v, next_ideal[v]),
+        next_pixels, _ = self.views.project(positions)
+        left, right = (view_hints(stamp_s, dt, self.views.raw_pixels(v, next_pixels[v]),
                                   self.views.raw_pixels(v, fitted_pixels[v]), data[v].raw,
-                                  assigned[v], data[v].lk_joint, data[v].lk_tracked))
-        return out[0], out[1]
+                                  assigned[v], data[v].lk_joint, data[v].lk_tracked)
+                       for v in range(2))
+        return left, right
 
     def _result(self, stamp_s, positions, states, residuals, data, assigned, both, hints,
                 warnings) -> ReconstructionResult:
