@@ -12,6 +12,7 @@ from stereo_mocap.core.oracle import oracle_points, run_oracle
 from stereo_mocap.core.pipeline import PipelineConfig
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
+from stereo_mocap.core.skeleton.cameras import CameraViews
 from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
 from stereo_mocap.core.skeleton.search import SearchConfig
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker
@@ -122,6 +123,40 @@ def test_a_wrist_on_its_elbows_marker_is_undone_by_the_search_while_tracking():
                        for _, text in run.warnings), run.warnings
     assert np.nanmean(errors['off']) > 100.0          # the failure the search is for
     assert np.nanmean(errors['on']) < 10.0
+
+
+def test_a_static_reflection_makes_searches_that_leave_the_tracking_alone():
+    # A reflection seen by both cameras (a blob pair no joint can take) stays free: the
+    # tracker searches, first about its heading, then, as nothing explains it better, over
+    # every heading; no hypothesis beats the tracked pose, so the joints stay as without it.
+    scene = SyntheticStereoScene(SceneConfig.realistic('turn', 3.0))
+    frames = render_frames(scene)
+    views = CameraViews.from_stereo(scene.rig, (scene.world_from_left, scene.left_position))
+    glint, _ = views.project(np.array([[0.8, 1.2, 1.4]]))    # beside the person, metres
+
+    def track(reflection: bool):
+        tracker = SkeletonTracker(scene.rig, (scene.world_from_left, scene.left_position))
+        trackers = (MarkerTracker(), MarkerTracker())
+        hints, points, warnings = (None, None), [], []
+        for k, frame in enumerate(frames):
+            seen = [trackers[v].update(image, hints[v])
+                    for v, image in enumerate((frame.left_image, frame.right_image))]
+            if reflection and k >= 40:
+                seen = [replace(obs, blobs=np.vstack([obs.blobs, glint[v]]))
+                        for v, obs in enumerate(seen)]
+            result = tracker.update(frame.truth.stamp_s, *seen)
+            hints = (result.hints_left, result.hints_right)
+            points.append(result.points_world)
+            warnings += [text for text in result.warnings
+                         if 'markers the pose does not explain' in text]
+        return np.array(points), warnings
+
+    clean, none = track(False)
+    glinting, searches = track(True)
+    assert not none
+    assert len(searches) >= 2 and 'within 45 deg' in searches[0], searches
+    assert any('over every heading' in text for text in searches[1:]), searches
+    np.testing.assert_allclose(glinting, clean, atol=1e-3)    # metres, NaN where LOST in both
 
 
 def test_a_second_gap_during_the_rivalry_starts_it_again():

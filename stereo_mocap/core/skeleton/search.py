@@ -68,9 +68,12 @@ class SearchConfig:
         free_blobs, free_frames: the search runs while tracking when at least
             ``free_blobs`` blobs (both views together) are left to no joint for
             ``free_frames`` consecutive frames ...
-        cooldown_s: ... and the last search is at least this long ago, seconds.
+        cooldown_s: ... and the last search is at least this long ago, seconds (doubled
+            for each further search in a row that found nothing better, up to 8 times: a
+            reflection no joint can take must not cost a search every second).
         tracked_turn_deg: that search only tries headings within this of the tracked one,
-            degrees.
+            degrees; after one that found nothing better, while blobs stay free, the next
+            tries every heading.
     """
 
     yaw_steps: int = 8

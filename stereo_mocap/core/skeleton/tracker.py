@@ -116,6 +116,7 @@ class SkeletonTracker:
         self._rivalry: Rivalry | None = None    # poses the last search found, followed
         self._free_frames = 0         # consecutive frames with blobs no joint explains
         self._last_search = -np.inf   # stamp of the last search
+        self._searches_lost = 0       # searches while tracking, in a row, that found no better
 
     @property
     def initialised(self) -> bool:
@@ -170,7 +171,9 @@ class SkeletonTracker:
         rivalry, self._rivalry = self._rivalry, None
         winner = rivalry.winner()
         if winner is None:
+            self._searches_lost += 1
             return result
+        self._searches_lost = 0
         self.__dict__.update(winner.tracker.__dict__)   # its whole state: pose, motion, labels
         return replace(winner.result,
                        warnings=winner.result.warnings + (rivalry.verdict(winner),))
@@ -204,19 +207,27 @@ class SkeletonTracker:
         search = self.config.search
         if (self.pose is not None and self._rivalry is None
                 and self._free_frames >= search.free_frames
-                and stamp_s - self._last_search >= search.cooldown_s):
+                and stamp_s - self._last_search
+                >= search.cooldown_s * 2.0 ** min(max(self._searches_lost - 1, 0), 3)):
             # Blobs no joint explains, frame after frame: labels may have gone wrong
             # (a limb folded onto the wrong markers, a body turned under the model) where
-            # tracking near the prediction cannot undo them.
-            frames = self._free_frames
-            self._start_rivals(stamp_s, dt, data, np.radians(search.tracked_turn_deg),
+            # tracking near the prediction cannot undo them. Headings near the tracked one
+            # first; while blobs stay free after a search that found nothing better, every
+            # heading (the body may have turned under the model in a jump).
+            frames, wide = self._free_frames, self._searches_lost > 0
+            self._start_rivals(stamp_s, dt, data,
+                               np.pi if wide else np.radians(search.tracked_turn_deg),
                                search.min_gain)
             if self._rivalry.rivals:
+                headings = ('over every heading' if wide
+                            else f'within {search.tracked_turn_deg:g} deg')
                 result = replace(result, warnings=result.warnings + (
                     f'{frames} frames with markers the pose does not explain: '
-                    f'{len(self._rivalry.rivals)} other poses followed beside it',))
+                    f'{len(self._rivalry.rivals)} other poses ({headings}) followed '
+                    f'beside it',))
             else:
                 self._rivalry = None
+                self._searches_lost += 1
         return result
 
     def _start_rivals(self, stamp_s: float, dt: float, data: list[ViewCandidates],
@@ -317,6 +328,8 @@ class SkeletonTracker:
         self._explained = explained_markers(fit, config.search)
         free = sum(len(data[v].ideal) - np.count_nonzero(assigned[v] >= 0) for v in range(2))
         self._free_frames = self._free_frames + 1 if free >= config.search.free_blobs else 0
+        if not self._free_frames:
+            self._searches_lost = 0
         seen = assigned >= 0
         any_view = np.any(seen, axis=0)
         states = self._visibility.states(stamp_s, seen, self.person.measured)
