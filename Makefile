@@ -7,7 +7,8 @@ STAMP := $(VENV)/.installed
 # Keep DDS traffic on this machine unless the user already chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: demo preview test lint venv clean bench-accuracy bench-graph bench-pose2sim
+.PHONY: demo preview calibrate test lint venv clean bench-accuracy bench-graph bench-pose2sim \
+	bench-calibration
 
 venv: $(STAMP)
 
@@ -21,6 +22,9 @@ demo: $(STAMP)
 
 preview: $(STAMP)
 	$(PY) -m stereo_mocap.cli.preview $(ARGS)
+
+calibrate: $(STAMP)
+	$(PY) -m stereo_mocap.cli.calibrate $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
@@ -39,3 +43,6 @@ bench-graph: $(STAMP)
 
 bench-pose2sim: $(STAMP)
 	$(PY) -m stereo_mocap.cli.bench_pose2sim $(ARGS)
+
+bench-calibration: $(STAMP)
+	$(PY) -m stereo_mocap.cli.bench_calibration $(ARGS)

@@ -1,0 +1,146 @@
+"""`make calibrate`: calibrate a stereo rig from views of a chessboard or ChArUco board.
+
+Reads two image folders (or glob patterns) or two videos, detects the board, keeps a diverse
+subset of views, fits both cameras and their pose, and writes ``left.yaml`` / ``right.yaml``
+(camera_info, camera_calibration format, the right P with ``Tx = -fx' * B``), ``report.md``,
+``coverage.png`` and ``per_view_error.png`` into the output folder. Bad input ends with a
+message naming the problem and exit status 2.
+"""
+
+import argparse
+import shlex
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from stereo_mocap.core.calibration.board import BOARD_KINDS, CHARUCO, Board
+from stereo_mocap.core.calibration.inputs import FolderPairs, VideoPairs
+from stereo_mocap.core.calibration.report import summary_rows, write_report
+from stereo_mocap.core.calibration.stereo_calibration import (
+    StereoCalibrationConfig,
+    calibrate_stereo,
+    detect_views,
+)
+from stereo_mocap.core.calibration.views import ViewSelectionConfig
+from stereo_mocap.core.errors import StereoMocapError
+
+_BAR_WIDTH = 30
+
+
+class TextProgress:
+    """A one-line text progress bar on stderr, redrawn in place."""
+
+    def __init__(self, title: str, stream=sys.stderr):
+        self.title = title
+        self.stream = stream
+        self.started = time.perf_counter()
+
+    def __call__(self, done: int, total: int | None) -> None:
+        """Redraw the bar after ``done`` of ``total`` items (total None: unknown)."""
+        elapsed = time.perf_counter() - self.started
+        if total:
+            filled = int(_BAR_WIDTH * min(done, total) / total)
+            bar = '#' * filled + '-' * (_BAR_WIDTH - filled)
+            text = f'\r{self.title} [{bar}] {done}/{total} {elapsed:.0f} s'
+        else:
+            text = f'\r{self.title} {done} {elapsed:.0f} s'
+        self.stream.write(text)
+        self.stream.flush()
+
+    def finish(self) -> None:
+        """End the bar's line."""
+        self.stream.write('\n')
+        self.stream.flush()
+
+
+def _parse_args(argv):
+    parser = argparse.ArgumentParser(
+        prog='stereo_mocap calibrate',
+        description='Calibrate a stereo rig from image pairs of a chessboard or ChArUco board.')
+    source = parser.add_argument_group('input (two folders/globs, or two videos)')
+    source.add_argument('--left', help='left images: a folder or a glob pattern')
+    source.add_argument('--right', help='right images: a folder or a glob pattern')
+    source.add_argument('--left-video', help='left video file')
+    source.add_argument('--right-video', help='right video file')
+    source.add_argument('--step', type=int, default=1, help='videos: use every Nth frame')
+    board = parser.add_argument_group('board')
+    board.add_argument('--board', choices=BOARD_KINDS, default='chessboard')
+    board.add_argument('--cols', type=int, required=True,
+                       help='chessboard: inner corners per row; charuco: squares per row')
+    board.add_argument('--rows', type=int, required=True,
+                       help='chessboard: inner corners per column; charuco: squares per column')
+    board.add_argument('--square', type=float, required=True, help='square side, metres')
+    board.add_argument('--marker', type=float, default=0.0,
+                       help='charuco: marker side, metres')
+    board.add_argument('--dictionary', default='DICT_4X4_50',
+                       help='charuco: ArUco dictionary name (default DICT_4X4_50)')
+    fit = parser.add_argument_group('fit')
+    fit.add_argument('--max-views', type=int, default=40,
+                     help='most views kept, fitted + held out (default 40)')
+    fit.add_argument('--min-views', type=int, default=8,
+                     help='fewest fitted views accepted (default 8)')
+    fit.add_argument('--holdout', type=float, default=0.2,
+                     help='share of the kept views held out for the epipolar check (0.2)')
+    fit.add_argument('--radial', type=int, choices=(2, 3), default=2,
+                     help='plumb_bob radial terms: 2 (k1, k2) or 3 (k1, k2, k3)')
+    fit.add_argument('--no-tangential', action='store_true', help='fix p1 = p2 = 0')
+    out = parser.add_argument_group('output')
+    out.add_argument('--left-name', default='left', help='left camera_name (default left)')
+    out.add_argument('--right-name', default='right', help='right camera_name (default right)')
+    out.add_argument('--out', type=Path, default=None,
+                     help='output folder (default runs/<date>-<time>-calibration/)')
+    args = parser.parse_args(argv)
+    folders = args.left is not None or args.right is not None
+    videos = args.left_video is not None or args.right_video is not None
+    if folders == videos or (folders and None in (args.left, args.right)) or (
+            videos and None in (args.left_video, args.right_video)):
+        parser.error('give either --left and --right (folders or globs) or --left-video and '
+                     '--right-video')
+    if args.board == CHARUCO and args.marker <= 0:
+        parser.error('--board charuco needs --marker (the marker side, metres)')
+    return args
+
+
+def main(argv=None) -> int:
+    """Entry point: 0 on success, 2 on bad input (the message names the problem)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = _parse_args(argv)
+    try:
+        board = Board(args.board, args.cols, args.rows, args.square, args.marker,
+                      args.dictionary)
+        config = StereoCalibrationConfig(
+            min_views=args.min_views, radial_coefficients=args.radial,
+            fix_tangential=args.no_tangential, left_name=args.left_name,
+            right_name=args.right_name,
+            selection=ViewSelectionConfig(max_views=args.max_views,
+                                          holdout_share=args.holdout))
+        if args.left is not None:
+            pairs = FolderPairs.open(args.left, args.right)
+        else:
+            pairs = VideoPairs.open(args.left_video, args.right_video, args.step)
+        progress = TextProgress('detecting the board')
+        started = time.perf_counter()
+        try:
+            views = detect_views(pairs, board, config.detection, progress, len(pairs))
+        finally:
+            progress.finish()
+        calibration = calibrate_stereo(views, board, config)
+        out = args.out or Path('runs') / f'{datetime.now():%Y%m%d-%H%M%S}-calibration'
+        out.mkdir(parents=True, exist_ok=True)
+        left_yaml, right_yaml = out / f'{args.left_name}.yaml', out / f'{args.right_name}.yaml'
+        calibration.write_camera_infos(left_yaml, right_yaml)
+        command = 'python -m stereo_mocap.cli.calibrate ' + shlex.join(argv)
+        written = write_report(out, calibration, command)
+    except (StereoMocapError, OSError) as error:
+        print(f'calibrate: {error}', file=sys.stderr)
+        return 2
+    for name, value in summary_rows(calibration):
+        print(f'{name}: {value}')
+    print(f'Calibrated in {time.perf_counter() - started:.1f} s; written to {out.resolve()}/: '
+          f'{left_yaml.name}, {right_yaml.name}, ' + ', '.join(p.name for p in written))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
