@@ -1,0 +1,189 @@
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from conftest import REPO_ROOT
+
+from stereo_mocap.core.calibration.board import Board
+from stereo_mocap.core.calibration.stereo_calibration import (
+    StereoCalibrationConfig,
+    calibrate_stereo,
+    detect_views,
+)
+from stereo_mocap.core.calibration.synthetic import (
+    distorted_rig,
+    random_board_poses,
+    render_stereo_views,
+)
+from stereo_mocap.core.errors import CalibrationError
+from stereo_mocap.core.geometry.camera_info_yaml import read_camera_info, read_stereo_calibration
+from stereo_mocap.core.geometry.stereo import StereoRig
+
+FOCAL_PX = 600.0
+BASELINE_M = 0.3
+CHESSBOARD = Board('chessboard', 9, 6, 0.04)
+CHARUCO = Board('charuco', 7, 5, 0.05, 0.035)
+
+
+def _rig(vergence_deg: float) -> StereoRig:
+    base = StereoRig.converged(640, 480, FOCAL_PX, BASELINE_M, vergence_deg)
+    return distorted_rig(base, FOCAL_PX, (5.0, -4.0), [-0.16, 0.03, 0.0012, -0.0008, 0.0],
+                         [-0.12, 0.02, -0.0006, 0.001, 0.0])
+
+
+def _pairs(images):
+    return [(f'pair {i}', left, right) for i, (left, right) in enumerate(images)]
+
+
+@pytest.fixture(scope='module')
+def parallel_chessboard():
+    rig = _rig(0.0)
+    return rig, render_stereo_views(rig, CHESSBOARD, random_board_poses(rig, CHESSBOARD, 15))
+
+
+@pytest.fixture(scope='module')
+def converged_chessboard():
+    rig = _rig(6.0)
+    poses = random_board_poses(rig, CHESSBOARD, 15, seed=3)
+    return rig, render_stereo_views(rig, CHESSBOARD, poses)
+
+
+@pytest.fixture(scope='module')
+def parallel_charuco():
+    rig = _rig(0.0)
+    poses = random_board_poses(rig, CHARUCO, 15, seed=5)
+    return rig, render_stereo_views(rig, CHARUCO, poses)
+
+
+def _assert_recovers(rig, calibration):
+    for truth, found in ((rig.left, calibration.rig.left), (rig.right, calibration.rig.right)):
+        k_true, k = truth.camera_matrix, found.camera_matrix
+        assert abs(k[0, 0] / k_true[0, 0] - 1) < 0.005
+        assert abs(k[1, 1] / k_true[1, 1] - 1) < 0.005
+    assert abs(calibration.rig.baseline_m / BASELINE_M - 1) < 0.01
+    angle = np.arccos(np.clip((np.trace(rig.rotation.T @ calibration.rig.rotation) - 1) / 2,
+                              -1, 1))
+    assert np.degrees(angle) < 0.2
+    for rms in (calibration.rms_left, calibration.rms_right, calibration.rms_stereo,
+                calibration.rms_left_mono, calibration.rms_right_mono):
+        assert rms < 0.3
+    assert len(calibration.selection.held_out) >= 2
+    assert np.median(calibration.held_out_epipolar_px) < 0.3
+
+
+@pytest.mark.parametrize('case', ['parallel_chessboard', 'converged_chessboard',
+                                  'parallel_charuco'])
+def test_recovers_the_rig(case, request):
+    rig, images = request.getfixturevalue(case)
+    board = CHARUCO if 'charuco' in case else CHESSBOARD
+    calibration = calibrate_stereo(detect_views(_pairs(images), board), board)
+    _assert_recovers(rig, calibration)
+
+
+def test_yaml_pair_round_trip(parallel_chessboard, tmp_path):
+    _, images = parallel_chessboard
+    calibration = calibrate_stereo(detect_views(_pairs(images), CHESSBOARD), CHESSBOARD)
+    left_path, right_path = tmp_path / 'left.yaml', tmp_path / 'right.yaml'
+    calibration.write_camera_infos(left_path, right_path)
+    loaded = read_stereo_calibration(left_path, right_path)
+    np.testing.assert_allclose(loaded.left.camera_matrix, calibration.rig.left.camera_matrix)
+    np.testing.assert_allclose(loaded.right.distortion, calibration.rig.right.distortion)
+    np.testing.assert_allclose(loaded.rotation, calibration.rig.rotation, atol=1e-9)
+    np.testing.assert_allclose(loaded.translation, calibration.rig.translation, atol=1e-9)
+    left_p = read_camera_info(left_path).projection
+    right_p = read_camera_info(right_path).projection
+    assert left_p[0, 3] == 0.0 and left_p[1, 3] == 0.0
+    assert right_p[0, 3] == pytest.approx(-right_p[0, 0] * calibration.rig.baseline_m,
+                                          rel=1e-9)
+    assert right_p[0, 3] < 0
+
+
+def test_too_few_views(parallel_chessboard):
+    _, images = parallel_chessboard
+    with pytest.raises(CalibrationError, match=r'too few views.* 4 of 4 .*at least 8'):
+        calibrate_stereo(detect_views(_pairs(images[:4]), CHESSBOARD), CHESSBOARD)
+
+
+def test_board_missing_in_one_camera(parallel_chessboard):
+    _, images = parallel_chessboard
+    blank = np.full_like(images[0][1], 110)
+    pairs = [(f'pair {i}', left, blank) for i, (left, _) in enumerate(images[:10])]
+    with pytest.raises(CalibrationError,
+                       match=r'never found in the right camera .*check the board arguments'):
+        calibrate_stereo(detect_views(pairs, CHESSBOARD), CHESSBOARD)
+
+
+def test_wrong_board_arguments(parallel_chessboard):
+    _, images = parallel_chessboard
+    board = Board('chessboard', 7, 6, 0.04)
+    with pytest.raises(CalibrationError, match='not found in any .*check the board'):
+        calibrate_stereo(detect_views(_pairs(images[:5]), board), board)
+
+
+def test_image_sizes_differ(parallel_chessboard):
+    _, images = parallel_chessboard
+    left, right = images[0]
+    with pytest.raises(CalibrationError, match='image sizes differ between the cameras'):
+        detect_views([('a', left, cv2.resize(right, (320, 240)))], CHESSBOARD)
+    small = cv2.resize(left, (320, 240))
+    with pytest.raises(CalibrationError, match='differs from 640x480 of the first pair'):
+        detect_views([('a', left, right), ('b', small, small)], CHESSBOARD)
+
+
+def test_symmetric_chessboard_refused():
+    with pytest.raises(CalibrationError, match='symmetric under a half turn'):
+        Board('chessboard', 8, 6, 0.04)
+
+
+def test_too_few_distinct_views(parallel_chessboard):
+    _, images = parallel_chessboard
+    repeated = [images[0]] * 12
+    config = StereoCalibrationConfig()
+    with pytest.raises(CalibrationError, match='only 1 distinct views'):
+        calibrate_stereo(detect_views(_pairs(repeated), CHESSBOARD), CHESSBOARD, config)
+
+
+def _write_folders(root, images):
+    for side, index in (('left', 0), ('right', 1)):
+        (root / side).mkdir()
+        for i, pair in enumerate(images):
+            cv2.imwrite(str(root / side / f'{i:03d}.png'), pair[index])
+
+
+def _run_cli(*args):
+    return subprocess.run([sys.executable, '-m', 'stereo_mocap.cli.calibrate', *args],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+
+
+def test_cli_writes_calibration_and_report(converged_chessboard, tmp_path):
+    rig, images = converged_chessboard
+    _write_folders(tmp_path, images)
+    out = tmp_path / 'out'
+    result = _run_cli('--left', str(tmp_path / 'left'), '--right', str(tmp_path / 'right/*.png'),
+                      '--cols', '9', '--rows', '6', '--square', '0.04', '--out', str(out))
+    assert result.returncode == 0, result.stderr
+    for name in ('left.yaml', 'right.yaml', 'report.md', 'coverage.png', 'per_view_error.png'):
+        assert (out / name).is_file(), name
+    loaded = read_stereo_calibration(out / 'left.yaml', out / 'right.yaml')
+    assert abs(loaded.baseline_m / BASELINE_M - 1) < 0.01
+    report = (out / 'report.md').read_text()
+    assert 'held-out epipolar error' in report and 'RMS reprojection' in report
+    assert cv2.imread(str(out / 'coverage.png')).shape == (480, 1280, 3)
+    assert 'detecting the board [' in result.stderr
+
+
+def test_cli_bad_input_exits_2(converged_chessboard, tmp_path):
+    _, images = converged_chessboard
+    _write_folders(tmp_path, images[:3])
+    result = _run_cli('--left', str(tmp_path / 'left'), '--right', str(tmp_path / 'right'),
+                      '--cols', '9', '--rows', '6', '--square', '0.04',
+                      '--out', str(tmp_path / 'out'))
+    assert result.returncode == 2
+    assert 'too few views' in result.stderr and 'Traceback' not in result.stderr
+    (tmp_path / 'right' / '000.png').unlink()
+    result = _run_cli('--left', str(tmp_path / 'left'), '--right', str(tmp_path / 'right'),
+                      '--cols', '9', '--rows', '6', '--square', '0.04')
+    assert result.returncode == 2
+    assert '3 left images' in result.stderr and '2 right images' in result.stderr
