@@ -187,3 +187,26 @@ def test_cli_bad_input_exits_2(converged_chessboard, tmp_path):
                       '--cols', '9', '--rows', '6', '--square', '0.04')
     assert result.returncode == 2
     assert '3 left images' in result.stderr and '2 right images' in result.stderr
+
+
+def test_cli_reads_two_videos_with_step(parallel_chessboard, tmp_path):
+    _, images = parallel_chessboard
+    for side, index in (('left', 0), ('right', 1)):
+        writer = cv2.VideoWriter(str(tmp_path / f'{side}.avi'), cv2.VideoWriter_fourcc(*'MJPG'),
+                                 10, (640, 480))
+        assert writer.isOpened()
+        for pair in images[:10]:
+            for _ in range(2):   # each pose twice: --step 2 reads each once
+                writer.write(cv2.cvtColor(pair[index], cv2.COLOR_GRAY2BGR))
+        writer.release()
+    out = tmp_path / 'out'
+    result = _run_cli('--left-video', str(tmp_path / 'left.avi'), '--right-video',
+                      str(tmp_path / 'right.avi'), '--step', '2', '--cols', '9', '--rows', '6',
+                      '--square', '0.04', '--out', str(out))
+    assert result.returncode == 0, result.stderr
+    assert 'image pairs read: 10' in result.stdout
+    assert read_stereo_calibration(out / 'left.yaml', out / 'right.yaml').baseline_m > 0.29
+    result = _run_cli('--left-video', str(tmp_path / 'missing.avi'), '--right-video',
+                      str(tmp_path / 'right.avi'), '--cols', '9', '--rows', '6',
+                      '--square', '0.04')
+    assert result.returncode == 2 and 'cannot be opened' in result.stderr
