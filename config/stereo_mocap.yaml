@@ -70,6 +70,7 @@
     hint_max_age_s: 0.1          # use hints up to this much older than the image, s
     hint_wait_s: 0.05            # longest wait of an image for the previous image's hint, s
     hint_wait_give_up: 3         # waits in a row without any hint before images stop waiting
+    reset_jump_s: 1.0            # this far back (s): new sequence; less far, or equal: dropped
     log_throttle_s: 2.0
     # REP 2003 makes the image subscription sensor-data QoS (best effort, depth 5) by default.
     # On one host, best effort loses about 10 % of the 300 KB frames between processes, so the
@@ -90,6 +91,7 @@
     model: skeleton              # skeleton (skeleton tracker) | points (per joint, to compare)
     sync_tolerance_s: 0.001      # largest left/right stamp difference of a pair, s
     sync_buffer_size: 60         # unpaired frames kept per camera (0.5 s at 120 fps)
+    reset_jump_s: 1.0            # this far back (s): new sequence; less far, or equal: dropped
     world_frame: world
     # Pose of the left optical frame in the world (z up): the synthetic rig,
     # rig_pose_in_world(3.0, 1.1, 0.3). Rotation row-major; translation in metres.
@@ -206,4 +208,5 @@
     robot_name: human
     publish_markers: true
     markers_rate_hz: 30.0        # skeleton/markers at most this often (0: every frame), Hz
+    reset_jump_s: 1.0            # this far back (s): solver reset; less far, or equal: dropped
     log_throttle_s: 2.0

@@ -1,5 +1,6 @@
 """The graph description and `make demo` (the live graph) end to end."""
 
+import itertools
 import sys
 from pathlib import Path
 
@@ -39,8 +40,13 @@ def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatc
     assert counts.get('/ground_truth/points', 0) >= 18, counts
 
 
-def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0) -> Path:
-    """A bag of the synthetic walk's stereo pairs on the topics the source replays."""
+def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0,
+               order: list[int] | None = None) -> Path:
+    """A bag of the synthetic walk's stereo pairs on the topics the source replays.
+
+    ``order``: the frames in the order they are recorded (each at the next log time, with
+    its own header stamp), to record pairs late or twice; default every frame once.
+    """
     from sensor_msgs.msg import CameraInfo, Image
 
     from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
@@ -54,16 +60,18 @@ def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0) -> Path:
         for side in ('left', 'right'):
             bag.add_topic(f'/stereo/{side}/camera_info', CameraInfo)
             bag.add_topic(f'/stereo/{side}/image_raw', Image)
-        for k in range(frames):
+        for slot, k in enumerate(range(frames) if order is None else order):
             stamp = 1_700_000_000_000_000_000 + round(k * 1e9 / fps)
+            log_time = 1_700_000_000_000_000_000 + round(slot * 1e9 / fps)
             frame = scene.frame(k)
             for side, info, pixels in (('left', infos[0], frame.left_image),
                                        ('right', infos[1], frame.right_image)):
                 frame_id = f'{side}_camera_optical_frame'
                 bag.write(f'/stereo/{side}/camera_info',
-                          conversions.camera_info_to_msg(info, stamp, frame_id), stamp)
+                          conversions.camera_info_to_msg(info, stamp, frame_id), log_time)
                 bag.write(f'/stereo/{side}/image_raw',
-                          conversions.array_to_image(pixels, 'mono8', stamp, frame_id), stamp)
+                          conversions.array_to_image(pixels, 'mono8', stamp, frame_id),
+                          log_time)
     return path
 
 
@@ -81,6 +89,25 @@ def test_demo_replays_a_bag_through_the_graph(tmp_path, monkeypatch, capsys):
         replayed = bag.message_counts()
     assert replayed.get('/skeleton/joint_states', 0) == 20, replayed
     assert '/ground_truth/points' not in replayed, replayed
+
+
+def test_a_late_and_a_duplicated_pair_are_dropped_and_the_outputs_stay_monotonic(
+        tmp_path, monkeypatch, capsys):
+    # Pairs 11 and 10 swapped (10 arrives late) and 15 sent twice: both are dropped by the
+    # trackers (counted, logged), nothing resets, and the joint states' stamps only grow.
+    monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
+    order = list(range(10)) + [11, 10] + list(range(12, 16)) + [15] + list(range(16, 20))
+    bag_path = _scene_bag(tmp_path / 'shuffled', order=order)
+    code = demo.main(['--bag', str(bag_path), '--out', str(tmp_path / 'runs')])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    (replay_dir,) = (tmp_path / 'runs').iterdir()
+    with BagReader(replay_dir / 'bag') as bag:
+        stamps = [msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+                  for _, _, msg in bag.messages(['/skeleton/joint_states'])]
+    assert len(stamps) == 19 and all(b > a for a, b in itertools.pairwise(stamps)), stamps
+    logs = ''.join(path.read_text() for path in replay_dir.rglob('*.log'))
+    assert 'late or duplicate, dropped' in logs and 'jumped back' not in logs
 
 
 def test_demo_refuses_a_missing_bag(tmp_path, capsys):

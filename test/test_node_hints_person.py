@@ -89,9 +89,13 @@ def test_tracker_node_waits_for_the_hint_of_the_previous_image(context):
         assert _spin(executor, lambda: len(published) == 3, 5.0)   # the timer releases it
         assert time.monotonic() - started >= 0.25
         assert node._gate.timeouts == 1 and node._gate.waits == 2
-        # A stamp that goes back starts a new sequence at once (tracker reset).
-        node._on_image(image_msg(0))
-        assert published[-1] == STAMP0
+        # An image at or before the last (late, or sent twice) is dropped, never published.
+        node._on_image(image_msg(1))
+        node._on_image(image_msg(2))
+        assert len(published) == 3 and node._gate.order.dropped == 2
+        # A jump back of more than reset_jump_s (1 s) starts a new sequence at once.
+        node._on_image(image_msg(-30))
+        assert published[-1] == STAMP0 - 30 * STEP
     finally:
         executor.shutdown()
         node.destroy_node()

@@ -11,7 +11,7 @@ from stereo_mocap.core.sync import (
     HintGateConfig,
     PersonSkeleton,
     PersonWatch,
-    StampClock,
+    StampOrder,
     StampPairer,
     ns_to_seconds,
     seconds_to_ns,
@@ -37,9 +37,16 @@ def test_stamp_conversions_match_the_nodes_formula():
     assert seconds_to_ns(2.5) == 2_500_000_000
 
 
-def test_stamp_clock_says_when_the_stamps_go_back():
-    clock = StampClock()
-    assert [clock.jumped_back(s) for s in (5, 6, 6, 3, 4)] == [False, False, True, True, False]
+def test_stamp_order_drops_late_and_duplicate_stamps_and_restarts_on_a_real_jump():
+    order = StampOrder(reset_jump_s=1.0)
+    second = 1_000_000_000
+    stamps = (BASE, BASE + STEP, BASE + STEP, BASE, BASE + 2 * STEP, BASE + 2 * STEP - second,
+              BASE - 2 * second, BASE - 2 * second + STEP)
+    assert [order.check(s) for s in stamps] == [
+        'next', 'next', 'late', 'late', 'next', 'late', 'restart', 'next']
+    assert (order.duplicates, order.late, order.dropped, order.restarts) == (1, 2, 3, 1)
+    with pytest.raises(StereoMocapError, match='reset_jump_s'):
+        StampOrder(0.0)
 
 
 # ------------------------------------------------------------------------------ pairing
@@ -83,6 +90,20 @@ def test_pairer_starts_again_when_the_stamps_go_back():
     assert pair.restarted and pair.skipped == 0 and pair.left == 'new'
     pairer.add('left', 1_000 + STEP, 'next')
     assert not pairer.add('right', 1_000 + STEP, 'next').pair.restarted
+
+
+def test_pairer_drops_late_and_duplicate_items_without_restarting():
+    pairer = StampPairer(tolerance_ns=1_000_000, buffer_size=10)
+    for k in range(3):
+        pairer.add('left', BASE + k * STEP, k)
+        pairer.add('right', BASE + k * STEP, k)
+    for side, stamp in (('left', BASE + 2 * STEP), ('right', BASE + STEP)):   # again, late
+        outcome = pairer.add(side, stamp, 'stale')
+        assert outcome.late and outcome.pair is None and not outcome.restarted
+    assert (pairer.late, pairer.restarts, pairer.buffered('left')) == (2, 0, 0)
+    pairer.add('left', BASE + 3 * STEP, 3)
+    pair = pairer.add('right', BASE + 3 * STEP, 3).pair
+    assert (pair.left, pair.restarted, pair.skipped) == (3, False, 0)
 
 
 def test_pairer_refuses_bad_arguments():
@@ -166,6 +187,9 @@ def test_gate_restarts_when_the_stamps_go_back_and_ignores_old_hints():
     assert gate.unknown_hints == 1
     gate.push(1_000 + STEP, 'new2', 0.2)
     assert gate.release(0.2) == []              # waits for the hint of 'new'
+    # An image at or before the last one pushed (late, or sent twice) is dropped.
+    assert not gate.push(1_000 + STEP, 'twice', 0.3) and not gate.push(1_000, 'late', 0.3)
+    assert gate.pending == 1 and gate.order.dropped == 2 and gate.order.restarts == 1
 
 
 def test_gate_without_waiting_is_the_pipelines():
@@ -228,16 +252,24 @@ def test_pipeline_runs_the_graphs_per_frame_logic():
     scene = SyntheticStereoScene(SceneConfig(motion='walk', duration_s=0.3))
     frames = [scene.frame(k) for k in range(scene.num_frames)]
     pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position))
+    later = 5.0     # the first pass 5 s later than the scene's stamps, to go back from
     for frame in frames:
-        out = pipeline.process(frame.truth.stamp_s, frame.left_image, frame.right_image)
+        out = pipeline.process(later + frame.truth.stamp_s, frame.left_image,
+                               frame.right_image)
         # The solver measures on the person model's skeleton, the one owner of the bones.
         assert np.array_equal(pipeline.solver.skeleton.offsets,
                               pipeline.reconstructor.skeleton.offsets)
     assert out.reconstruction.initialised and pipeline.pairer.pairs == len(frames)
     # Each image went with the hints of the pair before it, none waited or came late.
     assert all(gate.timeouts == 0 and gate.waits == 0 for gate in pipeline.gates)
-    # A stamp that goes back starts everything again, as in the graph (no reconstruction
-    # warning about the stamp: the reconstruction was reset before it saw it).
+    # A late or duplicate pair is dropped, as in the graph: outputs stay monotonic.
+    assert pipeline.process(later + frames[-1].truth.stamp_s, frames[-1].left_image,
+                            frames[-1].right_image) is None
+    assert pipeline.process(later + frames[1].truth.stamp_s, frames[1].left_image,
+                            frames[1].right_image) is None
+    assert pipeline.late_pairs == 2 and pipeline.pairer.restarts == 0
+    # A jump back of more than 1 s starts everything again, as in the graph (no
+    # reconstruction warning about the stamp: the reconstruction was reset before it saw it).
     again = pipeline.process(frames[0].truth.stamp_s, frames[0].left_image,
                              frames[0].right_image)
     assert pipeline.pairer.restarts == 1

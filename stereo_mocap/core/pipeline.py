@@ -5,7 +5,8 @@ them, so offline processing, the benchmarks and the live graph cannot drift apar
 
 - ``lk_tracker`` wraps a ``MarkerTracker`` behind a ``sync.HintGate``: each image is tracked
   with the hints computed from the pair before it (hints of pair t go with pair t + 1), which
-  the tracker carries to the image's stamp; a stamp going back resets the tracker.
+  the tracker carries to the image's stamp; a late or duplicate image is dropped, a stamp
+  jumping back more than `reset_jump_s` resets the tracker (``sync.StampOrder``).
 - ``triangulator`` pairs the trackers' observations with a ``sync.StampPairer`` and runs the
   reconstruction built by ``make_reconstructor`` (``model``: the skeleton tracker, or the
   per-joint points reconstruction); a restarted sequence resets it. It publishes the
@@ -186,29 +187,39 @@ class StereoPipeline:
         self._solver_restart = False
 
     @property
+    def late_pairs(self) -> int:
+        """Pairs dropped as late or duplicates (stamped at or before the last)."""
+        return self.gates[0].order.dropped
+
+    @property
     def person(self) -> PersonSkeleton:
         """The person's skeleton as the solver uses it (what the triangulator publishes)."""
         return person_of(self.reconstructor, self._default_skeleton, self.pairer.last_pair_ns)
 
     def process(self, stamp_s: float, left_image: np.ndarray,
-                right_image: np.ndarray) -> PipelineFrame:
+                right_image: np.ndarray) -> PipelineFrame | None:
         """Run one stereo pair through the pipeline.
 
         Args:
-            stamp_s: capture stamp of the pair, seconds. A stamp not after the previous one
-                starts a new sequence: everything is reset first, as in the graph.
+            stamp_s: capture stamp of the pair, seconds. A stamp more than ``reset_jump_s``
+                (1 s) before the previous one starts a new sequence: everything is reset
+                first, as in the graph; one less far back, or equal, is a late or duplicate
+                pair: dropped, as in the graph (``sync.StampOrder``).
             left_image: (H, W) uint8 mono8 left image.
             right_image: (H, W) uint8 mono8 right image.
 
         Returns:
-            The frame's observations, reconstruction and pose.
+            The frame's observations, reconstruction and pose; None for a dropped pair
+            (counted by ``late_pairs``).
         """
         stamp_s = float(stamp_s)
         stamp_ns = seconds_to_ns(stamp_s)
+        if not all([gate.push(stamp_ns, image, 0.0)
+                    for gate, image in zip(self.gates, (left_image, right_image), strict=True)]):
+            return None
         observations = []
         for tracker, gate, image in zip(self.trackers, self.gates, (left_image, right_image),
                                         strict=True):
-            gate.push(stamp_ns, image, 0.0)
             (released,) = gate.release(0.0)
             if released.restart:
                 tracker.reset()

@@ -4,18 +4,22 @@ One implementation for ``StereoPipeline`` and the nodes: small state machines, p
 clock of their own, no ROS); the caller passes stamps (integer nanoseconds, exact) and, where
 waiting is involved, the current time.
 
+- ``StampOrder``: one rule for every stream's stamps. A stamp after the last is the next;
+  one at or before it is late or a duplicate (a frame delivered twice, or out of order): it
+  is dropped and counted, never processed, so outputs stay strictly monotonic; only a jump
+  back of more than ``reset_jump_s`` (1 s: a bag or scene starting again) is a new
+  sequence, and whatever consumes the stream resets. A late frame used to reset the
+  tracker, the reconstruction and the solver's held angles.
 - ``StampPairer``: left and right observations in, pairs out by equal stamp (within a
-  tolerance), from a bounded buffer per side. Frames that can no longer pair, and stamps
-  missing between consecutive pairs, are counted. A stamp at or before the last pair's is a
-  new sequence (a bag or scene starting again): the buffers are cleared and the pair that
-  follows is marked ``restarted``, so its consumer resets too.
+  tolerance), from a bounded buffer per side. Frames that can no longer pair, late ones and
+  stamps missing between consecutive pairs are counted. On a new sequence the buffers are
+  cleared and the pair that follows is marked ``restarted``, so its consumer resets too.
 - ``HintGate``: one tracker's images in, released in order with the hint to use. An image
   waits (at most ``wait_s`` from its arrival) for the hint computed from the image before
   it, so the hint loop closes the same way whatever the timing (the pipeline's rule: hints
   of pair t go with pair t + 1); after the wait it goes on with the newest hint there is,
   which the tracker then carries to the image's stamp (``MarkerTracker.update``). A hint is
   used once.
-- ``StampClock``: a consumer's "did the stamp go back?" (the solver's reset).
 - ``PersonSkeleton`` and ``PersonWatch``: the person model's skeleton, the one owner of the
   bone lengths, and when it changed (the triangulator then publishes it, latched, and the
   solver switches to it).
@@ -25,7 +29,7 @@ waiting is involved, the current time.
 
 The triangulator node feeds its joints_2d messages to a ``StampPairer``; each lk_tracker
 node feeds its images and hints to a ``HintGate`` (with a timer for the wait); the
-skeleton_solver asks a ``StampClock``. ``StereoPipeline`` runs the same ones.
+skeleton_solver asks a ``StampOrder``. ``StereoPipeline`` runs the same ones.
 """
 
 from collections import deque
@@ -58,21 +62,52 @@ def seconds_to_ns(stamp_s: float) -> int:
     return round(float(stamp_s) * _NS_PER_S)
 
 
-class StampClock:
-    """Whether a stream's stamps went back (a new sequence starts)."""
+RESET_JUMP_S = 1.0
 
-    def __init__(self):
-        self.last_ns: int | None = None
 
-    def jumped_back(self, stamp_ns: int) -> bool:
-        """True if ``stamp_ns`` is not after the last stamp noted; notes it either way."""
-        back = self.last_ns is not None and stamp_ns <= self.last_ns
-        self.last_ns = int(stamp_ns)
-        return back
+class StampOrder:
+    """One stream's stamp order: the next stamp, a late one (dropped), or a new sequence.
+
+    Args:
+        reset_jump_s: a stamp more than this before the last one starts a new sequence,
+            seconds (> 0); one less far back is late, or a duplicate when equal.
+    """
+
+    NEXT, LATE, RESTART = 'next', 'late', 'restart'
+
+    def __init__(self, reset_jump_s: float = RESET_JUMP_S):
+        if not float(reset_jump_s) > 0.0:
+            raise StereoMocapError(f'reset_jump_s must be > 0 s, got {reset_jump_s!r}')
+        self.reset_jump_ns = seconds_to_ns(reset_jump_s)
+        self.late = 0          # stamps before the last (dropped)
+        self.duplicates = 0    # stamps equal to the last (dropped)
+        self.restarts = 0      # new sequences
+        self.reset()
 
     def reset(self) -> None:
-        """Forget the last stamp."""
-        self.last_ns = None
+        """Forget the last stamp (the counters are kept)."""
+        self.last_ns: int | None = None
+
+    def check(self, stamp_ns: int) -> str:
+        """``NEXT`` (noted as the last), ``LATE`` (not noted: drop it) or ``RESTART`` (noted)."""
+        stamp_ns = int(stamp_ns)
+        if self.last_ns is not None and stamp_ns <= self.last_ns:
+            if self.last_ns - stamp_ns <= self.reset_jump_ns:
+                if stamp_ns == self.last_ns:
+                    self.duplicates += 1
+                else:
+                    self.late += 1
+                return self.LATE
+            self.restarts += 1
+            self.last_ns = stamp_ns
+            return self.RESTART
+        self.last_ns = stamp_ns
+        return self.NEXT
+
+    @property
+    def dropped(self) -> int:
+        """Late and duplicate stamps dropped so far."""
+        return self.late + self.duplicates
 
 
 # ------------------------------------------------------------------------------ pairing
@@ -106,12 +141,16 @@ class PairingResult:
         pair: the pair completed by the item, or None.
         unpaired: (count, why) for the frames given up on by this call (evicted from a full
             buffer, or older than the new pair).
-        restarted: the item's stamp went back: the buffers were cleared first.
+        restarted: the item's stamp went back by more than ``reset_jump_s``: the buffers were
+            cleared first.
+        late: the item was at or before its side's last stamp (late or a duplicate): it
+            was dropped.
     """
 
     pair: StampPair | None = None
     unpaired: tuple[tuple[int, str], ...] = ()
     restarted: bool = False
+    late: bool = False
 
 
 class StampPairer:
@@ -120,9 +159,12 @@ class StampPairer:
     Args:
         tolerance_ns: largest stamp difference of a pair, nanoseconds (>= 0).
         buffer_size: unpaired items kept per side (>= 1); the oldest goes first.
+        reset_jump_s: a side's stamp more than this before its last starts a new sequence;
+            one less far back is late and dropped (``StampOrder``), seconds.
     """
 
-    def __init__(self, tolerance_ns: int = 1_000_000, buffer_size: int = 10):
+    def __init__(self, tolerance_ns: int = 1_000_000, buffer_size: int = 10,
+                 reset_jump_s: float = RESET_JUMP_S):
         if int(tolerance_ns) != tolerance_ns or tolerance_ns < 0:
             raise StereoMocapError(f'tolerance_ns must be an integer >= 0, got {tolerance_ns!r}')
         if int(buffer_size) != buffer_size or buffer_size < 1:
@@ -133,10 +175,18 @@ class StampPairer:
         self.unpaired = 0    # items given up on
         self.skipped = 0     # stamps missing between consecutive pairs
         self.restarts = 0    # sequences started again (stamps went back)
+        self._orders = {side: StampOrder(reset_jump_s) for side in SIDES}
         self.reset()
+
+    @property
+    def late(self) -> int:
+        """Late and duplicate items dropped so far (both sides)."""
+        return sum(order.dropped for order in self._orders.values())
 
     def reset(self) -> None:
         """Forget the buffered items and the last pair (the counters are kept)."""
+        for order in self._orders.values():
+            order.reset()
         self._buffers: dict[str, dict[int, Any]] = {side: {} for side in SIDES}
         self._last_pair_ns: int | None = None
         self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
@@ -161,11 +211,14 @@ class StampPairer:
             raise StereoMocapError(f"side must be 'left' or 'right', got {side!r}")
         stamp_ns = int(stamp_ns)
         restarted = False
-        if (self._last_pair_ns is not None
-                and stamp_ns <= self._last_pair_ns - self.tolerance_ns):
-            # Each side's stream is in order, so a stamp at or before the last pair's (beyond
-            # the tolerance) is a new sequence, not a straggler: start again.
+        order = self._orders[side].check(stamp_ns)
+        if order == StampOrder.LATE:
+            return PairingResult(late=True)
+        if order == StampOrder.RESTART:
+            # A new sequence (a bag or scene starting again): start again; the other side's
+            # first item of it is then its next, not another restart.
             self.reset()
+            self._orders[side].check(stamp_ns)
             self.restarts += 1
             self._restart_pending = restarted = True
         other = 'right' if side == 'left' else 'left'
@@ -237,11 +290,15 @@ class HintGateConfig:
             triangulator, or the other camera's tracker gone), images stop waiting until a
             hint arrives again.
         max_pending: images held at most; beyond, the oldest goes on without waiting.
+        reset_jump_s: an image stamped more than this before the last starts a new
+            sequence (the tracker resets); one less far back is late and dropped
+            (``StampOrder``), seconds.
     """
 
     wait_s: float = 0.05
     give_up_after: int = 3
     max_pending: int = 30
+    reset_jump_s: float = RESET_JUMP_S
 
     def __post_init__(self):
         if not 0.0 <= float(self.wait_s) <= 10.0:
@@ -252,6 +309,8 @@ class HintGateConfig:
         if int(self.max_pending) != self.max_pending or self.max_pending < 1:
             raise StereoMocapError(
                 f'max_pending must be an integer >= 1, got {self.max_pending!r}')
+        if not float(self.reset_jump_s) > 0.0:
+            raise StereoMocapError(f'reset_jump_s must be > 0 s, got {self.reset_jump_s!r}')
 
 
 @dataclass(frozen=True)
@@ -300,6 +359,7 @@ class HintGate:
         self.timeouts = 0     # images that went on without the previous image's hint
         self.waits = 0        # images that had to wait for it (and got it or timed out)
         self.unknown_hints = 0   # hints for images this gate never released (ignored)
+        self.order = StampOrder(self.config.reset_jump_s)   # and its late/duplicate counts
         self.reset()
 
     def reset(self) -> None:
@@ -308,7 +368,7 @@ class HintGate:
         self._released: deque[int] = deque(maxlen=256)   # stamps released, oldest first
         self._hint: tuple[int, MarkerHints] | None = None
         self._misses = 0
-        self._last_pushed_ns: int | None = None
+        self.order.reset()
         self._waiting_since: float | None = None
 
     @property
@@ -321,12 +381,18 @@ class HintGate:
         """The stamp of the last image released (whose hint the next one waits for)."""
         return self._released[-1] if self._released else None
 
-    def push(self, stamp_ns: int, item: Any, now_s: float) -> None:
-        """An image arrived at ``now_s`` (seconds, any monotonic clock)."""
-        stamp_ns = int(stamp_ns)
-        restart = self._last_pushed_ns is not None and stamp_ns <= self._last_pushed_ns
-        self._last_pushed_ns = stamp_ns
-        self._pending.append(_Pending(stamp_ns, item, float(now_s), restart))
+    def push(self, stamp_ns: int, item: Any, now_s: float) -> bool:
+        """An image arrived at ``now_s`` (seconds, any monotonic clock).
+
+        Returns:
+            False when it is late or a duplicate (``StampOrder``): dropped, never released.
+        """
+        order = self.order.check(stamp_ns)
+        if order == StampOrder.LATE:
+            return False
+        self._pending.append(_Pending(int(stamp_ns), item, float(now_s),
+                                      order == StampOrder.RESTART))
+        return True
 
     def offer(self, source_ns: int, hints: MarkerHints, source_s: float | None = None) -> None:
         """A hint arrived, computed from the image pair of stamp ``source_ns``.

@@ -109,6 +109,10 @@ class LkTracker(Node):
             'hint_wait_give_up': (gate_defaults.give_up_after, _descriptor(
                 'after this many waits in a row without any hint, stop waiting until hints '
                 'come again', 1, 1000)),
+            'reset_jump_s': (gate_defaults.reset_jump_s, _descriptor(
+                'an image stamped more than this before the last starts a new sequence '
+                '(tracker reset); one less far back, or equal, is late: dropped, s',
+                1e-6, 1e6)),
             'log_throttle_s': (2.0, _descriptor(
                 'at most one log line per condition per this many seconds', 0.0, 3600.0)),
         }
@@ -117,7 +121,8 @@ class LkTracker(Node):
         value = {name: self.get_parameter(name).value for name in params}
         self._throttle_s = float(value.pop('log_throttle_s'))
         self._gate = HintGate(HintGateConfig(wait_s=float(value.pop('hint_wait_s')),
-                                             give_up_after=int(value.pop('hint_wait_give_up'))))
+                                             give_up_after=int(value.pop('hint_wait_give_up')),
+                                             reset_jump_s=float(value.pop('reset_jump_s'))))
         self._tracker = MarkerTracker(TrackerConfig(**value))
         self._hint_max_age_s = self._tracker.config.hint_max_age_s
 
@@ -183,8 +188,14 @@ class LkTracker(Node):
             except StereoMocapError as error:
                 self._drop(error)
             else:
-                self._gate.push(conversions.stamp_to_ns(msg.header.stamp), (msg, image),
-                                time.monotonic())
+                stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
+                last_ns = self._gate.order.last_ns
+                if not self._gate.push(stamp_ns, (msg, image), time.monotonic()):
+                    self.get_logger().warn(
+                        f'{self._image_sub.topic_name}: image stamped {stamp_ns * 1e-9:.6f} s, '
+                        f'not after the last ({last_ns * 1e-9:.6f} s): late or duplicate, '
+                        f'dropped ({self._gate.order.dropped} so far)',
+                        throttle_duration_sec=self._throttle_s)
             self._process_released()
 
     def _drop(self, error: StereoMocapError) -> None:
@@ -215,10 +226,12 @@ class LkTracker(Node):
         msg, image = released.item
         try:
             if released.restart:
-                # A new sequence (a bag or scene restarting): start tracking afresh.
+                # A new sequence (a bag or scene restarting): start tracking afresh. Every
+                # reset is logged (a throttled line once hid a second one).
                 self.get_logger().warn(
-                    f'{self._image_sub.topic_name}: stamp went back; tracker reset',
-                    throttle_duration_sec=self._throttle_s)
+                    f'{self._image_sub.topic_name}: stamp jumped back more than '
+                    f'{self._gate.config.reset_jump_s:g} s (a new sequence); tracker reset '
+                    f'({self._gate.order.restarts} so far)')
                 self._tracker.reset()
             stale = self._tracker.stale_hints
             observation = self._tracker.update(

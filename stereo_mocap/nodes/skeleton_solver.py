@@ -28,11 +28,13 @@ Topics (relative; in the default namespace they are the architecture's names):
 
 Parameters (read once at start-up): ``body_height_m`` (0.3-3.0 m), ``twist_min_bend_deg``
 (0-89.9), ``robot_name`` (the URDF's robot name), ``publish_markers`` (bool),
-``markers_rate_hz`` (0-1000 Hz; 0: every frame), ``log_throttle_s`` (s).
+``markers_rate_hz`` (0-1000 Hz; 0: every frame), ``reset_jump_s`` (s), ``log_throttle_s`` (s).
 
-A cloud or person message that cannot be read is dropped with a throttled error; a stamp
-that goes back (a loop; ``sync.StampClock``) resets the solver's held angles (it keeps the
-latest person, which the triangulator republishes when it starts again). Single-threaded:
+A cloud or person message that cannot be read is dropped with a throttled error. Stamps go
+through ``sync.StampOrder``: a cloud stamped at or before the last is late or a duplicate and
+dropped (joint states stay strictly monotonic); a jump back of more than ``reset_jump_s`` (a
+loop) resets the solver's held angles, always logged (it keeps the latest person, which the
+triangulator republishes when it starts again). Single-threaded:
 no lock needed.
 """
 
@@ -51,7 +53,7 @@ from stereo_mocap.core.body.joint_angles import DEFAULT_TWIST_MIN_BEND_RAD, Join
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.sync import StampClock
+from stereo_mocap.core.sync import RESET_JUMP_S, StampOrder
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
@@ -89,6 +91,9 @@ class SkeletonSolver(Node):
         self.declare_parameter('markers_rate_hz', 30.0, _descriptor(
             'largest rate of skeleton/markers, Hz, by the points\' stamps (0: every frame)',
             0.0, 1000.0))
+        self.declare_parameter('reset_jump_s', RESET_JUMP_S, _descriptor(
+            'points stamped more than this before the last start a new sequence (solver '
+            'reset); less far back, or equal: late, dropped, s', 1e-6, 1e6))
         self.declare_parameter('log_throttle_s', 2.0, _descriptor(
             'at most one log line per condition per this many seconds', 0.0, 3600.0))
         self._default_skeleton = Skeleton.from_height(
@@ -101,7 +106,7 @@ class SkeletonSolver(Node):
         self._last_markers_ns: int | None = None
         self._throttle_s = float(self.get_parameter('log_throttle_s').value)
         self._solver = JointAngleSolver(self._default_skeleton, self._twist_rad)
-        self._stamps = StampClock()
+        self._stamps = StampOrder(float(self.get_parameter('reset_jump_s').value))
         self.person = None   # the latest PersonSkeleton received
         self._urdf_skeleton = None
         self._cpu = CallbackCpu()
@@ -160,10 +165,19 @@ class SkeletonSolver(Node):
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
         try:
             joints = conversions.cloud_to_joints(msg)
-            if self._stamps.jumped_back(stamp_ns):
+            last_ns = self._stamps.last_ns
+            order = self._stamps.check(stamp_ns)
+            if order == StampOrder.LATE:
                 self.get_logger().warn(
-                    f'{self._sub.topic_name}: stamp went back; solver reset',
-                    throttle_duration_sec=self._throttle_s)
+                    f'{self._sub.topic_name}: points stamped {stamp_ns * 1e-9:.6f} s, not '
+                    f'after the last ({last_ns * 1e-9:.6f} s): late or duplicate, dropped '
+                    f'({self._stamps.dropped} so far)', throttle_duration_sec=self._throttle_s)
+                return
+            if order == StampOrder.RESTART:
+                self.get_logger().warn(
+                    f'{self._sub.topic_name}: stamp jumped back more than '
+                    f'{self._stamps.reset_jump_ns * 1e-9:g} s (a new sequence); solver reset '
+                    f'({self._stamps.restarts} so far)')
                 self._solver.reset()
             pose = self._solver.solve(joints.points, joints.states)
             joint_state = conversions.pose_to_joint_state(pose, msg.header.stamp,

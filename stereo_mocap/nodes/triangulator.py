@@ -43,6 +43,9 @@ dataclasses):
 - ``sync_buffer_size`` (1-1000, default 10): unpaired frames kept per camera
   (``config/stereo_mocap.yaml`` sets 60, 0.5 s at 120 fps: one tracker may fall that far
   behind the other before frames are lost).
+- ``reset_jump_s`` (default 1): a frame stamped more than this before its camera's last
+  starts a new sequence (the reconstruction resets, always logged); one less far back, or
+  equal, is late or a duplicate: dropped and counted (``sync.StampOrder``).
 - ``world_frame`` (default 'world'): frame_id of ``skeleton/points``.
 - ``world_from_left_rotation`` (9 doubles, row-major) and ``world_from_left_translation``
   (3 doubles, m): the left optical frame's pose in the world frame; default the synthetic
@@ -75,7 +78,7 @@ from stereo_mocap.core.pipeline import MODELS, check_model, make_reconstructor, 
 from stereo_mocap.core.reconstruction import PREDICTOR_CHOICES, ReconstructionConfig
 from stereo_mocap.core.scene.synthetic import rig_pose_in_world
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
-from stereo_mocap.core.sync import SIDES, PersonWatch, StampPair, StampPairer
+from stereo_mocap.core.sync import RESET_JUMP_S, SIDES, PersonWatch, StampPair, StampPairer
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
@@ -177,6 +180,10 @@ class Triangulator(Node):
             'largest stamp difference of a left/right joints_2d pair, s', 0.0, 1.0))
         self.declare_parameter('sync_buffer_size', 10, _descriptor(
             'unpaired joints_2d frames kept per camera', 1, 1000))
+        self.declare_parameter('reset_jump_s', RESET_JUMP_S, _descriptor(
+            'a joints_2d frame stamped more than this before its camera\'s last starts a new '
+            'sequence (reconstruction reset); one less far back, or equal, is late: '
+            'dropped, s', 1e-6, 1e6))
         self.declare_parameter('world_frame', 'world', _descriptor(
             'frame_id of skeleton/points (z up)'))
         self.declare_parameter('world_from_left_rotation', rotation.reshape(-1).tolist(),
@@ -211,7 +218,8 @@ class Triangulator(Node):
 
         tolerance_ns = round(self.get_parameter('sync_tolerance_s').value * 1e9)
         self._buffer_size = int(self.get_parameter('sync_buffer_size').value)
-        self._pairer = StampPairer(tolerance_ns, self._buffer_size)
+        self._reset_jump_s = float(self.get_parameter('reset_jump_s').value)
+        self._pairer = StampPairer(tolerance_ns, self._buffer_size, self._reset_jump_s)
         self._world_frame = self.get_parameter('world_frame').value
         self._throttle_s = float(self.get_parameter('log_throttle_s').value)
         self._world_from_left = self._read_world_from_left()
@@ -349,11 +357,20 @@ class Triangulator(Node):
         self._report_waiting()
 
     def _pair(self, side: str, msg: PointCloud2) -> None:
-        outcome = self._pairer.add(side, conversions.stamp_to_ns(msg.header.stamp), msg)
-        if outcome.restarted:
+        stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
+        outcome = self._pairer.add(side, stamp_ns, msg)
+        if outcome.late:
             self.get_logger().warn(
-                f'{self._joint_subs[side].topic_name}: stamp went back; pairing and '
-                f'reconstruction start again', throttle_duration_sec=self._throttle_s)
+                f'{self._joint_subs[side].topic_name}: joints_2d stamped '
+                f'{stamp_ns * 1e-9:.6f} s, not after the last of that side: late or '
+                f'duplicate, dropped ({self._pairer.late} so far)',
+                throttle_duration_sec=self._throttle_s)
+        if outcome.restarted:
+            # Every reset is logged (a throttled line once hid a second one).
+            self.get_logger().warn(
+                f'{self._joint_subs[side].topic_name}: stamp jumped back more than '
+                f'{self._reset_jump_s:g} s (a new sequence); pairing and reconstruction start '
+                f'again ({self._pairer.restarts} so far)')
         for count, why in outcome.unpaired:
             self.get_logger().warn(
                 f'{self.unpaired} joints_2d frames left unpaired so far ({count} now: {why}; '
