@@ -8,7 +8,9 @@ one-hop latency 0.21 ms instead of 0.38 ms (p50). ``STEREO_MOCAP_EXECUTOR=single
 the default executor (for comparison measurements).
 """
 
+import difflib
 import os
+import re
 import signal
 import threading
 import time
@@ -16,6 +18,7 @@ import time
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 
 from stereo_mocap.core.errors import StereoMocapError
 
@@ -48,8 +51,10 @@ def make_executor(context=None, kind: str | None = None):
 def run_node(node_class, name: str, args: list[str] | None = None) -> int:
     """Create a node and spin it until Ctrl-C or an external shutdown.
 
-    Bad static configuration (a parameter out of range, an inconsistent core configuration)
-    fails at start-up: a fatal log naming the problem and exit status 1.
+    Bad static configuration fails at start-up with one fatal log line naming the problem
+    and exit status 1: a parameter out of range, an inconsistent core configuration, an
+    override of a parameter the node does not have (with the nearest name it has), a
+    params file that is missing or not valid YAML.
 
     Args:
         node_class: the Node subclass (constructed without arguments).
@@ -59,12 +64,24 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
     Returns:
         0 on a normal shutdown, 1 when the parameters are invalid.
     """
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except rclpy_implementation.RCLError as error:
+        # rcl's message ends in source locations ("..., at /project/src/parser.c:271").
+        reason = re.split(r', at /', str(error).replace('\n', ' '))[0]
+        rclpy.logging.get_logger(name).fatal(
+            f'cannot start: {reason} (check the --params-file path and that it is YAML '
+            f'with the parameters under "<node name>: ros__parameters:")')
+        return 1
+    node = None
     try:
         executor = make_executor()
         node = node_class()
+        check_overrides(node)
     except (ParameterException, StereoMocapError) as error:
         rclpy.logging.get_logger(name).fatal(f'invalid parameters: {error}')
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
         return 1
     stop_requested = _remember_sigint()
@@ -89,6 +106,29 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def check_overrides(node) -> None:
+    """Refuse parameter overrides (command line, params file) the node never declared.
+
+    rclpy ignores them silently: with ``-p pyramid_level:=2`` a tracker ran on its defaults.
+    QoS overrides (``qos_overrides.*``) are rclpy's own and left alone.
+
+    Raises:
+        StereoMocapError: naming each unknown parameter and the nearest declared one.
+    """
+    declared = set(node._parameters)
+    unknown = sorted(name for name in node._parameter_overrides
+                     if name not in declared and not name.startswith('qos_overrides.'))
+    if not unknown:
+        return
+    problems = []
+    for name in unknown:
+        near = difflib.get_close_matches(name, declared, n=1, cutoff=0.6)
+        problems.append(f'{name!r}' + (f' (did you mean {near[0]!r}?)' if near else ''))
+    raise StereoMocapError(
+        f'{node.get_name()} has no parameter {", ".join(problems)}; its parameters: '
+        f'{", ".join(sorted(declared))}')
 
 
 def _remember_sigint() -> threading.Event:
