@@ -215,7 +215,7 @@ def test_records_images_and_joint_states_in_both_storages(tmp_path, recorders, r
         assert meta['rosbag2_bagfile_information']['storage_identifier'] == storage
 
 
-def test_discovery_timeout_names_unknown_topic_and_leaves_a_readable_bag(
+def test_discovery_timeout_names_unknown_topic_and_removes_the_empty_bag(
         tmp_path, recorders, ros):
     node, executor = ros
     node.create_publisher(JointState, '/known', 10)
@@ -231,9 +231,9 @@ def test_discovery_timeout_names_unknown_topic_and_leaves_a_readable_bag(
            'discovery_timeout_s=2 s' in log, log
     assert re.search(r"waiting for publishers of \[.*'/nobody_publishes'\]", log), log
     assert 'subscribed /known' in log
-    with BagReader(bag) as reader:
-        assert reader.topics() == {'/known': 'sensor_msgs/msg/JointState'}
-        assert reader.message_count == 0
+    # Nothing was recorded: the folder it made would only block a rerun.
+    assert f'no message recorded: removed the empty bag {bag}' in log, log
+    assert not bag.exists()
 
 
 def test_late_best_effort_publisher_makes_the_recorder_subscribe_again(
@@ -279,8 +279,7 @@ def test_max_duration_stops_and_closes(tmp_path, recorders):
     assert time.monotonic() - started >= 1.5
     assert 'max_duration_s=1.5 s reached' in log
     assert f'bag {bag} closed: 0 messages (no topic)' in log, log
-    with BagReader(bag) as reader:
-        assert reader.message_count == 0
+    assert not bag.exists()
 
 
 def test_sigterm_closes_the_bag(tmp_path, recorders):
@@ -292,8 +291,7 @@ def test_sigterm_closes_the_bag(tmp_path, recorders):
     status, log = recorders.finish(proc)
     assert status == 0, log
     assert f'bag {bag} closed: 0 messages' in log, log
-    with BagReader(bag) as reader:
-        assert reader.message_count == 0
+    assert not bag.exists()
 
 
 def test_start_up_errors_exit_with_status_1(tmp_path, recorders):
@@ -343,7 +341,7 @@ def test_node_parameters_and_topic_resolution(tmp_path, context):
         assert descriptor.read_only and descriptor.floating_point_range[0].to_value == 3600.0
     finally:
         node.destroy_node()
-    assert (tmp_path / 'b' / 'metadata.yaml').is_file()
+    assert not (tmp_path / 'b').exists()       # closed without a message: removed
     node.close()  # idempotent
 
 

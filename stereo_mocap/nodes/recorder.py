@@ -53,6 +53,8 @@ Parameters (all read-only, validated at start-up; a bad value stops the node wit
 Shutdown: on SIGINT/SIGTERM, an external rclpy shutdown, ``max_duration_s`` or a discovery
 failure the bag is closed in a ``finally`` block (summary and metadata.yaml written; a second
 Ctrl-C during closing is ignored), and the node logs the bag path and per-topic message counts.
+A bag that got no message at all is removed (the recorder created its folder; left behind it
+would only block a rerun with the same ``output``).
 
 Run::
 
@@ -62,6 +64,7 @@ Run::
 
 from __future__ import annotations
 
+import shutil
 import signal
 import sys
 import threading
@@ -90,6 +93,7 @@ from rclpy.qos import (
 from rclpy.task import Future
 
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.nodes.run import check_overrides, init_ros
 from stereo_mocap.ros.bag_io import DEFAULT_QOS, STORAGES, BagWriter, message_class
 
 #: History depth of every recording subscription.
@@ -401,6 +405,11 @@ class Recorder(Node):
                   else rclpy.logging.get_logger(f'{self.get_name()}_shutdown'))
         logger.info(
             f'bag {self.output} closed: {total} messages ({per_topic}){dropped}')
+        if total == 0:
+            # The folder is ours (an existing path is refused) and holds nothing: left
+            # behind, it would only block a rerun with the same output.
+            shutil.rmtree(self.output, ignore_errors=True)
+            logger.info(f'no message recorded: removed the empty bag {self.output}')
 
     def destroy_node(self) -> None:
         """Close the bag, then destroy the node."""
@@ -423,11 +432,13 @@ def main(args: list[str] | None = None) -> int:
         The exit status: 0 when recording ended normally, 1 on a configuration or discovery
         error.
     """
-    rclpy.init(args=args)
+    if not init_ros(args, 'recorder'):
+        return 1
     node = None
     status = 0
     try:
         node = Recorder()
+        check_overrides(node)
         rclpy.spin_until_future_complete(node, node.finished)
         if node.finished.done():
             status = node.finished.result()

@@ -64,14 +64,7 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
     Returns:
         0 on a normal shutdown, 1 when the parameters are invalid.
     """
-    try:
-        rclpy.init(args=args)
-    except rclpy_implementation.RCLError as error:
-        # rcl's message ends in source locations ("..., at /project/src/parser.c:271").
-        reason = re.split(r', at /', str(error).replace('\n', ' '))[0]
-        rclpy.logging.get_logger(name).fatal(
-            f'cannot start: {reason} (check the --params-file path and that it is YAML '
-            f'with the parameters under "<node name>: ros__parameters:")')
+    if not init_ros(args, name):
         return 1
     node = None
     try:
@@ -106,6 +99,23 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def init_ros(args: list[str] | None, name: str) -> bool:
+    """``rclpy.init``; False after one fatal line when the arguments cannot be used.
+
+    A params file that is missing or not valid YAML makes rcl refuse the arguments.
+    """
+    try:
+        rclpy.init(args=args)
+    except rclpy_implementation.RCLError as error:
+        # rcl's message ends in source locations ("..., at /project/src/parser.c:271").
+        reason = re.split(r', at /', str(error).replace('\n', ' '))[0]
+        rclpy.logging.get_logger(name).fatal(
+            f'cannot start: {reason} (check the --params-file path and that it is YAML '
+            f'with the parameters under "<node name>: ros__parameters:")')
+        return False
+    return True
 
 
 def check_overrides(node) -> None:
