@@ -15,3 +15,7 @@ class BvhError(StereoMocapError):
 
 class PoseDataError(StereoMocapError):
     """A file of detected keypoints or 3D markers (OpenPose JSON, TRC) is missing or malformed."""
+
+
+class CaptureError(StereoMocapError):
+    """A camera, video file or image folder cannot be opened or read, or gives bad frames."""
