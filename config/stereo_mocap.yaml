@@ -5,19 +5,20 @@
 
 /**/stereo_source:
   ros__parameters:
-    source: synthetic            # synthetic (render the scene) | bag (replay bag_path)
-    loop: false                  # play the scene / bag again when it ends
+    source: synthetic            # synthetic (render the scene) | bag (replay bag_path) |
+                                 # camera (two devices) | video (two files) | images (folders)
+    loop: false                  # play the scene / bag / video / images again when it ends
     # -- synthetic
     motion: walk                 # arm_wave, squat_jump, turn, walk, walk_across
     bvh_path: ''                 # a BVH file to play instead of the motion ('' for none)
     duration_s: 10.0             # scene length, s
-    fps: 30.0                    # frames per second
+    fps: 30.0                    # frames per second (also source:=images: their frame rate)
     seed: 0
     noise_sigma: 0.0             # additive pixel noise, grey levels
     blur_sigma_px: 0.0           # defocus blur, pixels
     body_height_m: 1.75          # the synthetic person's height, m
-    left_frame_id: left_camera_optical_frame
-    right_frame_id: right_camera_optical_frame
+    left_frame_id: left_camera_optical_frame     # frame_ids of the images and camera_info
+    right_frame_id: right_camera_optical_frame   # (every source but bag)
     world_frame: world
     publish_ground_truth: true   # ground_truth/points and ground_truth/joint_states
     # -- bag (stamps and frame_ids as recorded; /clock for use_sim_time:=true nodes)
@@ -28,6 +29,36 @@
     bag_right_info_topic: /stereo/right/camera_info
     bag_rate: 1.0                # playback speed factor (2.0 = twice as fast)
     clock_hz: 100.0              # /clock messages a second between pairs (0: only at each pair)
+    # -- camera, video, images: camera_info from the calibration YAMLs (make calibrate writes
+    # them); required. file:///abs/path.yaml, package://<pkg>/<path> or a plain path. Their
+    # image size must be the frames' size.
+    left_camera_info_url: ''
+    right_camera_info_url: ''
+    side_by_side: false          # one input (the left_* one) holding left | right halves
+    colour: false                # publish bgr8 instead of mono8
+    # -- camera: each device read in its own thread, stamped at capture on the host clock,
+    # paired by nearest stamp; frames unpaired or dropped are counted and logged
+    camera_left_device: '0'      # an index ('0') or a path (/dev/video0)
+    camera_right_device: '1'
+    camera_width: 0              # px to ask for (0: the device default; side by side: whole)
+    camera_height: 0
+    camera_fps: 0.0              # frames per second to ask for (0: the device default)
+    camera_exposure: -1.0        # manual exposure, the backend's units (V4L2: 100 us); < 0 auto
+    camera_gain: -1.0            # the backend's units; < 0 untouched
+    camera_fourcc: ''            # pixel format, e.g. MJPG ('' for the default)
+    pair_tolerance_s: 0.0        # largest left-right stamp difference of a pair, s
+                                 # (0: 0.45 of a frame period)
+    # -- video: stamps are the start time + pair count / the file's fps
+    video_left_path: ''
+    video_right_path: ''
+    video_right_offset_frames: 0 # right frame i + offset pairs with left frame i
+    # -- video and images
+    start_s: 0.0                 # first frame played, s into the left input
+    end_s: 0.0                   # stop before the frame at this time, s (0: the end)
+    rate: 1.0                    # playback speed factor (1 = real time at the fps)
+    # -- images (frame rate: fps above)
+    images_left: ''              # a folder or a glob pattern ('left/*.png'), sorted order
+    images_right: ''
     # -- start barrier: start once these have matched (or after wait_for_subscribers_s)
     wait_for_subscribers_s: 30.0 # longest wait for the barrier, s (then start anyway, warning)
     min_image_subscribers: 1     # each image_raw topic: its tracker

@@ -27,6 +27,32 @@ Sources (``source`` parameter):
   mode. A missing or unreadable bag, a missing topic (the error lists the bag's topics) or a
   pair without camera_info stops the node at start-up (exit status 1) with the parameter to
   fix. At the end the node logs the pairs published and the source's own CPU per pair.
+- ``camera``: two cameras (``camera_left_device``, ``camera_right_device``: an index or
+  /dev/videoN), or one side-by-side camera (``side_by_side``) split in halves, read with
+  ``core.io.capture.LiveStereoCapture``: one thread per device, each frame stamped on the
+  host clock when ``grab()`` returns, the streams paired by nearest stamp within
+  ``pair_tolerance_s`` (``core.sync.StampPairer``). Both images of a pair are published with
+  the left frame's stamp. Frames that failed to read, were left unpaired, or pairs this
+  node did not take in time (the queue keeps the 4 newest) are counted and logged
+  (throttled) and at the end. ``camera_width``, ``camera_height``, ``camera_fps``,
+  ``camera_exposure``, ``camera_gain``, ``camera_fourcc`` are asked of the backend; what it
+  refuses is logged. A regular file given as a device is read through the same code, paced
+  at ``camera_fps`` (or its own fps), which is how the camera path is tested.
+- ``video``: two video files (``video_left_path``, ``video_right_path``), or one side by
+  side; right frame ``i + video_right_offset_frames`` pairs with left frame ``i``; left
+  frames from ``start_s`` to ``end_s`` (0: the end); ``loop``. ``images``: two folders or
+  glob patterns (``images_left``, ``images_right``, sorted order, equal counts) at ``fps``.
+  Both are read with ``core.io.capture.PlaybackPairs`` and paced in their own thread at
+  the fps times ``rate``; stamps are the node clock at the start plus pair count / fps (the
+  file's fps for video), so they stay on the frame grid and keep growing across loops.
+
+The camera, video and images sources need ``left_camera_info_url`` and
+``right_camera_info_url`` (``file:///abs/path.yaml``, ``package://<pkg>/<path>`` or a plain
+path, as ``camera_info_manager`` takes them; ``make calibrate`` writes them): their K, D, R,
+P and image size go into every camera_info published. Missing or invalid YAMLs, a pair that
+does not make a rig, frames whose size differs from the YAMLs', an input that cannot be
+opened or gives no frame, or folders of different counts stop the node at start-up (exit
+status 1) with the parameter to fix. ``colour`` publishes bgr8 instead of mono8.
 
 Start barrier. The scene (or replay) begins only once every image topic has
 ``min_image_subscribers`` matched subscribers, every camera_info topic
@@ -45,7 +71,8 @@ Frames are then published in order, none skipped.
 
 Topics (relative; in the default namespace they are the architecture's names):
 
-- ``stereo/left/image_raw``, ``stereo/right/image_raw`` (pub, ``sensor_msgs/Image``, mono8,
+- ``stereo/left/image_raw``, ``stereo/right/image_raw`` (pub, ``sensor_msgs/Image``, mono8
+  (bgr8 with ``colour``),
   default QoS: reliable, volatile, keep last 10; overridable per REP 2003 tooling).
 - ``stereo/left/camera_info``, ``stereo/right/camera_info`` (pub, ``sensor_msgs/CameraInfo``,
   default QoS): the same stamp as the images, published just before them.
@@ -57,7 +84,8 @@ Topics (relative; in the default namespace they are the architecture's names):
 - ``/clock`` (pub, ``rosgraph_msgs/Clock``, bag mode only; absolute name, like ROS's time
   source).
 
-Parameters (read once at start-up): ``source`` ('synthetic' | 'bag'); synthetic: ``motion``
+Parameters (read once at start-up): ``source`` ('synthetic' | 'bag' | 'camera' | 'video' |
+'images'); synthetic: ``motion``
 (see ``core.scene.motions.MOTIONS``), ``bvh_path`` ('' for a procedural motion),
 ``duration_s`` (0.1-3600 s), ``fps`` (1-240), ``seed`` (>= 0), ``noise_sigma`` (grey levels,
 0-100), ``blur_sigma_px`` (0-20), ``body_height_m`` (0.3-3.0), ``left_frame_id``,
@@ -65,7 +93,8 @@ Parameters (read once at start-up): ``source`` ('synthetic' | 'bag'); synthetic:
 ``bag_left_image_topic``, ``bag_right_image_topic``, ``bag_left_info_topic``,
 ``bag_right_info_topic`` (the topics in the bag; defaults: what the recorder records,
 ``/stereo/{left,right}/{image_raw,camera_info}``), ``bag_rate`` (0.01-100, 1 = real time),
-``clock_hz`` (0-1000; 0: ``/clock`` only at each pair); both: ``loop`` (bool),
+``clock_hz`` (0-1000; 0: ``/clock`` only at each pair); camera / video / images: see
+above (``config/stereo_mocap.yaml`` lists them with their ranges); all: ``loop`` (bool),
 ``wait_for_subscribers_s`` (0-3600 s), ``min_image_subscribers``,
 ``min_camera_info_subscribers`` (0-100), ``wait_for_topics`` (string array, see above),
 ``start_delay_s`` (0-60 s, after the barrier), ``log_throttle_s`` (s).
@@ -81,6 +110,7 @@ import numpy as np
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.exceptions import ParameterUninitializedException
+from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy
@@ -91,7 +121,12 @@ from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
 from stereo_mocap.core.body.joint_angles import JointAngleSolver
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, NUM_JOINTS
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
+from stereo_mocap.core.geometry.camera_info_yaml import (
+    read_camera_info,
+    stereo_camera_infos,
+    stereo_rig_from_infos,
+)
+from stereo_mocap.core.io import capture
 from stereo_mocap.core.scene.motions import MOTIONS
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
@@ -102,7 +137,9 @@ from stereo_mocap.ros import conversions
 from stereo_mocap.ros.bag_io import cdr_with_header_stamp
 from stereo_mocap.ros.bag_replay import StereoBagReplay, clock_message
 
-SOURCES = ('synthetic', 'bag')
+SOURCES = ('synthetic', 'bag', 'camera', 'video', 'images')
+#: The sources whose frames come from files or devices, with camera_info from YAML files.
+CAPTURE_SOURCES = ('camera', 'video', 'images')
 _SIDES = ('left', 'right')
 _WAIT_POLL_S = 0.1
 #: The bag topics replayed by default: what the recorder records from this node.
@@ -141,8 +178,91 @@ def parse_wait_for_topics(entries: list[str] | None) -> list[tuple[str, int, int
     return parsed
 
 
+def _capture_parameters() -> dict:
+    """The camera, video and images sources' parameters: name -> (default, descriptor)."""
+    return {
+        'left_camera_info_url': ('', _descriptor(
+            'camera, video, images: the left camera_info YAML (file:///abs/path.yaml, '
+            'package://<pkg>/<path> or a plain path; make calibrate writes it)')),
+        'right_camera_info_url': ('', _descriptor(
+            'camera, video, images: the right camera_info YAML')),
+        'side_by_side': (False, _descriptor(
+            'camera, video, images: one input whose frames hold the left image in their '
+            'left half and the right in their right half (the left_* input; right_* unused)')),
+        'colour': (False, _descriptor(
+            'camera, video, images: publish bgr8 colour images instead of mono8')),
+        'camera_left_device': ('0', _descriptor(
+            'source:=camera: the left camera, an index ("0") or a path (/dev/video0)')),
+        'camera_right_device': ('1', _descriptor(
+            'source:=camera: the right camera, an index or a path')),
+        'camera_width': (0, _descriptor(
+            'source:=camera: frame width to ask for, px (0: the device default; the whole '
+            'frame when side by side)', 0, 16384)),
+        'camera_height': (0, _descriptor(
+            'source:=camera: frame height to ask for, px (0: the device default)', 0, 16384)),
+        'camera_fps': (0.0, _descriptor(
+            'source:=camera: frame rate to ask for, frames per second (0: the device '
+            'default)', 0.0, 1000.0)),
+        'camera_exposure': (-1.0, _descriptor(
+            'source:=camera: manual exposure in the backend\'s units (V4L2: 100 us steps); '
+            'negative: automatic', -1.0, 1e6)),
+        'camera_gain': (-1.0, _descriptor(
+            'source:=camera: gain in the backend\'s units; negative: untouched', -1.0, 1e6)),
+        'camera_fourcc': ('', _descriptor(
+            'source:=camera: pixel format to ask for, e.g. MJPG ("" for the default)')),
+        'pair_tolerance_s': (0.0, _descriptor(
+            'source:=camera: largest stamp difference of a left and a right frame that '
+            'pair, s (0: 0.45 of a frame period)', 0.0, 1.0)),
+        'video_left_path': ('', _descriptor('source:=video: the left video file')),
+        'video_right_path': ('', _descriptor('source:=video: the right video file')),
+        'video_right_offset_frames': (0, _descriptor(
+            'source:=video: right frame i + offset pairs with left frame i (positive: the '
+            'right video started earlier)', -100000, 100000)),
+        'start_s': (0.0, _descriptor(
+            'source:=video, images: first frame played, s into the left input', 0.0, 1e6)),
+        'end_s': (0.0, _descriptor(
+            'source:=video, images: stop before the frame at this time, s (0: the end)',
+            0.0, 1e6)),
+        'images_left': ('', _descriptor(
+            'source:=images: the left images, a folder or a glob pattern ("left/*.png"), '
+            'played in sorted order')),
+        'images_right': ('', _descriptor('source:=images: the right images')),
+        'rate': (1.0, _descriptor(
+            'source:=video, images: playback speed factor (1 = real time)', 0.01, 100.0)),
+    }
+
+
+def camera_info_path(url: str) -> str:
+    """The file of a camera_info URL, as ``camera_info_manager`` reads them.
+
+    Args:
+        url: ``file:///abs/path.yaml``, ``package://<package>/<path in its share folder>``
+            or a plain path.
+
+    Raises:
+        StereoMocapError: another scheme, or a package that is not installed.
+    """
+    if url.startswith('file://'):
+        return url[len('file://'):]
+    if url.startswith('package://'):
+        package, _, rest = url[len('package://'):].partition('/')
+        from ament_index_python.packages import (
+            PackageNotFoundError,
+            get_package_share_directory,
+        )
+        try:
+            return os.path.join(get_package_share_directory(package), rest)
+        except PackageNotFoundError:
+            raise StereoMocapError(f'{url}: package {package!r} is not installed (source its '
+                                   f'install tree, or give a file:// URL)') from None
+    if '://' in url:
+        raise StereoMocapError(f'{url}: only file:// and package:// URLs (or a plain path) '
+                               f'are supported')
+    return url
+
+
 class StereoSource(Node):
-    """Stereo image source node: a synthetic scene or a bag replay.
+    """Stereo image source node: a synthetic scene, a bag replay, cameras, videos or images.
 
     Args:
         node_name: the node's name.
@@ -151,7 +271,9 @@ class StereoSource(Node):
     Raises:
         rclpy.exceptions.ParameterException: a parameter is out of range or of the wrong type.
         StereoMocapError: an invalid source, motion or scene configuration; in bag mode a
-            missing or unreadable bag, a missing topic or a pair without camera_info.
+            missing or unreadable bag, a missing topic or a pair without camera_info; for
+            camera, video and images missing or invalid camera_info YAMLs, an input that
+            cannot be opened, or frames of another size than the YAMLs'.
     """
 
     def __init__(self, node_name: str = 'stereo_source', **kwargs):
@@ -160,6 +282,7 @@ class StereoSource(Node):
         if p['source'] not in SOURCES:
             raise StereoMocapError(f'source:={p["source"]!r} is not one of '
                                    f'{", ".join(SOURCES)}')
+        self._source = p['source']
         self._bag_mode = p['source'] == 'bag'
         self._loop = bool(p['loop'])
         self._wait_s = float(p['wait_for_subscribers_s'])
@@ -181,6 +304,8 @@ class StereoSource(Node):
         self._frame_timer = None
         if self._bag_mode:
             self._init_bag(p)
+        elif self._source in CAPTURE_SOURCES:
+            self._init_capture(p)
         else:
             self._init_synthetic(p)
 
@@ -200,7 +325,9 @@ class StereoSource(Node):
             'bvh_path': ('', _descriptor('a BVH file to play instead of the motion ('
                                          '"" for none)')),
             'duration_s': (10.0, _descriptor('scene length, s', 0.1, 3600.0)),
-            'fps': (defaults.fps, _descriptor('frame rate, frames per second', 1.0, 240.0)),
+            'fps': (defaults.fps, _descriptor(
+                'frame rate, frames per second (synthetic; images: the rate the images were '
+                'taken at)', 1.0, 240.0)),
             'seed': (defaults.seed, _descriptor('seed of the motion variations and noise',
                                                 0, 2 ** 31 - 1)),
             'noise_sigma': (defaults.render.noise_sigma, _descriptor(
@@ -211,9 +338,9 @@ class StereoSource(Node):
                 'the synthetic person\'s height, m', 0.3, 3.0)),
             'loop': (False, _descriptor('start the scene or bag again when it ends')),
             'left_frame_id': ('left_camera_optical_frame', _descriptor(
-                'frame_id of the left images and camera_info (synthetic)')),
+                'frame_id of the left images and camera_info (all but bag)')),
             'right_frame_id': ('right_camera_optical_frame', _descriptor(
-                'frame_id of the right images and camera_info (synthetic)')),
+                'frame_id of the right images and camera_info (all but bag)')),
             'world_frame': ('world', _descriptor('frame_id of the ground truth (z up)')),
             'bag_path': ('', _descriptor('source:=bag: the rosbag2 folder (MCAP or sqlite3) '
                                          'to replay')),
@@ -225,6 +352,7 @@ class StereoSource(Node):
                                           'fast)', 0.01, 100.0)),
             'clock_hz': (100.0, _descriptor('source:=bag: /clock messages a second between '
                                             'pairs (0: only at each pair)', 0.0, 1000.0)),
+            **_capture_parameters(),
             'wait_for_subscribers_s': (30.0, _descriptor(
                 'longest wait for the start barrier (subscribers, wait_for_topics), s',
                 0.0, 3600.0)),
@@ -420,6 +548,238 @@ class StereoSource(Node):
             f'pair: {self.replay_cpu_s / count * 1e3:.3f} ms replay thread, '
             f'{process_cpu_s / count * 1e3:.3f} ms whole process (pid {os.getpid()})')
 
+
+    # -- camera, video and images --
+
+    def _init_capture(self, p: dict) -> None:
+        source = self._source
+        self._frame_ids = {'left': p['left_frame_id'], 'right': p['right_frame_id']}
+        self._encoding = 'bgr8' if p['colour'] else 'mono8'
+        self._camera_infos = self._read_camera_infos(p)
+        self._stop = threading.Event()
+        self._replay_thread: threading.Thread | None = None
+        self._images: dict[str, Image | None] = dict.fromkeys(_SIDES)
+        self._size_errors = 0
+        self._capture = self._playback = None
+        self._readers = []
+        side_by_side = bool(p['side_by_side'])
+        try:
+            if source == 'camera':
+                first = self._init_camera(p, side_by_side)
+            else:
+                first = self._init_playback(p, side_by_side)
+        except StereoMocapError as error:
+            self._close_capture()
+            raise StereoMocapError(f'source:={source}: {error}') from None
+        # The calibration is only right for the image size it was made at.
+        for side, image in zip(_SIDES, first, strict=True):
+            size, info = capture.image_size(image), self._camera_infos[side].camera
+            if size != info.size:
+                self._close_capture()
+                raise StereoMocapError(
+                    f'source:={source}: the {side} frames are {size[0]}x{size[1]} but '
+                    f'{p[f"{side}_camera_info_url"]} is for {info.width}x{info.height}: give '
+                    f'the calibration made with this camera at this resolution'
+                    f'{" (camera_width, camera_height)" if source == "camera" else ""}')
+
+    def _read_camera_infos(self, p: dict) -> dict:
+        urls = {side: p[f'{side}_camera_info_url'] for side in _SIDES}
+        if not all(urls.values()):
+            raise StereoMocapError(
+                f'source:={self._source} needs the cameras\' calibration: set '
+                f'left_camera_info_url:=file:///abs/left.yaml and right_camera_info_url:='
+                f'file:///abs/right.yaml (make calibrate writes them; '
+                f'config/calibration/synthetic_*.yaml are the synthetic rig\'s)')
+        paths = {side: camera_info_path(url) for side, url in urls.items()}
+        try:
+            infos = {side: read_camera_info(path) for side, path in paths.items()}
+            # The pair must make a rig: the triangulator would refuse it later, frame by frame.
+            stereo_rig_from_infos(infos['left'], infos['right'], paths['left'], paths['right'])
+        except StereoMocapError as error:
+            raise StereoMocapError(f'source:={self._source}: {error} (left_camera_info_url, '
+                                   f'right_camera_info_url; make calibrate writes them)') from None
+        return infos
+
+    def _init_camera(self, p: dict, side_by_side: bool) -> tuple:
+        settings = capture.DeviceSettings(
+            width=p['camera_width'], height=p['camera_height'], fps=p['camera_fps'],
+            exposure=p['camera_exposure'], gain=p['camera_gain'], fourcc=p['camera_fourcc'])
+        names = ('side-by-side camera',) if side_by_side else ('left camera', 'right camera')
+        devices = (p['camera_left_device'],) if side_by_side else (
+            p['camera_left_device'], p['camera_right_device'])
+        for name, device in zip(names, devices, strict=True):
+            self._readers.append(capture.VideoCaptureReader(
+                capture.parse_device(device), settings, f'{name} (camera_'
+                f'{"left" if name != "right camera" else "right"}_device)'))
+            if self._readers[-1].refused:
+                self.get_logger().warn(f'{name} {device!r}: the backend refused '
+                                       f'{", ".join(self._readers[-1].refused)}')
+        # One frame each now: a camera that opens but gives nothing, or frames of the wrong
+        # size, is a start-up error instead of a silent source of nothing.
+        first = []
+        for reader in self._readers:
+            image = reader.read()
+            if image is None:
+                raise StereoMocapError(f'{reader.what} {reader.source!r}: opened but gave no '
+                                       f'frame')
+            image = capture.to_output(image, p['colour'])
+            first.extend(capture.split_side_by_side(image) if side_by_side else (image,))
+        fps = p['camera_fps'] or self._readers[0].fps or 30.0
+        tolerance_ns = (round(p['pair_tolerance_s'] * 1e9) if p['pair_tolerance_s'] > 0
+                        else capture.tolerance_for_fps(fps))
+        self._capture = capture.LiveStereoCapture(
+            *self._readers, config=capture.LiveCaptureConfig(tolerance_ns=tolerance_ns),
+            colour=bool(p['colour']), pace_fps=p['camera_fps'])
+        self.get_logger().info(
+            f'camera source: {" + ".join(repr(d) for d in devices)}'
+            f'{" (side by side)" if side_by_side else ""}, {fps:g} fps, paired within '
+            f'{tolerance_ns * 1e-6:.1f} ms, {self._encoding}')
+        return tuple(first)
+
+    def _init_playback(self, p: dict, side_by_side: bool) -> tuple:
+        config = capture.PlaybackConfig(
+            right_offset_frames=p['video_right_offset_frames'] if self._source == 'video'
+            else 0, start_s=p['start_s'], end_s=p['end_s'], loop=self._loop)
+        video = self._source == 'video'
+        prefix, what = ('video_', 'video file') if video else ('images_', 'folder or pattern')
+        names = {'left': f'{prefix}left{"_path" if video else ""}',
+                 'right': f'{prefix}right{"_path" if video else ""}'}
+        if side_by_side:
+            names = {'side-by-side': names['left']}
+        for side, name in names.items():
+            if not p[name]:
+                also = ' (or side_by_side:=true with one input)' if side == 'right' else ''
+                raise StereoMocapError(f'set {name}:=<{what}>{also}')
+        for side, name in names.items():
+            try:
+                if video:
+                    self._readers.append(capture.VideoCaptureReader(
+                        p[name], what=f'{side} video'))
+                else:
+                    self._readers.append(capture.ImageFilesReader(p[name], p['fps'], side))
+            except StereoMocapError as error:
+                raise StereoMocapError(f'{name}: {error}') from None
+        inputs = ', '.join(p[name] for name in names.values())
+        if len(self._readers) == 2 and self._source == 'images':
+            counts = [reader.frame_count for reader in self._readers]
+            if counts[0] != counts[1]:
+                raise StereoMocapError(
+                    f'{counts[0]} left images ({p["images_left"]}) but {counts[1]} right '
+                    f'images ({p["images_right"]}): the folders must hold the same pairs, '
+                    f'matched in sorted order')
+        fps = p['fps'] if self._source == 'images' else None
+        self._playback = capture.PlaybackPairs(*self._readers, fps=fps, config=config,
+                                               colour=bool(p['colour']))
+        self._rate = float(p['rate'])
+        self._frames = iter(self._playback)
+        # The first pair now: an input that gives no frame fails at start-up.
+        self._first_frame = next(self._frames, None)
+        if self._first_frame is None:
+            raise StereoMocapError(f'{inputs}: no frame could be read')
+        playback = self._playback
+        last = playback.stop - 1 if playback.stop != math.inf else 'the end'
+        offset = f', right offset {playback.offset} frames' if playback.offset else ''
+        self.get_logger().info(
+            f'{self._source} source: {inputs}, left frames {playback.first} to {last} at '
+            f'{playback.fps:g} fps, rate {self._rate:g}{offset}'
+            f'{" (looping)" if self._loop else ""}, {self._encoding}')
+        return self._first_frame.left, self._first_frame.right
+
+    def _start_capture(self) -> None:
+        target = self._run_camera if self._source == 'camera' else self._run_playback
+        self.get_logger().info(f'starting the {self._source} source')
+        self._replay_thread = threading.Thread(target=target, name=f'{self._source}_source',
+                                               daemon=True)
+        self._replay_thread.start()
+
+    def _publish_pair(self, stamp_ns: int, left: np.ndarray, right: np.ndarray) -> None:
+        """Publish one pair: both camera_infos first (as the bag replay), then both images."""
+        stamp = conversions.ns_to_stamp(stamp_ns)
+        pixels = {'left': left, 'right': right}
+        for side in _SIDES:
+            if capture.image_size(pixels[side]) != self._camera_infos[side].camera.size:
+                self._size_errors += 1
+                self.get_logger().error(
+                    f'{side} frame of {pixels[side].shape[1]}x{pixels[side].shape[0]} does '
+                    f'not match its camera_info ({self._camera_infos[side].camera.width}x'
+                    f'{self._camera_infos[side].camera.height}): pair dropped '
+                    f'({self._size_errors} so far)', throttle_duration_sec=self._throttle_s)
+                return
+        for side in _SIDES:
+            self._info_pubs[side].publish(conversions.camera_info_to_msg(
+                self._camera_infos[side], stamp, self._frame_ids[side]))
+        for side in _SIDES:
+            # Reusing the previous message's buffer is safe: publish() serialises at once.
+            self._images[side] = conversions.array_to_image(
+                pixels[side], self._encoding, stamp, self._frame_ids[side],
+                out=self._images[side])
+            self._image_pubs[side].publish(self._images[side])
+        self.frames_published += 1
+
+    def _run_playback(self) -> None:
+        """Publish the recordings' pairs at their fps times ``rate`` (its own thread).
+
+        Stamps: the node clock at the start plus ``number / fps`` (the pair count, across
+        loops), so they stay on the frame grid however late a decode is, and keep growing.
+        """
+        origin_ns = self.get_clock().now().nanoseconds
+        start = time.monotonic()
+        frame = self._first_frame
+        try:
+            while frame is not None:
+                due = start + frame.stamp_offset_ns * 1e-9 / self._rate
+                if self._stop.wait(max(0.0, due - time.monotonic())):
+                    return
+                self._publish_pair(origin_ns + frame.stamp_offset_ns, frame.left, frame.right)
+                frame = next(self._frames, None)
+        except StereoMocapError as error:
+            self.get_logger().error(f'{self._source} source stopped after '
+                                    f'{self.frames_published} pairs: {error}')
+            return
+        except Exception:  # the context was shut down while publishing (Ctrl-C)
+            if self._stop.is_set() or not self.context.ok():
+                return
+            raise
+        self.get_logger().info(
+            f'{self._source} finished: {self.frames_published} stereo pairs published in '
+            f'{time.monotonic() - start:.2f} s')
+
+    def _run_camera(self) -> None:
+        """Take the capture's pairs and publish them, logging its counts (its own thread)."""
+        self._capture.start()
+        last = None
+        try:
+            while not self._stop.is_set():
+                pair = self._capture.get(timeout_s=0.25)
+                if pair is not None:
+                    self._publish_pair(pair.stamp_ns, pair.left, pair.right)
+                elif self._capture.ended:
+                    break
+                stats = self._capture.stats()
+                losses = (stats.unpaired, stats.skipped, stats.dropped, stats.read_failures)
+                if losses != last and last is not None:
+                    self.get_logger().warn(f'camera: {stats.summary()}',
+                                           throttle_duration_sec=self._throttle_s)
+                last = losses
+        except Exception:  # the context was shut down while publishing (Ctrl-C)
+            if self._stop.is_set() or not self.context.ok():
+                return
+            raise
+        for error in self._capture.errors:
+            self.get_logger().error(f'camera stream ended: {error}')
+        self.get_logger().info(f'camera finished: {self.frames_published} stereo pairs '
+                               f'published; {self._capture.stats().summary()}')
+
+    def _close_capture(self) -> None:
+        if self._capture is not None:
+            self._capture.stop()
+            # Not the node's logger: at shutdown its context is gone (see CallbackCpu.log).
+            get_logger(f'{self.get_logger().name}.camera').info(
+                f'camera stopped: {self._capture.stats().summary()}')
+            self._capture = None
+        for reader in self._readers:
+            reader.release()
+
     # -- start barrier --
 
     def _unmatched_topics(self) -> list[str]:
@@ -460,15 +820,19 @@ class StereoSource(Node):
         self._wait_timer.cancel()
         if self._bag_mode:
             self._start_replay()
+        elif self._source in CAPTURE_SOURCES:
+            self._start_capture()
         else:
             self._start_scene()
 
     def destroy_node(self) -> None:
-        """Stop the replay thread (if any), then destroy the node."""
-        if self._bag_mode:
+        """Stop the replay or capture thread (if any), then destroy the node."""
+        if self._bag_mode or self._source in CAPTURE_SOURCES:
             self._stop.set()
             if self._replay_thread is not None:
                 self._replay_thread.join(timeout=5.0)
+        if self._source in CAPTURE_SOURCES:
+            self._close_capture()
         super().destroy_node()
 
 
