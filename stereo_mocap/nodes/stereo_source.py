@@ -604,13 +604,12 @@ class StereoSource(Node):
         settings = capture.DeviceSettings(
             width=p['camera_width'], height=p['camera_height'], fps=p['camera_fps'],
             exposure=p['camera_exposure'], gain=p['camera_gain'], fourcc=p['camera_fourcc'])
-        names = ('side-by-side camera',) if side_by_side else ('left camera', 'right camera')
-        devices = (p['camera_left_device'],) if side_by_side else (
-            p['camera_left_device'], p['camera_right_device'])
-        for name, device in zip(names, devices, strict=True):
+        inputs = ({'side-by-side camera': 'camera_left_device'} if side_by_side else
+                  {'left camera': 'camera_left_device', 'right camera': 'camera_right_device'})
+        devices = [p[parameter] for parameter in inputs.values()]
+        for (name, parameter), device in zip(inputs.items(), devices, strict=True):
             self._readers.append(capture.VideoCaptureReader(
-                capture.parse_device(device), settings, f'{name} (camera_'
-                f'{"left" if name != "right camera" else "right"}_device)'))
+                capture.parse_device(device), settings, f'{name} ({parameter})'))
             if self._readers[-1].refused:
                 self.get_logger().warn(f'{name} {device!r}: the backend refused '
                                        f'{", ".join(self._readers[-1].refused)}')
