@@ -17,7 +17,16 @@ from stereo_mocap.core.errors import CalibrationError
 IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff', '.pgm', '.ppm')
 
 
-def _image_files(pattern: str, side: str) -> list[Path]:
+def image_files(pattern: str, side: str) -> list[Path]:
+    """The image files of a folder or a glob pattern, sorted by name.
+
+    Args:
+        pattern: a folder (its files with an image suffix) or a glob pattern.
+        side: 'left' or 'right', for the error message.
+
+    Raises:
+        CalibrationError: not a folder nor a pattern, or no image in it.
+    """
     path = Path(pattern)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -52,8 +61,8 @@ class FolderPairs:
         Raises:
             CalibrationError: a folder is missing or empty, or the counts differ.
         """
-        left_files = _image_files(left, 'left')
-        right_files = _image_files(right, 'right')
+        left_files = image_files(left, 'left')
+        right_files = image_files(right, 'right')
         if len(left_files) != len(right_files):
             raise CalibrationError(
                 f'{len(left_files)} left images ({left}) but {len(right_files)} right images '

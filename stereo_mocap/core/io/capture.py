@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 # The calibration tool's folder listing: the same folders and patterns work for both.
-from stereo_mocap.core.calibration.inputs import _image_files
+from stereo_mocap.core.calibration.inputs import image_files
 from stereo_mocap.core.errors import CaptureError
 from stereo_mocap.core.sync import SIDES, StampPair, StampPairer
 
@@ -232,7 +232,7 @@ class ImageFilesReader:
             raise CaptureError(f'{side} images: fps must be > 0, got {fps!r}')
         self.what = f'{side} images'
         self.source = pattern
-        self.files = _image_files(pattern, side)
+        self.files = image_files(pattern, side)
         self.fps = float(fps)
         self._next = 0
 
