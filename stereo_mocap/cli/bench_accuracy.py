@@ -354,6 +354,7 @@ def main(argv=None) -> int:
     base = PipelineConfig()
     rows, scene_rows, results = [HEADER], [SCENE_HEADER], []
     print(HEADER, flush=True)
+    commit = _commit()     # the code loaded now is what is measured, whatever HEAD is later
     started = time.perf_counter()
     for bench in benchmark_scenes(duration):
         if args.only and args.only not in bench.name:
@@ -393,7 +394,7 @@ def main(argv=None) -> int:
     text = '\n'.join([
         '# Accuracy benchmark',
         '',
-        f'Command: `{command}`. Commit measured: {_commit()}. Date: {date}. Run time: '
+        f'Command: `{command}`. Commit measured: {commit}. Date: {date}. Run time: '
         f'{elapsed:.0f} s on this 2-core machine (shared). 30 fps throughout.',
         '',
         *_description(),
