@@ -426,8 +426,10 @@ def main(argv=None) -> int:
         'the tracker goes on from the last pose; with it (`core/skeleton/search.py`) it also '
         'follows the best headings found about the last pose as rivals for '
         f'{SearchConfig().rival_frames} frames and keeps the one that explained the most '
-        'markers (less a cost per radian of turn). Every gap tried while building the '
-        'search is listed.',
+        'markers (less a cost per radian of turn); "without" switches the search off '
+        'altogether, so the search while tracking (blobs left free for a few frames) is in '
+        'the "with" column too, and "switched" counts either. Every gap tried while '
+        'building the search is listed.',
         '',
         *gap_rows,
         '',
