@@ -122,6 +122,7 @@
     model: skeleton              # skeleton (skeleton tracker) | points (per joint, to compare)
     sync_tolerance_s: 0.001      # largest left/right stamp difference of a pair, s
     sync_buffer_size: 60         # unpaired frames kept per camera (0.5 s at 120 fps)
+    camera_timeout_s: 0.5        # one camera silent this long: go on with the other view alone
     reset_jump_s: 1.0            # this far back (s): new sequence; less far, or equal: dropped
     world_frame: world
     # Pose of the left optical frame in the world (z up): the synthetic rig,

@@ -101,6 +101,57 @@ def test_tracker_node_waits_for_the_hint_of_the_previous_image(context):
         node.destroy_node()
 
 
+# ------------------------------------------------------------------------------ one camera down
+
+
+def test_triangulator_goes_on_with_one_view_while_a_camera_is_silent(context):
+    # The right tracker stops for 3 s mid-run: after camera_timeout_s (0.5 s) the
+    # triangulator reconstructs from the left view alone, every joint PREDICTED (one view,
+    # depth from the body) or LOST, never TRACKED, the silent camera named; both views again
+    # from the right's first frame back.
+    from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
+    from stereo_mocap.core.tracking.lk_tracker import MarkerTracker
+    from stereo_mocap.nodes.triangulator import Triangulator
+
+    scene = SyntheticStereoScene(SceneConfig(motion='walk', duration_s=5.0))
+    node = Triangulator(context=context)
+    published: list[tuple[int, np.ndarray]] = []
+    node._points_pub.publish = lambda msg: published.append(
+        (conversions.stamp_to_ns(msg.header.stamp), conversions.cloud_to_joints(msg).states))
+    warnings: list[str] = []
+    node.get_logger().warn = lambda text, **_: warnings.append(text)
+    infos = stereo_camera_infos(scene.rig)
+    trackers = (MarkerTracker(), MarkerTracker())
+    silent = range(40, 130)                               # frames, 3 s at 30 fps
+    try:
+        for side, info in zip(('left', 'right'), infos, strict=True):
+            node._on_camera_info(side, conversions.camera_info_to_msg(
+                info, STAMP0, f'{side}_optical'))
+        for k in range(scene.num_frames):
+            frame = scene.frame(k)
+            stamp_ns = STAMP0 + round(frame.truth.stamp_s * 1e9)
+            for side, tracker, image in zip(('left', 'right'), trackers,
+                                            (frame.left_image, frame.right_image), strict=True):
+                if side == 'right' and k in silent:
+                    continue
+                observation = tracker.update(image, None, frame.truth.stamp_s)
+                node._on_joints(side, conversions.observation_to_cloud(
+                    observation, stamp_ns, f'{side}_optical'))
+    finally:
+        node.destroy_node()
+    by_frame = {round((stamp - STAMP0) * 1e-9 * 30): states for stamp, states in published}
+    assert any('right camera silent' in text for text in warnings), warnings
+    alone = [k for k in silent if k in by_frame]
+    assert alone and alone[0] <= 40 + 16 and alone[-1] == silent[-1]   # within 0.5 s on
+    for k in alone:
+        assert not np.any(by_frame[k] == TrackState.TRACKED)
+        assert np.count_nonzero(by_frame[k] == TrackState.PREDICTED) >= 12
+    back = silent[-1] + 1
+    assert np.count_nonzero(by_frame[back + 1] == TrackState.TRACKED) >= 14
+    stamps = [stamp for stamp, _ in published]
+    assert stamps == sorted(set(stamps))                   # strictly monotonic
+
+
 # ------------------------------------------------------------------------------ the person
 
 

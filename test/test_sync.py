@@ -106,6 +106,27 @@ def test_pairer_drops_late_and_duplicate_items_without_restarting():
     assert (pair.left, pair.restarted, pair.skipped) == (3, False, 0)
 
 
+def test_pairer_releases_one_view_pairs_while_a_camera_is_silent():
+    pairer = StampPairer(tolerance_ns=1_000_000, buffer_size=10, camera_timeout_s=0.25)
+    for k in range(3):
+        pairer.add('left', BASE + k * STEP, f'L{k}')
+        pairer.add('right', BASE + k * STEP, f'R{k}')
+    # The right camera stops after frame 2: left frames wait until the left runs more than
+    # 0.25 s ahead of the right's last stamp, then go out alone, oldest first.
+    released = []
+    for k in range(3, 9):
+        outcome = pairer.add('left', BASE + k * STEP, f'L{k}')
+        assert outcome.pair is None
+        released += outcome.alone
+    assert [p.left for p in released] == ['L3', 'L4', 'L5', 'L6', 'L7', 'L8']
+    assert all(p.right is None and p.missing == 'right' for p in released)
+    assert [len(pairer.add('left', BASE + 9 * STEP, 'L9').alone)] == [1] and pairer.alone == 7
+    # Back: its first frame pairs again.
+    pairer.add('right', BASE + 10 * STEP, 'R10')
+    pair = pairer.add('left', BASE + 10 * STEP, 'L10').pair
+    assert (pair.left, pair.right, pair.missing) == ('L10', 'R10', None)
+
+
 def test_pairer_refuses_bad_arguments():
     with pytest.raises(StereoMocapError, match='buffer_size'):
         StampPairer(buffer_size=0)

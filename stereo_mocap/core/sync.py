@@ -124,6 +124,8 @@ class StampPair:
             consumes the pairs before using it.
         skipped: stamps missing between the previous pair and this one (frames lost
             upstream or left unpaired), estimated from the shortest pair interval seen.
+        missing: 'left' or 'right' for a one-view pair (that camera silent past the
+            pairer's ``camera_timeout_s``; its item is None), else None.
     """
 
     stamp_ns: int
@@ -131,6 +133,7 @@ class StampPair:
     right: Any
     restarted: bool = False
     skipped: int = 0
+    missing: str | None = None
 
 
 @dataclass(frozen=True)
@@ -145,12 +148,15 @@ class PairingResult:
             cleared first.
         late: the item was at or before its side's last stamp (late or a duplicate): it
             was dropped.
+        alone: one-view pairs released by the call, oldest first (the other camera silent
+            past ``camera_timeout_s``).
     """
 
     pair: StampPair | None = None
     unpaired: tuple[tuple[int, str], ...] = ()
     restarted: bool = False
     late: bool = False
+    alone: tuple[StampPair, ...] = ()
 
 
 class StampPairer:
@@ -161,16 +167,23 @@ class StampPairer:
         buffer_size: unpaired items kept per side (>= 1); the oldest goes first.
         reset_jump_s: a side's stamp more than this before its last starts a new sequence;
             one less far back is late and dropped (``StampOrder``), seconds.
+        camera_timeout_s: when one side's stamps run this far ahead of the other's last
+            (the other camera or its tracker silent), its items are released alone, as
+            one-view pairs, until the other comes back, seconds (0: never; pairs only).
     """
 
     def __init__(self, tolerance_ns: int = 1_000_000, buffer_size: int = 10,
-                 reset_jump_s: float = RESET_JUMP_S):
+                 reset_jump_s: float = RESET_JUMP_S, camera_timeout_s: float = 0.0):
         if int(tolerance_ns) != tolerance_ns or tolerance_ns < 0:
             raise StereoMocapError(f'tolerance_ns must be an integer >= 0, got {tolerance_ns!r}')
         if int(buffer_size) != buffer_size or buffer_size < 1:
             raise StereoMocapError(f'buffer_size must be an integer >= 1, got {buffer_size!r}')
+        if not float(camera_timeout_s) >= 0.0:
+            raise StereoMocapError(f'camera_timeout_s must be >= 0, got {camera_timeout_s!r}')
         self.tolerance_ns = int(tolerance_ns)
         self.buffer_size = int(buffer_size)
+        self.camera_timeout_ns = seconds_to_ns(camera_timeout_s)
+        self.alone = 0       # one-view pairs released (the other camera silent)
         self.pairs = 0       # pairs made
         self.unpaired = 0    # items given up on
         self.skipped = 0     # stamps missing between consecutive pairs
@@ -191,6 +204,7 @@ class StampPairer:
         self._last_pair_ns: int | None = None
         self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
         self._restart_pending = False
+        self._first_ns: int | None = None      # the first stamp since the reset
 
     @property
     def last_pair_ns(self) -> int | None:
@@ -221,6 +235,8 @@ class StampPairer:
             self._orders[side].check(stamp_ns)
             self.restarts += 1
             self._restart_pending = restarted = True
+        if self._first_ns is None:
+            self._first_ns = stamp_ns
         other = 'right' if side == 'left' else 'left'
         match = self._partner(self._buffers[other], stamp_ns)
         unpaired: list[tuple[int, str]] = []
@@ -234,7 +250,8 @@ class StampPairer:
             if evicted:
                 unpaired.append((evicted, f'{side} buffer full'))
                 self.unpaired += evicted
-            return PairingResult(None, tuple(unpaired), restarted)
+            return PairingResult(None, tuple(unpaired), restarted,
+                                 alone=self._release_alone(side, stamp_ns))
         partner = self._buffers[other].pop(match)
         pair_ns = stamp_ns if side == 'left' else match
         # Everything older than this pair can no longer be paired (each stream is in order).
@@ -252,6 +269,29 @@ class StampPairer:
         self._restart_pending = False
         self.pairs += 1
         return PairingResult(pair, tuple(unpaired), restarted)
+
+    def _release_alone(self, side: str, stamp_ns: int) -> tuple[StampPair, ...]:
+        """``side``'s buffered items as one-view pairs, if the other side is silent.
+
+        Silent: its last stamp (or, before it sent any, this sequence's first) is more than
+        ``camera_timeout_s`` before ``stamp_ns``. Judged on the stamps, not a clock, so the
+        pipeline and a replay decide alike.
+        """
+        other = 'right' if side == 'left' else 'left'
+        heard = self._orders[other].last_ns
+        if not self.camera_timeout_ns or stamp_ns - (
+                self._first_ns if heard is None else heard) <= self.camera_timeout_ns:
+            return ()
+        buffer = self._buffers[side]
+        out = []
+        for stamp in sorted(buffer):
+            item = buffer.pop(stamp)
+            left, right = (item, None) if side == 'left' else (None, item)
+            out.append(StampPair(stamp, left, right, self._restart_pending,
+                                 self._skipped(stamp), missing=other))
+            self._restart_pending = False
+        self.alone += len(out)
+        return tuple(out)
 
     def _partner(self, buffer: dict[int, Any], stamp_ns: int) -> int | None:
         best = None

@@ -43,6 +43,11 @@ dataclasses):
 - ``sync_buffer_size`` (1-1000, default 10): unpaired frames kept per camera
   (``config/stereo_mocap.yaml`` sets 60, 0.5 s at 120 fps: one tracker may fall that far
   behind the other before frames are lost).
+- ``camera_timeout_s`` (0-60, default 0.5): when one camera's joints_2d stop for longer than
+  this (measured on the other camera's stamps), its pairs are released alone: the
+  reconstruction goes on with one view (joints PREDICTED or LOST), the silent camera is
+  named in a warning, and both views are used again from its first frame back
+  (``sync.StampPairer``).
 - ``reset_jump_s`` (default 1): a frame stamped more than this before its camera's last
   starts a new sequence (the reconstruction resets, always logged); one less far back, or
   equal, is late or a duplicate: dropped and counted (``sync.StampOrder``).
@@ -79,6 +84,7 @@ from stereo_mocap.core.reconstruction import PREDICTOR_CHOICES, ReconstructionCo
 from stereo_mocap.core.scene.synthetic import rig_pose_in_world
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
 from stereo_mocap.core.sync import RESET_JUMP_S, SIDES, PersonWatch, StampPair, StampPairer
+from stereo_mocap.core.tracking.observation import ViewObservation
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
@@ -180,6 +186,9 @@ class Triangulator(Node):
             'largest stamp difference of a left/right joints_2d pair, s', 0.0, 1.0))
         self.declare_parameter('sync_buffer_size', 10, _descriptor(
             'unpaired joints_2d frames kept per camera', 1, 1000))
+        self.declare_parameter('camera_timeout_s', 0.5, _descriptor(
+            'when one camera\'s joints_2d stop for longer than this (by the other\'s stamps), '
+            'go on with the other view alone, s (0: never)', 0.0, 60.0))
         self.declare_parameter('reset_jump_s', RESET_JUMP_S, _descriptor(
             'a joints_2d frame stamped more than this before its camera\'s last starts a new '
             'sequence (reconstruction reset); one less far back, or equal, is late: '
@@ -219,7 +228,9 @@ class Triangulator(Node):
         tolerance_ns = round(self.get_parameter('sync_tolerance_s').value * 1e9)
         self._buffer_size = int(self.get_parameter('sync_buffer_size').value)
         self._reset_jump_s = float(self.get_parameter('reset_jump_s').value)
-        self._pairer = StampPairer(tolerance_ns, self._buffer_size, self._reset_jump_s)
+        self._pairer = StampPairer(tolerance_ns, self._buffer_size, self._reset_jump_s,
+                                   float(self.get_parameter('camera_timeout_s').value))
+        self._silent: str | None = None     # the camera whose joints_2d stopped, if one did
         self._world_frame = self.get_parameter('world_frame').value
         self._throttle_s = float(self.get_parameter('log_throttle_s').value)
         self._world_from_left = self._read_world_from_left()
@@ -376,14 +387,16 @@ class Triangulator(Node):
                 f'{self.unpaired} joints_2d frames left unpaired so far ({count} now: {why}; '
                 f'tolerance {self._pairer.tolerance_ns * 1e-9:g} s, {self.pairs} pairs)',
                 throttle_duration_sec=self._throttle_s)
-        if outcome.pair is not None:
-            self._reconstruct(outcome.pair)
+        for pair in outcome.alone + ((outcome.pair,) if outcome.pair is not None else ()):
+            self._reconstruct(pair)
 
     # -- reconstruction -----------------------------------------------------------------------
 
     def _reconstruct(self, pair: StampPair) -> None:
         left_msg, right_msg = pair.left, pair.right
-        stamp = left_msg.header.stamp
+        stamp = (left_msg or right_msg).header.stamp
+        if pair.missing != self._silent:
+            self._report_silence(pair.missing)
         if pair.skipped:
             self.get_logger().warn(
                 f'{self.skipped} frames skipped between pairs so far ({pair.skipped} before '
@@ -392,8 +405,10 @@ class Triangulator(Node):
             self._reconstructor.reset()
             self._person_watch.reset()
         try:
-            left = conversions.cloud_to_observation(left_msg)
-            right = conversions.cloud_to_observation(right_msg)
+            # A silent camera's view has nothing: the fit goes on with the other one, and
+            # its joints are PREDICTED (one view) or LOST.
+            left, right = (conversions.cloud_to_observation(msg) if msg is not None
+                           else ViewObservation.empty() for msg in (left_msg, right_msg))
             result = self._reconstructor.update(conversions.stamp_to_seconds(stamp), left,
                                                 right)
         except StereoMocapError as error:
@@ -405,9 +420,11 @@ class Triangulator(Node):
                                    throttle_duration_sec=self._throttle_s)
         # The person first: the solver must have this pair's skeleton before its points.
         self._publish_person_if_changed(pair.stamp_ns)
-        for side, hints, frame_id in (
-                ('left', result.hints_left, left_msg.header.frame_id),
-                ('right', result.hints_right, right_msg.header.frame_id)):
+        for side, hints, msg in (('left', result.hints_left, left_msg),
+                                 ('right', result.hints_right, right_msg)):
+            if msg is None:
+                continue          # that camera's tracker is silent
+            frame_id = msg.header.frame_id
             self._hint_msgs[side] = conversions.hints_to_cloud(
                 hints, stamp, frame_id, out=self._hint_msgs[side])
             self._hint_pubs[side].publish(self._hint_msgs[side])
@@ -415,6 +432,18 @@ class Triangulator(Node):
             result.points_world, result.states, result.reprojection_error_px,
             result.epipolar_residual_px, stamp, self._world_frame, out=self._points_msg)
         self._points_pub.publish(self._points_msg)
+
+    def _report_silence(self, missing: str | None) -> None:
+        """Log when a camera falls silent (one-view pairs begin) and when it is back."""
+        if missing is not None:
+            self.get_logger().warn(
+                f'{missing} camera silent: no joints_2d on {self._joint_subs[missing].topic_name} '
+                f'for more than camera_timeout_s={self._pairer.camera_timeout_ns * 1e-9:g} s; '
+                f'tracking on the {"right" if missing == "left" else "left"} view alone '
+                f'(its joints PREDICTED or LOST) until it returns')
+        else:
+            self.get_logger().info(f'{self._silent} camera back: tracking on both views')
+        self._silent = missing
 
     def _publish_person_if_changed(self, stamp_ns: int | None) -> None:
         person = person_of(self._reconstructor, self._default_skeleton, stamp_ns)
