@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
 .PHONY: demo preview calibrate test lint venv clean bench-accuracy bench-graph bench-pose2sim \
-	bench-calibration
+	bench-calibration bench-compressed
 
 venv: $(STAMP)
 
@@ -46,3 +46,6 @@ bench-pose2sim: $(STAMP)
 
 bench-calibration: $(STAMP)
 	$(PY) -m stereo_mocap.cli.bench_calibration $(ARGS)
+
+bench-compressed: $(STAMP)
+	$(PY) -m stereo_mocap.cli.bench_compressed $(ARGS)

@@ -5,7 +5,9 @@ helpers, and fixes the wire layout of every ``sensor_msgs/PointCloud2`` in the g
 
 - **Stamps**: ``builtin_interfaces/Time`` <-> integer nanoseconds (exact) or float seconds.
 - **Images**: ``sensor_msgs/Image`` <-> (H, W) / (H, W, 3) arrays for mono8 (alias 8UC1),
-  bgr8, rgb8 and mono16 (alias 16UC1), honouring ``step`` (row padding) and ``is_bigendian``.
+  bgr8, rgb8 and mono16 (alias 16UC1), honouring ``step`` (row padding) and ``is_bigendian``;
+  ``sensor_msgs/CompressedImage`` (JPEG or PNG, as ``image_transport``'s ``compressed``
+  transport carries them) decoded to mono8 and encoded from mono8 or bgr8.
 - **Calibration**: ``sensor_msgs/CameraInfo`` <-> :class:`CameraInfo` (plumb_bob), and a
   :class:`StereoRig` from the two camera_info messages of a stereo pair.
 - **Marker clouds**: the per-camera 2D joints and hints, and the triangulated 3D joints.
@@ -91,7 +93,7 @@ import numpy as np
 from builtin_interfaces.msg import Duration, Time
 from geometry_msgs.msg import Point, PoseStamped
 from sensor_msgs.msg import CameraInfo as CameraInfoMsg
-from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
+from sensor_msgs.msg import CompressedImage, Image, JointState, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header, String
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -106,12 +108,14 @@ from stereo_mocap.core.sync import PersonSkeleton
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
 __all__ = [
-    'BLOB_JOINT_INDEX', 'CloudConversionError', 'CloudField', 'CloudLayout',
-    'ImageConversionError', 'JOINTS_2D_HINT_LAYOUT',
+    'BLOB_JOINT_INDEX', 'COMPRESSED_FORMATS', 'CloudConversionError', 'CloudField',
+    'CloudLayout', 'ImageConversionError', 'JOINTS_2D_HINT_LAYOUT',
     'JOINTS_2D_LAYOUT', 'JOINT_STATE_NAMES', 'JointCloud', 'PersonConversionError',
     'SKELETON_POINTS_LAYOUT', 'SUPPORTED_ENCODINGS',
-    'array_to_image', 'camera_info_from_msg', 'camera_info_to_msg', 'cloud_to_hints',
-    'cloud_to_joints', 'cloud_to_observation', 'hints_to_cloud', 'image_to_array',
+    'array_to_compressed', 'array_to_image', 'camera_info_from_msg', 'camera_info_to_msg',
+    'cloud_to_hints',
+    'cloud_to_joints', 'cloud_to_observation', 'compressed_format', 'compressed_to_array',
+    'hints_to_cloud', 'image_to_array',
     'joints_to_cloud', 'make_header', 'ns_to_stamp', 'observation_to_cloud', 'person_from_msg',
     'person_to_msg', 'pose_to_joint_state', 'pose_to_root_pose', 'seconds_to_stamp',
     'skeleton_markers', 'stamp_to_ns', 'stamp_to_seconds', 'stereo_rig_from_camera_infos',
@@ -396,6 +400,149 @@ def _bytes_array(contiguous: np.ndarray) -> array.array:
     data = array.array('B')
     data.frombytes(contiguous.reshape(-1).view(np.uint8))
     return data
+
+
+# --------------------------------------------------------------------------------------------
+# Compressed images (image_transport's "compressed" transport, without image_transport)
+# --------------------------------------------------------------------------------------------
+
+#: The codecs a ``sensor_msgs/CompressedImage`` may carry here.
+COMPRESSED_FORMATS: tuple[str, ...] = ('jpeg', 'png')
+_FORMAT_ALIASES = {'jpeg': 'jpeg', 'jpg': 'jpeg', 'png': 'png'}
+# The first bytes of each codec's files: a clear error for data that is neither, before
+# OpenCV's decoder would only say "could not decode".
+_MAGIC = {'jpeg': b'\xff\xd8', 'png': b'\x89PNG'}
+_COMPRESSED_ENCODINGS = {2: 'mono8', 3: 'bgr8'}   # array ndim -> encoding written in format
+
+
+def compressed_format(fmt: str) -> str:
+    """The codec a ``CompressedImage.format`` names: 'jpeg', 'png' or '' (not said).
+
+    Accepts the plain forms (``jpeg``, ``jpg``, ``png``, any case) and image_transport's
+    ``"<encoding>; <codec> compressed <encoding>"`` (``"mono8; jpeg compressed mono8"``,
+    ``"bgr8; png compressed bgr8"``). An empty format leaves the codec to the data.
+
+    Raises:
+        ImageConversionError: another codec, or ``compressedDepth`` (the depth transport:
+            a 12-byte depth-quantisation header before a 16/32-bit PNG, not a camera image).
+    """
+    text = fmt.strip().lower()
+    if not text:
+        return ''
+    if 'compresseddepth' in text:
+        raise ImageConversionError(
+            f'compressed image format {fmt!r} is the compressedDepth transport (depth '
+            f'images), not a camera image; expected jpeg or png')
+    # "<encoding>; <codec> compressed <encoding>": the codec is the first word after ';'.
+    words = text.split(';', 1)[-1].split()
+    codec = _FORMAT_ALIASES.get(words[0]) if words else None
+    if codec is None:
+        raise ImageConversionError(
+            f'compressed image format {fmt!r} is not supported; expected jpeg or png (e.g. '
+            f'"jpeg", "mono8; jpeg compressed mono8")')
+    return codec
+
+
+def compressed_to_array(msg: CompressedImage, *,
+                        expected_size: tuple[int, int] | None = None) -> np.ndarray:
+    """The pixels of a JPEG or PNG ``sensor_msgs/CompressedImage`` as one mono8 channel.
+
+    Decoded with ``cv2.imdecode`` straight to grey (``IMREAD_GRAYSCALE``: a colour image is
+    reduced to its luma by the decoder, a 16-bit PNG scaled to 8 bits), as the tracker takes
+    its raw images (``image_to_array(..., to_mono=True)``).
+
+    Args:
+        msg: the compressed image (``format`` as :func:`compressed_format` reads it).
+        expected_size: (width, height) pixels the image must have, e.g. its camera_info's.
+
+    Returns:
+        (H, W) uint8, C-contiguous, writable, row 0 the top of the image.
+
+    Raises:
+        ImageConversionError: an unsupported format, no data, data that is not the format's
+            (or not JPEG or PNG at all), data the decoder cannot read (corrupt or truncated),
+            or a decoded size other than ``expected_size``. The message names what was found
+            and what was expected.
+    """
+    codec = compressed_format(msg.format)
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    name = f'{codec or "compressed"} image'
+    if data.size == 0:
+        raise ImageConversionError(f'{name} has no data (0 bytes)')
+    head = data[:4].tobytes()
+    found = next((c for c, magic in _MAGIC.items() if head.startswith(magic)), None)
+    if found is None:
+        raise ImageConversionError(
+            f'{name} data ({data.size} bytes) is neither JPEG nor PNG: it starts with '
+            f'{head.hex(" ")} (JPEG starts ff d8, PNG 89 50 4e 47)')
+    if codec and found != codec:
+        raise ImageConversionError(
+            f'compressed image format says {codec} ({msg.format!r}) but the data is {found}')
+    image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+    if image is None or image.size == 0:
+        raise ImageConversionError(
+            f'{found} image data ({data.size} bytes) could not be decoded (corrupt or '
+            f'truncated)')
+    height, width = image.shape[:2]
+    if expected_size is not None and (width, height) != tuple(expected_size):
+        raise ImageConversionError(
+            f'{found} image size: expected {expected_size[0]}x{expected_size[1]} '
+            f'(camera_info), got {width}x{height}')
+    return image
+
+
+def array_to_compressed(array_: np.ndarray, fmt: str, stamp: Time | int, frame_id: str,
+                        quality: int = 90, *, png_level: int = 3) -> CompressedImage:
+    """A JPEG or PNG ``sensor_msgs/CompressedImage`` from a mono8 or bgr8 array.
+
+    The ``format`` written is image_transport's (``"mono8; jpeg compressed mono8"``,
+    ``"bgr8; png compressed bgr8"``), so its subscribers and ``ros2 bag`` tools read it.
+
+    Args:
+        array_: (H, W) uint8 (mono8) or (H, W, 3) uint8 (bgr8, blue first).
+        fmt: 'jpeg' (or 'jpg') or 'png'.
+        stamp: capture stamp, ``builtin_interfaces/Time`` or int nanoseconds.
+        frame_id: the camera's optical frame.
+        quality: JPEG quality, 1-100 (90: image_transport's default); unused for PNG.
+        png_level: PNG (zlib) compression level, 0-9 (3: image_transport's default);
+            lossless at every level, higher is smaller and slower.
+
+    Returns:
+        The message (``data`` the encoded file's bytes).
+
+    Raises:
+        ImageConversionError: an unknown format, a quality or level out of range, or an
+            array that is not (H, W) / (H, W, 3) uint8 of non-zero size.
+    """
+    codec = _FORMAT_ALIASES.get(str(fmt).strip().lower())
+    if codec is None:
+        raise ImageConversionError(
+            f'compressed image format {fmt!r} is not supported; expected jpeg or png')
+    pixels = np.asarray(array_)
+    if pixels.ndim == 3 and pixels.shape[2] == 1:
+        pixels = pixels[:, :, 0]
+    encoding = _COMPRESSED_ENCODINGS.get(pixels.ndim)
+    if (encoding is None or pixels.dtype != np.uint8 or pixels.size == 0
+            or (pixels.ndim == 3 and pixels.shape[2] != 3)):
+        raise ImageConversionError(
+            f'{codec} image: expected a (H, W) or (H, W, 3) uint8 array of non-zero size, '
+            f'got {pixels.shape} {pixels.dtype}')
+    if codec == 'jpeg':
+        if not 1 <= int(quality) <= 100:
+            raise ImageConversionError(f'JPEG quality {quality}: expected 1-100')
+        ok, encoded = cv2.imencode('.jpg', pixels, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    else:
+        if not 0 <= int(png_level) <= 9:
+            raise ImageConversionError(f'PNG compression level {png_level}: expected 0-9')
+        ok, encoded = cv2.imencode('.png', pixels, [cv2.IMWRITE_PNG_COMPRESSION,
+                                                    int(png_level)])
+    if not ok:   # not seen with uint8 input; OpenCV reports failure this way
+        raise ImageConversionError(f'{codec} encoding of a {pixels.shape} image failed')
+    msg = CompressedImage()
+    msg.header = make_header(stamp, frame_id)
+    msg.format = f'{encoding}; {codec} compressed {encoding}'
+    msg.data = _bytes_array(encoded)
+    return msg
 
 
 # --------------------------------------------------------------------------------------------
