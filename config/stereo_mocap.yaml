@@ -103,6 +103,8 @@
     hint_wait_give_up: 3         # waits in a row without any hint before images stop waiting
     reset_jump_s: 1.0            # this far back (s): new sequence; less far, or equal: dropped
     log_throttle_s: 2.0
+    image_transport: raw         # raw: image_raw (sensor_msgs/Image) | compressed:
+                                 # image_raw/compressed (sensor_msgs/CompressedImage, JPEG/PNG)
     # REP 2003 makes the image subscription sensor-data QoS (best effort, depth 5) by default.
     # On one host, best effort loses about 10 % of the 300 KB frames between processes, so the
     # graph subscribes reliably; the source publishes reliably (the default profile) either
@@ -113,6 +115,14 @@
           reliability: reliable
           depth: 30
       /stereo/right/image_raw:
+        subscription:
+          reliability: reliable
+          depth: 30
+      /stereo/left/image_raw/compressed:     # the same with image_transport: compressed
+        subscription:
+          reliability: reliable
+          depth: 30
+      /stereo/right/image_raw/compressed:
         subscription:
           reliability: reliable
           depth: 30

@@ -44,3 +44,11 @@ def test_a_missing_or_malformed_params_file_is_one_line_not_a_traceback(tmp_path
     assert code == 1, output
     assert '[FATAL]' in output and 'cannot start' in output and str(params) in output, output
     assert 'Traceback' not in output, output
+
+
+def test_an_unknown_image_transport_is_one_line_and_exit_1(tmp_path):
+    code, output = _start(tmp_path, '-p', 'image_transport:=theora')
+    assert code == 1, output
+    assert ("[FATAL]" in output and "image_transport:='theora' is not one of raw, compressed"
+            in output), output
+    assert 'Traceback' not in output, output

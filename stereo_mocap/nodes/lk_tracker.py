@@ -8,6 +8,11 @@ Topics (relative, so the namespace and remaps place them):
 
 - ``image_raw`` (sub, ``sensor_msgs/Image``, sensor-data QoS: best effort, keep last 5; a
   reliable publisher is received too): mono8, bgr8 or rgb8 (colour is converted to grey).
+  With ``image_transport:=compressed`` instead ``image_raw/compressed``
+  (``sensor_msgs/CompressedImage``, the same QoS): JPEG or PNG, as image_transport's
+  ``compressed`` transport publishes it, decoded to grey (``cv2.imdecode``, about 0.2-0.6 ms
+  for a 640 x 480 JPEG, 0.5-2.5 ms for a PNG here; the node logs its own decode time per
+  frame at the end).
 - ``camera_info`` (sub, ``sensor_msgs/CameraInfo``, sensor-data QoS): only its image size is
   used, to check the images against it.
 - ``joints_2d_hint`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 10): labels and
@@ -17,8 +22,9 @@ Topics (relative, so the namespace and remaps place them):
   and the unclaimed blobs, with the image's stamp and frame_id.
 
 A bad image (unsupported or unexpected encoding, a size differing from camera_info or from the
-stream, truncated data) is dropped with one throttled error naming the topic and the mismatch;
-the node stays alive. Every dropped frame is counted in that error.
+stream, truncated data; compressed: an unsupported format, data that does not decode) is
+dropped with one throttled error naming the topic and the mismatch; the node stays alive.
+Every dropped frame is counted in that error.
 
 Hints and images meet in a core ``sync.HintGate`` (the same one ``core.pipeline`` uses), so
 the loop closes as in the pipeline: each image is tracked with the hints computed from the
@@ -36,7 +42,8 @@ Parameters (read once at start-up; ranges checked by ROS, combinations by ``Trac
 ``lk_floor`` (0-254), ``predict_motion`` (bool), ``lk_max_iterations`` (1-1000),
 ``lk_epsilon_px`` (> 0), ``hint_max_age_s`` (0-10 s, from the hint's stamp to the image's),
 ``hint_wait_s`` (0-10 s; 0 = never wait), ``hint_wait_give_up`` (1-1000),
-``log_throttle_s`` (s). Meanings: ``core.tracking.lk_tracker`` and ``core.sync``.
+``log_throttle_s`` (s), ``image_transport`` ('raw' | 'compressed'; another value stops the
+node at start-up). Meanings: ``core.tracking.lk_tracker`` and ``core.sync``.
 
 Single-threaded: one callback runs at a time, so the tracker state needs no lock.
 """
@@ -49,7 +56,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.sync import HintGate, HintGateConfig, ReleasedImage
@@ -59,6 +66,8 @@ from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 _ENCODINGS = ('mono8', 'bgr8', 'rgb8')
+#: image_transport transports the tracker can subscribe with (the suffix of the topic).
+TRANSPORTS = ('raw', 'compressed')
 
 
 class LkTracker(Node):
@@ -70,7 +79,8 @@ class LkTracker(Node):
 
     Raises:
         rclpy.exceptions.ParameterException: a parameter is out of range or of the wrong type.
-        StereoMocapError: the parameters do not make a valid ``TrackerConfig``.
+        StereoMocapError: the parameters do not make a valid ``TrackerConfig``, or
+            ``image_transport`` is not one of ``TRANSPORTS``.
     """
 
     def __init__(self, node_name: str = 'lk_tracker', **kwargs):
@@ -115,11 +125,20 @@ class LkTracker(Node):
                 1e-6, 1e6)),
             'log_throttle_s': (2.0, _descriptor(
                 'at most one log line per condition per this many seconds', 0.0, 3600.0)),
+            'image_transport': ('raw', _descriptor(
+                'raw: subscribe image_raw (sensor_msgs/Image); compressed: image_raw/compressed '
+                '(sensor_msgs/CompressedImage, JPEG or PNG)')),
         }
         for name, (value, descriptor) in params.items():
             self.declare_parameter(name, value, descriptor)
         value = {name: self.get_parameter(name).value for name in params}
         self._throttle_s = float(value.pop('log_throttle_s'))
+        transport = value.pop('image_transport')
+        if transport not in TRANSPORTS:
+            raise StereoMocapError(
+                f'image_transport:={transport!r} is not one of {", ".join(TRANSPORTS)} (raw: '
+                f'image_raw, compressed: image_raw/compressed)')
+        self._compressed = transport == 'compressed'
         self._gate = HintGate(HintGateConfig(wait_s=float(value.pop('hint_wait_s')),
                                              give_up_after=int(value.pop('hint_wait_give_up')),
                                              reset_jump_s=float(value.pop('reset_jump_s'))))
@@ -130,6 +149,8 @@ class LkTracker(Node):
         self._dropped = 0
         self._stale_hints = 0
         self._processed = 0
+        self._decode_s = 0.0   # time in compressed_to_array, for the shutdown summary
+        self._decoded = 0
         self._cpu = CallbackCpu()
         self._timer = None   # releases a waiting image when its wait ends
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
@@ -141,9 +162,12 @@ class LkTracker(Node):
         # The joints_2d cloud published last, refilled for the next frame (publish() has
         # serialised it by then): no new message, PointFields and buffer per frame.
         self._joints_msg: PointCloud2 | None = None
-        # REP 2003: consumers of sensor data use sensor-data QoS.
+        # REP 2003: consumers of sensor data use sensor-data QoS. The compressed topic is
+        # image_transport's name for the raw one's compressed stream.
         self._image_sub = self.create_subscription(
-            Image, 'image_raw', self._on_image, qos_profile_sensor_data,
+            CompressedImage if self._compressed else Image,
+            'image_raw/compressed' if self._compressed else 'image_raw', self._on_image,
+            qos_profile_sensor_data,
             qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self._info_sub = self.create_subscription(
             CameraInfo, 'camera_info', self._on_camera_info, qos_profile_sensor_data)
@@ -156,6 +180,10 @@ class LkTracker(Node):
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
         self._cpu.log(self, self._processed)
+        if self._decoded:
+            rclpy.logging.get_logger(f'{self.get_logger().name}.cpu').info(
+                f'decode: {1e3 * self._decode_s / self._decoded:.2f} ms per compressed image '
+                f'over {self._decoded} images (wall time, in the callbacks)')
         gate = self._gate
         rclpy.logging.get_logger(f'{self.get_logger().name}.hints').info(
             f'{self._processed} images: {gate.waits} waited for their hint, {gate.timeouts} '
@@ -180,11 +208,10 @@ class LkTracker(Node):
             return
         self._gate.offer(conversions.stamp_to_ns(msg.header.stamp), hints)
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, msg: Image | CompressedImage) -> None:
         with self._cpu:
             try:
-                image = conversions.image_to_array(msg, _ENCODINGS, to_mono=True,
-                                                   expected_size=self._camera_size)
+                image = self._pixels(msg)
             except StereoMocapError as error:
                 self._drop(error)
             else:
@@ -197,6 +224,17 @@ class LkTracker(Node):
                         f'dropped ({self._gate.order.dropped} so far)',
                         throttle_duration_sec=self._throttle_s)
             self._process_released()
+
+    def _pixels(self, msg: Image | CompressedImage):
+        """The message's (H, W) uint8 grey image (decoded if compressed), checked."""
+        if not self._compressed:
+            return conversions.image_to_array(msg, _ENCODINGS, to_mono=True,
+                                              expected_size=self._camera_size)
+        started = time.perf_counter()
+        image = conversions.compressed_to_array(msg, expected_size=self._camera_size)
+        self._decode_s += time.perf_counter() - started
+        self._decoded += 1
+        return image
 
     def _drop(self, error: StereoMocapError) -> None:
         self._dropped += 1

@@ -466,7 +466,7 @@ def compressed_to_array(msg: CompressedImage, *,
     """
     codec = compressed_format(msg.format)
     data = np.frombuffer(msg.data, dtype=np.uint8)
-    name = f'{codec or "compressed"} image'
+    name = f'compressed image (format {msg.format!r})' if msg.format else 'compressed image'
     if data.size == 0:
         raise ImageConversionError(f'{name} has no data (0 bytes)')
     head = data[:4].tobytes()
