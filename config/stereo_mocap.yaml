@@ -21,10 +21,17 @@
     right_frame_id: right_camera_optical_frame   # (every source but bag)
     world_frame: world
     publish_ground_truth: true   # ground_truth/points and ground_truth/joint_states
+    # -- compressed copies of the images (all but bag: a bag's images are replayed as they
+    # are, raw on image_raw or compressed on image_raw/compressed, whichever the bag holds)
+    publish_compressed: false    # also publish stereo/{left,right}/image_raw/compressed
+                                 # (sensor_msgs/CompressedImage), e.g. to record them
+    compressed_format: jpeg      # jpeg | png (lossless, about 4x the JPEG's size with noise)
+    jpeg_quality: 90             # 1-100 (90: image_transport's default)
     # -- bag (stamps and frame_ids as recorded; /clock for use_sim_time:=true nodes)
     bag_path: ''                 # rosbag2 folder (MCAP or sqlite3), e.g. a recorder's output
     bag_left_image_topic: /stereo/left/image_raw     # topics in the bag (what the recorder
-    bag_right_image_topic: /stereo/right/image_raw   # records from this node)
+    bag_right_image_topic: /stereo/right/image_raw   # records from this node); Image or
+                                 # CompressedImage (e.g. /stereo/left/image_raw/compressed)
     bag_left_info_topic: /stereo/left/camera_info
     bag_right_info_topic: /stereo/right/camera_info
     bag_rate: 1.0                # playback speed factor (2.0 = twice as fast)
@@ -83,6 +90,12 @@
         publisher:
           depth: 30
       /stereo/right/image_raw:
+        publisher:
+          depth: 30
+      /stereo/left/image_raw/compressed:
+        publisher:
+          depth: 30
+      /stereo/right/image_raw/compressed:
         publisher:
           depth: 30
 

@@ -7,12 +7,13 @@ DDS) and the synthetic source's compressed topics.
 """
 
 import random
+import time
 
 import numpy as np
 import pytest
 import rclpy
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import CompressedImage
+from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
@@ -203,3 +204,159 @@ def test_tracker_drops_a_bad_compressed_image_and_goes_on(context, scene):
     assert len(errors) == 1 and errors[0].startswith(
         '/stereo/left/image_raw/compressed: bad image dropped (1 so far): compressed image '
         "(format 'png') data (19 bytes) is neither JPEG nor PNG"), errors
+
+
+# ------------------------------------------------------------------------------ bag replay
+
+BAG_LEFT, BAG_RIGHT = '/cam/left/image_raw/compressed', '/cam/right/image_raw/compressed'
+BAG_LEFT_INFO, BAG_RIGHT_INFO = '/cam/left/camera_info', '/cam/right/camera_info'
+PAIRS, PERIOD_NS = 6, 50_000_000
+
+
+def _compressed_bag(path, scene):
+    """A camera driver's compressed recording: JPEG left, PNG right, camera_info each."""
+    from stereo_mocap.ros.bag_io import BagWriter
+
+    infos = stereo_camera_infos(scene.rig)
+    with BagWriter(path) as bag:
+        for topic, cls in ((BAG_LEFT, CompressedImage), (BAG_RIGHT, CompressedImage),
+                           (BAG_LEFT_INFO, CameraInfo), (BAG_RIGHT_INFO, CameraInfo)):
+            bag.add_topic(topic, cls)
+        for k in range(PAIRS):
+            stamp = STAMP0 + k * PERIOD_NS
+            frame = scene.frame(k)
+            for side, image, fmt, info in (('left', frame.left_image, 'jpeg', infos[0]),
+                                           ('right', frame.right_image, 'png', infos[1])):
+                bag.write(f'/cam/{side}/image_raw/compressed',
+                          array_to_compressed(image, fmt, stamp, f'{side}_optical'),
+                          stamp + 1_000_000)
+                bag.write(f'/cam/{side}/camera_info', conversions.camera_info_to_msg(
+                    info, stamp, f'{side}_optical'), stamp + 2_000_000)
+    return path
+
+
+def test_bag_replay_pairs_compressed_images_by_their_cdr_stamps(tmp_path, scene):
+    from rclpy.serialization import deserialize_message
+
+    from stereo_mocap.core.errors import StereoMocapError
+    from stereo_mocap.ros.bag_replay import StereoBagReplay
+
+    bag = _compressed_bag(tmp_path / 'bag', scene)
+    replay = StereoBagReplay(bag, BAG_LEFT, BAG_RIGHT, BAG_LEFT_INFO, BAG_RIGHT_INFO, raw=True)
+    assert replay.image_type == 'sensor_msgs/msg/CompressedImage'
+    pairs = list(replay)
+    # CompressedImage starts with its header like Image: the stamp read from the CDR bytes.
+    assert [p.stamp_ns for p in pairs] == [STAMP0 + k * PERIOD_NS for k in range(PAIRS)]
+    for pair in pairs:
+        left = deserialize_message(pair.left, CompressedImage)
+        assert conversions.stamp_to_ns(left.header.stamp) == pair.stamp_ns
+        assert left.format == 'mono8; jpeg compressed mono8'
+    assert replay.unmatched == {BAG_LEFT: 0, BAG_RIGHT: 0}
+    # One side raw and the other compressed is no stereo pair.
+    with pytest.raises(StereoMocapError, match='holds sensor_msgs/msg/CameraInfo, expected '
+                       'sensor_msgs/msg/Image or sensor_msgs/msg/CompressedImage'):
+        StereoBagReplay(bag, BAG_LEFT, BAG_RIGHT_INFO, BAG_LEFT_INFO, BAG_RIGHT)
+
+
+def test_stereo_source_replays_a_compressed_bag_on_the_compressed_topics(tmp_path, scene):
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    from rclpy.serialization import deserialize_message
+
+    from stereo_mocap.ros.bag_io import BagReader
+    from stereo_mocap.ros.graph import GraphProcesses, NodeSpec, local_ros_environment
+
+    bag = _compressed_bag(tmp_path / 'bag', scene)
+    with BagReader(bag) as reader:
+        recorded = {topic: [bytes(data) for _, _, data in reader.raw_messages(topic)]
+                    for topic in (BAG_LEFT, BAG_RIGHT)}
+    domain = random.randrange(130, 230)
+    env = local_ros_environment(tmp_path / 'log', domain)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    node = rclpy.create_node('compressed_watcher', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    # Images as the CDR bytes that arrive (raw subscription), camera_infos by stamp.
+    received = {'left': [], 'right': [], 'left_info': {}, 'right_info': {}}
+    for side in ('left', 'right'):
+        node.create_subscription(
+            CompressedImage, f'/stereo/{side}/image_raw/compressed', received[side].append,
+            QoSProfile(depth=100), raw=True)
+        node.create_subscription(
+            CameraInfo, f'/stereo/{side}/camera_info',
+            lambda msg, side=side: received[f'{side}_info'].setdefault(
+                conversions.stamp_to_ns(msg.header.stamp), msg), QoSProfile(depth=100))
+    spec = NodeSpec('source', 'stereo_source', parameters={
+        'source': 'bag', 'bag_path': str(bag), 'bag_left_image_topic': BAG_LEFT,
+        'bag_right_image_topic': BAG_RIGHT, 'bag_left_info_topic': BAG_LEFT_INFO,
+        'bag_right_info_topic': BAG_RIGHT_INFO, 'min_image_subscribers': 1,
+        'min_camera_info_subscribers': 1, 'start_delay_s': 0.3, 'wait_for_subscribers_s': 30.0})
+    # Not the graph's params file: its wait_for_topics would wait for the trackers.
+    params = tmp_path / 'params.yaml'
+    params.write_text('/**/stereo_source:\n  ros__parameters:\n    log_throttle_s: 2.0\n')
+    source = GraphProcesses([spec], tmp_path / 'log', env, params_file=params)
+    try:
+        with source:
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and not (
+                    all(len(v) == PAIRS for v in received.values())
+                    and 'replay finished' in source.log('source')):
+                assert not source.exited(), source.log('source')[-3000:]
+                executor.spin_once(timeout_sec=0.05)
+            codes = source.stop()
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    log = source.log('source')
+    assert all(len(v) == PAIRS for v in received.values()), (
+        {k: len(v) for k, v in received.items()}, log[-3000:])
+    assert codes == {'source': 0}, log[-3000:]
+    assert 'images compressed, published on /stereo/left/image_raw/compressed' in log, log
+    # The recorded messages, unchanged (stamps, format, data), in order; camera_info as
+    # before. (Compared decoded: DDS pads the serialised bytes it delivers to 4 bytes.)
+    for side, topic in (('left', BAG_LEFT), ('right', BAG_RIGHT)):
+        assert [deserialize_message(data, CompressedImage) for data in received[side]] == [
+            deserialize_message(data, CompressedImage) for data in recorded[topic]]
+    stamps = [STAMP0 + k * PERIOD_NS for k in range(PAIRS)]
+    assert sorted(received['left_info']) == sorted(received['right_info']) == stamps
+
+
+# ------------------------------------------------------------------------------ the source
+
+
+@pytest.mark.parametrize('fmt', ['png', 'jpeg'])
+def test_synthetic_source_also_publishes_the_images_compressed(context, fmt):
+    from stereo_mocap.nodes.stereo_source import StereoSource
+
+    node = StereoSource(context=context, parameter_overrides=[
+        Parameter('duration_s', value=0.5), Parameter('publish_compressed', value=True),
+        Parameter('compressed_format', value=fmt), Parameter('publish_ground_truth',
+                                                             value=False)])
+    sent = {}
+    try:
+        for kind, pubs in (('raw', node._image_pubs), ('compressed', node._compressed_pubs)):
+            for side, pub in pubs.items():
+                pub.publish = lambda msg, key=(kind, side): sent.setdefault(key, msg)
+        assert node._compressed_pubs['left'].topic_name == '/stereo/left/image_raw/compressed'
+        node._start_ns = STAMP0
+        node._publish_frame()
+    finally:
+        node.destroy_node()
+    for side in ('left', 'right'):
+        raw, compressed = sent['raw', side], sent['compressed', side]
+        assert compressed.header == raw.header and compressed.format.startswith(f'mono8; {fmt}')
+        pixels = conversions.image_to_array(raw)
+        decoded = compressed_to_array(compressed, expected_size=(raw.width, raw.height))
+        assert np.abs(decoded.astype(int) - pixels).max() <= (0 if fmt == 'png' else 30)
+
+
+def test_source_refuses_an_unknown_compressed_format(context):
+    from stereo_mocap.core.errors import StereoMocapError
+    from stereo_mocap.nodes.stereo_source import StereoSource
+
+    with pytest.raises(StereoMocapError, match="compressed_format:='webp' is not one of jpeg, "
+                       "png"):
+        StereoSource(context=context, parameter_overrides=[
+            Parameter('compressed_format', value='webp')])

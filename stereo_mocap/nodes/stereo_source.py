@@ -116,7 +116,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState, PointCloud2
 
 from stereo_mocap.core.body.joint_angles import JointAngleSolver
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, NUM_JOINTS
@@ -294,12 +294,24 @@ class StereoSource(Node):
         self._throttle_s = float(p['log_throttle_s'])
 
         default_qos = QoSProfile(depth=10)
-        overrides = QoSOverridingOptions.with_default_policies()
-        self._image_pubs = {side: self.create_publisher(
-            Image, f'stereo/{side}/image_raw', default_qos, qos_overriding_options=overrides)
-            for side in _SIDES}
         self._info_pubs = {side: self.create_publisher(
             CameraInfo, f'stereo/{side}/camera_info', default_qos) for side in _SIDES}
+        # Bag mode publishes what the bag holds (raw or compressed images), so its image
+        # publishers are made once the bag is open.
+        self._image_pubs: dict = {}
+        if not self._bag_mode:
+            self._image_pubs = self._image_publishers(Image)
+        # Compressed copies of the images (synthetic, camera, video, images), for a
+        # compressed recording or trackers on image_transport:=compressed.
+        self._compressed_pubs: dict = {}
+        self._compressed_format = p['compressed_format']
+        self._jpeg_quality = int(p['jpeg_quality'])
+        if self._compressed_format not in conversions.COMPRESSED_FORMATS:
+            raise StereoMocapError(
+                f'compressed_format:={self._compressed_format!r} is not one of '
+                f'{", ".join(conversions.COMPRESSED_FORMATS)}')
+        if p['publish_compressed'] and not self._bag_mode:
+            self._compressed_pubs = self._image_publishers(CompressedImage)
         self.frames_published = 0
         self._frame_timer = None
         if self._bag_mode:
@@ -315,6 +327,25 @@ class StereoSource(Node):
         self._steady = RosClock(clock_type=ClockType.STEADY_TIME)
         self._wait_timer = self.create_timer(_WAIT_POLL_S, self._wait_for_subscribers,
                                              clock=self._steady)
+
+    def _image_publishers(self, msg_type: type) -> dict:
+        """Per side, an image publisher (default QoS, overridable).
+
+        ``stereo/<side>/image_raw`` for ``Image``, image_transport's
+        ``stereo/<side>/image_raw/compressed`` for ``CompressedImage``.
+        """
+        suffix = '/compressed' if msg_type is CompressedImage else ''
+        overrides = QoSOverridingOptions.with_default_policies()
+        return {side: self.create_publisher(
+            msg_type, f'stereo/{side}/image_raw{suffix}', QoSProfile(depth=10),
+            qos_overriding_options=overrides) for side in _SIDES}
+
+    def _publish_compressed(self, side: str, pixels: np.ndarray, stamp) -> None:
+        """The compressed copy of one image, if asked for (``publish_compressed``)."""
+        if self._compressed_pubs:
+            self._compressed_pubs[side].publish(conversions.array_to_compressed(
+                pixels, self._compressed_format, stamp, self._frame_ids[side],
+                self._jpeg_quality))
 
     def _declare_parameters(self) -> dict:
         defaults = SceneConfig()
@@ -366,6 +397,14 @@ class StereoSource(Node):
                 'settle, s', 0.0, 60.0)),
             'publish_ground_truth': (True, _descriptor(
                 'publish ground_truth/points and ground_truth/joint_states (synthetic)')),
+            'publish_compressed': (False, _descriptor(
+                'also publish each image compressed on stereo/{left,right}/image_raw/compressed '
+                '(sensor_msgs/CompressedImage; all but bag, which replays what it holds)')),
+            'compressed_format': ('jpeg', _descriptor(
+                f'publish_compressed: {" or ".join(conversions.COMPRESSED_FORMATS)}')),
+            'jpeg_quality': (90, _descriptor(
+                'publish_compressed with jpeg: JPEG quality (90: image_transport\'s default)',
+                1, 100)),
             'log_throttle_s': (2.0, _descriptor(
                 'at most one log line per condition per this many seconds', 0.0, 3600.0)),
         }
@@ -432,6 +471,7 @@ class StereoSource(Node):
             self._images[side] = conversions.array_to_image(
                 pixels, 'mono8', stamp, frame_id, out=self._images[side])
             self._image_pubs[side].publish(self._images[side])
+            self._publish_compressed(side, pixels, stamp)
             self._info_pubs[side].publish(conversions.camera_info_to_msg(
                 self._camera_infos[side], stamp, frame_id))
         if self._ground_truth:
@@ -474,6 +514,10 @@ class StereoSource(Node):
                 f'source:=bag, bag_path:={path}: no stereo pair (left and right images with '
                 f'equal stamps) on {topics[:2]}; {self._replay.summary()}; check '
                 f'bag_left_image_topic and bag_right_image_topic')
+        # The images go out as the bag holds them: raw on image_raw, compressed on
+        # image_raw/compressed (image_transport's names), their CDR bytes unchanged.
+        compressed = self._replay.image_type == 'sensor_msgs/msg/CompressedImage'
+        self._image_pubs = self._image_publishers(CompressedImage if compressed else Image)
         self._clock_period_s = 1.0 / p['clock_hz'] if p['clock_hz'] > 0 else math.inf
         self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
         self._publishers_in_order = (self._info_pubs['left'], self._info_pubs['right'],
@@ -483,7 +527,9 @@ class StereoSource(Node):
         self._replay_thread: threading.Thread | None = None
         self.replay_cpu_s = 0.0
         self.get_logger().info(
-            f'bag replay: {path} ({", ".join(topics)}) at rate {p["bag_rate"]:g}'
+            f'bag replay: {path} ({", ".join(topics)}; images '
+            f'{"compressed" if compressed else "raw"}, published on '
+            f'{self._image_pubs["left"].topic_name}, ...) at rate {p["bag_rate"]:g}'
             f'{" (looping)" if self._loop else ""}')
 
     def _publish_clock(self, time_ns: int) -> None:
@@ -713,6 +759,7 @@ class StereoSource(Node):
                 pixels[side], self._encoding, stamp, self._frame_ids[side],
                 out=self._images[side])
             self._image_pubs[side].publish(self._images[side])
+            self._publish_compressed(side, pixels[side], stamp)
         self.frames_published += 1
 
     def _run_playback(self) -> None:
@@ -782,10 +829,17 @@ class StereoSource(Node):
     # -- start barrier --
 
     def _unmatched_topics(self) -> list[str]:
-        wanted = [(pub, self._min_subscribers[0]) for pub in self._image_pubs.values()]
-        wanted += [(pub, self._min_subscribers[1]) for pub in self._info_pubs.values()]
-        missing = [f'{pub.topic_name} ({pub.get_subscription_count()} of {count} subscribers)'
-                   for pub, count in wanted if pub.get_subscription_count() < count]
+        missing = []
+        for side, pub in self._image_pubs.items():
+            # A tracker may take either transport of a side's images: both count.
+            pubs = [pub] + ([self._compressed_pubs[side]] if self._compressed_pubs else [])
+            have = sum(p.get_subscription_count() for p in pubs)
+            if have < self._min_subscribers[0]:
+                missing.append(f'{" + ".join(p.topic_name for p in pubs)} ({have} of '
+                               f'{self._min_subscribers[0]} subscribers)')
+        missing += [f'{pub.topic_name} ({pub.get_subscription_count()} of '
+                    f'{self._min_subscribers[1]} subscribers)' for pub in self._info_pubs.values()
+                    if pub.get_subscription_count() < self._min_subscribers[1]]
         for topic, publishers, subscribers in self._graph_topics:
             have = (self.count_publishers(topic), self.count_subscribers(topic))
             if have[0] < publishers or have[1] < subscribers:

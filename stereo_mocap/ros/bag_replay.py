@@ -45,6 +45,12 @@ source node can publish ``rosgraph_msgs/Clock`` for nodes running with ``use_sim
 A node that wants stamps that keep increasing across loops restamps the headers with
 ``pair.clock_ns``; by default the recorded stamps are published as they are.
 
+Compressed images. The image topics may hold ``sensor_msgs/CompressedImage`` instead of
+``Image`` (a camera driver's ``image_transport`` recorded, e.g.
+``/stereo/left/image_raw/compressed``; both sides the same type): pairing, camera_info and
+schedule are the same, since its first field is a ``std_msgs/Header`` too, and the images come
+out as recorded (:attr:`StereoBagReplay.image_type` says which type they are).
+
 Raw mode. With ``raw=True`` the pair's images and camera_infos are the serialised CDR
 ``bytes`` stored in the bag (``BagReader.raw_messages``), never deserialised: the stamps are
 read from the first bytes of each message (``bag_io.cdr_header_stamp_ns``), and an rclpy
@@ -66,15 +72,18 @@ from pathlib import Path
 from typing import Any
 
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.ros.bag_io import BagReader, cdr_header_stamp_ns
 from stereo_mocap.ros.conversions import ns_to_stamp, stamp_to_ns
 
-__all__ = ['StereoBagReplay', 'StereoPair', 'clock_message']
+__all__ = ['IMAGE_TYPES', 'StereoBagReplay', 'StereoPair', 'clock_message']
 
 _IMAGE = 'sensor_msgs/msg/Image'
+_COMPRESSED_IMAGE = 'sensor_msgs/msg/CompressedImage'
+#: The image types a bag's image topics may hold.
+IMAGE_TYPES = (_IMAGE, _COMPRESSED_IMAGE)
 _CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
 _NS_PER_S = 1_000_000_000
 #: Loop period added after the last pair when the bag holds a single pair (ns).
@@ -90,7 +99,8 @@ class StereoPair:
 
     Attributes:
         stamp_ns: The capture stamp both images share (ns since the epoch), as recorded.
-        left: Left image, as recorded (an ``Image``, or its CDR ``bytes`` in raw mode).
+        left: Left image, as recorded (an ``Image`` or ``CompressedImage``, or its CDR
+            ``bytes`` in raw mode).
         right: Right image, as recorded (the same).
         left_info: The most recent left camera_info not newer than the pair (see above; a
             ``CameraInfo``, or its CDR ``bytes`` in raw mode).
@@ -102,8 +112,8 @@ class StereoPair:
     """
 
     stamp_ns: int
-    left: Image | bytes
-    right: Image | bytes
+    left: Image | CompressedImage | bytes
+    right: Image | CompressedImage | bytes
     left_info: CameraInfo | bytes
     right_info: CameraInfo | bytes
     due_s: float
@@ -124,8 +134,9 @@ class StereoBagReplay:
 
     Args:
         path: Bag folder (or ``.mcap`` / ``.db3`` file).
-        left_image_topic: ``sensor_msgs/Image`` topic of the left camera.
-        right_image_topic: ``sensor_msgs/Image`` topic of the right camera.
+        left_image_topic: ``sensor_msgs/Image`` (or ``CompressedImage``) topic of the left
+            camera.
+        right_image_topic: the right camera's, of the same type as the left's.
         left_info_topic: ``sensor_msgs/CameraInfo`` topic of the left camera.
         right_info_topic: ``sensor_msgs/CameraInfo`` topic of the right camera.
         rate: Playback speed factor (> 0): 1.0 real time, 2.0 twice as fast.
@@ -135,8 +146,8 @@ class StereoBagReplay:
 
     Raises:
         StereoMocapError: The bag cannot be read, a topic is missing (the message lists the
-            bag's topics) or holds another message type, two topics are the same, or ``rate``
-            is not a positive finite number.
+            bag's topics) or holds another message type, the image topics hold different
+            types, two topics are the same, or ``rate`` is not a positive finite number.
     """
 
     def __init__(self, path: str | Path, left_image_topic: str, right_image_topic: str,
@@ -152,8 +163,8 @@ class StereoBagReplay:
         self.raw = bool(raw)
         self.images = (left_image_topic, right_image_topic)
         self.infos = (left_info_topic, right_info_topic)
-        wanted = {left_image_topic: _IMAGE, right_image_topic: _IMAGE,
-                  left_info_topic: _CAMERA_INFO, right_info_topic: _CAMERA_INFO}
+        wanted = {left_image_topic: IMAGE_TYPES, right_image_topic: IMAGE_TYPES,
+                  left_info_topic: (_CAMERA_INFO,), right_info_topic: (_CAMERA_INFO,)}
         if len(wanted) != 4:
             raise StereoMocapError(
                 f'stereo replay needs four different topics, got left/right image '
@@ -169,10 +180,18 @@ class StereoBagReplay:
                 f'bag {self.path} has no topic {missing}; it has: {listing or "no topics"} '
                 f'(use names from this list; for stereo_source: bag_left_image_topic, '
                 f'bag_right_image_topic, bag_left_info_topic, bag_right_info_topic)')
-        wrong = [f'{t} holds {in_bag[t]}, expected {want}' for t, want in wanted.items()
-                 if in_bag[t] != want]
+        wrong = [f'{t} holds {in_bag[t]}, expected {" or ".join(want)}'
+                 for t, want in wanted.items() if in_bag[t] not in want]
         if wrong:
             raise StereoMocapError(f'bag {self.path}: {"; ".join(wrong)}')
+        if in_bag[left_image_topic] != in_bag[right_image_topic]:
+            raise StereoMocapError(
+                f'bag {self.path}: the left images ({left_image_topic}) are '
+                f'{in_bag[left_image_topic]} but the right ({right_image_topic}) '
+                f'{in_bag[right_image_topic]}; a stereo pair needs one type')
+        #: ``'sensor_msgs/msg/Image'`` or ``'sensor_msgs/msg/CompressedImage'``: what the
+        #: image topics hold.
+        self.image_type = in_bag[left_image_topic]
         self._reset()
 
     def _reset(self) -> None:
