@@ -360,3 +360,14 @@ def test_source_refuses_an_unknown_compressed_format(context):
                        "png"):
         StereoSource(context=context, parameter_overrides=[
             Parameter('compressed_format', value='webp')])
+
+
+def test_demo_records_images_raw_or_compressed():
+    from stereo_mocap.cli import demo
+
+    assert demo._parse_args([]).record_images is None
+    assert demo._parse_args(['--record-images']).record_images == 'raw'
+    assert demo._parse_args(['--record-images=jpeg']).record_images == 'jpeg'
+    assert demo._parse_args(['--record-images', 'png']).record_images == 'png'
+    assert demo.COMPRESSED_IMAGE_TOPICS == ('/stereo/left/image_raw/compressed',
+                                            '/stereo/right/image_raw/compressed')

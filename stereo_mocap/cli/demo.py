@@ -8,11 +8,18 @@ stamp to reception, joints tracked / predicted / lost, and the position error ag
 ground truth. It stops at the scene's end or on Ctrl-C (every process ended, the bag closed),
 then prints a summary and where the bag and the logs are.
 
+``--record-images`` also records the raw image topics (about 18 MB/s at 30 fps);
+``--record-images=jpeg`` (or ``png``) makes the source publish compressed copies on
+``/stereo/{left,right}/image_raw/compressed`` too and records those instead (about 0.5 MB/s
+for the default scene, either codec; the README has the figures).
+
 With ``--bag PATH`` the source replays a recorded bag instead (``stereo_source source:=bag``,
 e.g. the bag of an earlier ``--record-images`` run): the same graph, status and recording,
 with the latency measured from the pair's camera_info reaching this process (the recorded
 stamps are hours old), and the error against ground truth left out (the replay publishes
-none).
+none). A bag whose images are compressed (``/stereo/{left,right}/image_raw/compressed``, as
+``--record-images=jpeg`` records them) is replayed on the compressed topics, and the trackers
+run with ``image_transport:=compressed``.
 """
 
 import argparse
@@ -38,6 +45,9 @@ RECORDED_TOPICS = ('/stereo/left/camera_info', '/stereo/right/camera_info',
                    '/skeleton/joint_states', '/skeleton/root_pose', '/skeleton/points',
                    '/ground_truth/points', '/ground_truth/joint_states')
 IMAGE_TOPICS = ('/stereo/left/image_raw', '/stereo/right/image_raw')
+COMPRESSED_IMAGE_TOPICS = tuple(f'{topic}/compressed' for topic in IMAGE_TOPICS)
+#: ``--record-images`` values: raw images, or compressed copies in one of these codecs.
+RECORD_IMAGES = ('raw', 'jpeg', 'png')
 STARTUP_TIMEOUT_S = 60.0
 IDLE_END_S = 3.0
 
@@ -120,8 +130,29 @@ class _Watcher:
                 f'error {error:6.1f} mm')
 
 
-def _pairs_in_bag(path: Path) -> int:
-    """How many stereo pairs ``stereo_source`` will replay from the bag (its default topics).
+def _bag_topics(path: Path) -> dict:
+    """``stereo_source``'s ``bag_*_topic`` parameters for a bag this demo recorded.
+
+    The default (raw image) topics, or the compressed ones when the bag holds only those
+    (``--record-images=jpeg``).
+
+    Raises:
+        StereoMocapError: the bag cannot be read.
+    """
+    from stereo_mocap.nodes.stereo_source import DEFAULT_BAG_TOPICS
+    from stereo_mocap.ros.bag_io import BagReader
+
+    topics = dict(DEFAULT_BAG_TOPICS)
+    with BagReader(path) as reader:
+        in_bag = reader.topics()
+    if IMAGE_TOPICS[0] not in in_bag and COMPRESSED_IMAGE_TOPICS[0] in in_bag:
+        topics['bag_left_image_topic'], topics['bag_right_image_topic'] = \
+            COMPRESSED_IMAGE_TOPICS
+    return topics
+
+
+def _pairs_in_bag(path: Path, topics: dict) -> int:
+    """How many stereo pairs ``stereo_source`` will replay from the bag (``topics``).
 
     Raises:
         StereoMocapError: the bag cannot be read, lacks a topic, or holds no pair.
@@ -129,7 +160,7 @@ def _pairs_in_bag(path: Path) -> int:
     from stereo_mocap.nodes.stereo_source import DEFAULT_BAG_TOPICS
     from stereo_mocap.ros.bag_replay import StereoBagReplay
 
-    replay = StereoBagReplay(path, *DEFAULT_BAG_TOPICS.values(), raw=True)
+    replay = StereoBagReplay(path, *(topics[name] for name in DEFAULT_BAG_TOPICS), raw=True)
     count = sum(1 for _ in replay)
     if not count:
         raise StereoMocapError(f'no stereo pair in the bag: {replay.summary()}')
@@ -147,8 +178,11 @@ def _parse_args(argv):
     parser.add_argument('--noise', type=float, default=0.0, help='pixel noise sigma')
     parser.add_argument('--blur', type=float, default=0.0, help='Gaussian blur sigma, px')
     parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--record-images', action='store_true',
-                        help='also record the image topics (about 18 MB a second)')
+    parser.add_argument('--record-images', nargs='?', const='raw', default=None,
+                        choices=RECORD_IMAGES,
+                        help='also record the images: raw (the default; about 18 MB a second) '
+                             'or compressed, jpeg or png (about 0.5 MB a second for the '
+                             'default scene; --record-images=jpeg)')
     parser.add_argument('--bag', type=Path, default=None,
                         help='replay this rosbag2 folder (its stereo images and camera_info) '
                              'instead of the synthetic scene')
@@ -165,15 +199,19 @@ def main(argv=None) -> int:
     import rclpy
     import rclpy.executors
 
+    tracker_parameters = {}
     if args.bag is not None:
         try:
-            expected_frames = _pairs_in_bag(args.bag)
+            bag_topics = _bag_topics(args.bag)
+            expected_frames = _pairs_in_bag(args.bag, bag_topics)
         except StereoMocapError as error:
             print(f'--bag {args.bag}: {error}', file=sys.stderr)
             return 2
         name = f'replay-{args.bag.resolve().name}'
         source_parameters = {'source': 'bag', 'bag_path': str(args.bag.resolve()),
-                             'bag_rate': args.rate}
+                             'bag_rate': args.rate, **bag_topics}
+        if bag_topics['bag_left_image_topic'] in COMPRESSED_IMAGE_TOPICS:
+            tracker_parameters['image_transport'] = 'compressed'
     else:
         expected_frames = int(np.ceil(args.duration * args.fps - 1e-9))
         name = f'live-{args.motion}'
@@ -182,11 +220,22 @@ def main(argv=None) -> int:
                              'blur_sigma_px': args.blur, 'seed': args.seed}
     run_dir = (args.out / f'{datetime.now():%Y%m%d-%H%M%S}-{name}').resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
-    topics = RECORDED_TOPICS + (IMAGE_TOPICS if args.record_images else ())
+    images = ()
+    if args.record_images == 'raw':
+        images = IMAGE_TOPICS
+    elif args.record_images:
+        images = COMPRESSED_IMAGE_TOPICS
+        if args.bag is None:   # a bag's images are replayed as they are
+            source_parameters.update(publish_compressed=True,
+                                     compressed_format=args.record_images)
+        elif 'image_transport' not in tracker_parameters:
+            images = IMAGE_TOPICS   # a raw bag replayed: there are no compressed topics
+    topics = RECORDED_TOPICS + images
     if args.bag is not None:   # a replay publishes no ground truth
         topics = tuple(topic for topic in topics if not topic.startswith('/ground_truth/'))
     specs = stereo_graph(source_parameters=source_parameters, record_topics=topics,
-                         record_output=str(run_dir / 'bag'))
+                         record_output=str(run_dir / 'bag'),
+                         tracker_parameters=tracker_parameters)
     if args.bag is not None:
         # The watcher's camera_info subscription is one more the start barrier must count.
         specs[-1].parameters['min_camera_info_subscribers'] += 1

@@ -78,13 +78,16 @@ def wait_for_topics(record_topics: tuple[str, ...] = ()) -> list[str]:
 
 def stereo_graph(source_parameters: dict | None = None,
                  record_topics: tuple[str, ...] = (),
-                 record_output: str | None = None) -> tuple[NodeSpec, ...]:
+                 record_output: str | None = None,
+                 tracker_parameters: dict | None = None) -> tuple[NodeSpec, ...]:
     """The stereo motion-capture graph: source, two trackers, triangulator, solver.
 
     Args:
         source_parameters: overrides for ``stereo_source`` (e.g. motion, duration_s).
         record_topics: topics for a ``recorder`` node; none means no recorder.
         record_output: the recorder's bag folder.
+        tracker_parameters: overrides for both ``lk_tracker`` nodes (e.g.
+            ``image_transport``).
     """
     # Downstream first, the source last. The source starts its scene once the whole graph
     # is matched: its own subscribers (the trackers' images and camera_info, the
@@ -109,8 +112,10 @@ def stereo_graph(source_parameters: dict | None = None,
     specs += [
         NodeSpec('solver', 'skeleton_solver'),
         NodeSpec('triangulator', 'triangulator'),
-        NodeSpec('tracker_left', 'lk_tracker', namespace='/stereo/left'),
-        NodeSpec('tracker_right', 'lk_tracker', namespace='/stereo/right'),
+        NodeSpec('tracker_left', 'lk_tracker', namespace='/stereo/left',
+                 parameters=dict(tracker_parameters or {})),
+        NodeSpec('tracker_right', 'lk_tracker', namespace='/stereo/right',
+                 parameters=dict(tracker_parameters or {})),
         NodeSpec('source', 'stereo_source', parameters=source),
     ]
     return tuple(specs)
