@@ -23,7 +23,10 @@ Sources (``source`` parameter):
   the bag starts again after one frame period; the passes after the first are restamped on
   the replay clock (recorded stamp + loop x pass length, ``StereoPair.clock_ns``), so stamps
   keep growing with ``/clock`` as in synthetic mode (the triangulator's predictors need time
-  to run forward). No ground truth is published in bag
+  to run forward). Image topics holding ``sensor_msgs/CompressedImage`` (a camera driver's
+  image_transport recording, or ``make demo ARGS="--record-images=jpeg"``) are replayed the
+  same way, on ``stereo/{left,right}/image_raw/compressed`` instead of ``image_raw``. No
+  ground truth is published in bag
   mode. A missing or unreadable bag, a missing topic (the error lists the bag's topics) or a
   pair without camera_info stops the node at start-up (exit status 1) with the parameter to
   fix. At the end the node logs the pairs published and the source's own CPU per pair.
@@ -74,6 +77,11 @@ Topics (relative; in the default namespace they are the architecture's names):
 - ``stereo/left/image_raw``, ``stereo/right/image_raw`` (pub, ``sensor_msgs/Image``, mono8
   (bgr8 with ``colour``),
   default QoS: reliable, volatile, keep last 10; overridable per REP 2003 tooling).
+- ``stereo/left/image_raw/compressed``, ``stereo/right/image_raw/compressed`` (pub,
+  ``sensor_msgs/CompressedImage``, default QoS): with ``publish_compressed`` (not bag) a
+  JPEG (``jpeg_quality``) or PNG copy of each image (``compressed_format``), same stamp; in
+  bag mode the bag's compressed images instead of ``image_raw``. The start barrier counts a
+  side's raw and compressed subscribers together against ``min_image_subscribers``.
 - ``stereo/left/camera_info``, ``stereo/right/camera_info`` (pub, ``sensor_msgs/CameraInfo``,
   default QoS): the same stamp as the images, published just before them.
 - ``ground_truth/points`` (pub, ``sensor_msgs/PointCloud2``, the /skeleton/points layout,
@@ -89,7 +97,9 @@ Parameters (read once at start-up): ``source`` ('synthetic' | 'bag' | 'camera' |
 (see ``core.scene.motions.MOTIONS``), ``bvh_path`` ('' for a procedural motion),
 ``duration_s`` (0.1-3600 s), ``fps`` (1-240), ``seed`` (>= 0), ``noise_sigma`` (grey levels,
 0-100), ``blur_sigma_px`` (0-20), ``body_height_m`` (0.3-3.0), ``left_frame_id``,
-``right_frame_id``, ``world_frame``, ``publish_ground_truth`` (bool); bag: ``bag_path``,
+``right_frame_id``, ``world_frame``, ``publish_ground_truth`` (bool); all but bag:
+``publish_compressed`` (bool), ``compressed_format`` ('jpeg' | 'png'), ``jpeg_quality``
+(1-100); bag: ``bag_path``,
 ``bag_left_image_topic``, ``bag_right_image_topic``, ``bag_left_info_topic``,
 ``bag_right_info_topic`` (the topics in the bag; defaults: what the recorder records,
 ``/stereo/{left,right}/{image_raw,camera_info}``), ``bag_rate`` (0.01-100, 1 = real time),
