@@ -25,6 +25,7 @@ run with ``image_transport:=compressed``.
 import argparse
 import os
 import random
+import re
 import sys
 import time
 from datetime import datetime
@@ -293,9 +294,43 @@ def main(argv=None) -> int:
           + (f'{np.mean(watcher.errors_mm):.1f} mm.' if watcher.errors_mm else
              'n/a (no ground truth).'))
     print(f'Node exit codes: {codes}')
+    short = _report_recording(run_dir / 'bag', topics, graph.log('source'),
+                              watcher.joint_states)
     print(f'Bag: {run_dir / "bag"} (opens in ros2 bag, Foxglove, PlotJuggler); logs: '
           f'{run_dir / "logs"}')
-    return 0 if delivered >= 90.0 and not interrupted else 1
+    return 0 if delivered >= 90.0 and not interrupted and not short else 1
+
+
+def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str,
+                      joint_states: int) -> list[str]:
+    """Print what the recorder wrote per topic against what was sent; returns the short ones.
+
+    Sent: the source's own topics carry one message per pair it published (its last log
+    line says how many); the skeleton's topics one per joint state this process received
+    (the recorder subscribes to the same publishers, reliably).
+    """
+    from stereo_mocap.ros.bag_io import BagReader
+
+    found = re.findall(r'(\d+) stereo (?:frames|pairs) published', source_log)
+    published = int(found[-1]) if found else None
+    try:
+        with BagReader(bag) as reader:
+            counts = reader.message_counts()
+    except StereoMocapError as error:
+        print(f'Recorded: cannot read the bag ({error})')
+        return list(topics)
+    short = []
+    cells = []
+    for topic in topics:
+        expected = joint_states if topic.startswith('/skeleton/') else published
+        got = counts.get(topic, 0)
+        cells.append(f'{topic} {got}' + ('' if expected is None else f'/{expected}'))
+        if expected is not None and got < expected:
+            short.append(f'{topic}: {got} of {expected}')
+    print('Recorded (got/sent): ' + ', '.join(cells))
+    if short:
+        print('The bag is short: ' + '; '.join(short))
+    return short
 
 
 if __name__ == '__main__':

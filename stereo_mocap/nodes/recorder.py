@@ -102,6 +102,10 @@ QUEUE_DEPTH = 100
 DISCOVERY_PERIOD_S = 0.1
 #: How often the still unknown topics are logged while waiting (s).
 WAITING_LOG_PERIOD_S = 2.0
+#: After SIGINT/SIGTERM the recorder records on until no message came for this long ...
+DRAIN_QUIET_S = 0.3
+#: ... but stops this long after the request at the latest, s.
+DRAIN_LIMIT_S = 3.0
 
 
 #: Policies a recording subscription relaxes when a publisher offers less: (attribute, value).
@@ -411,12 +415,44 @@ class Recorder(Node):
             shutil.rmtree(self.output, ignore_errors=True)
             logger.info(f'no message recorded: removed the empty bag {self.output}')
 
+    def drain(self, quiet_s: float = DRAIN_QUIET_S, limit_s: float = DRAIN_LIMIT_S) -> None:
+        """Record on after a stop request until no message came for ``quiet_s`` seconds.
+
+        At most ``limit_s`` seconds: so what the graph sent just before it stopped is in the
+        bag.
+        """
+        before = total = sum(self.counts.values())
+        start = last_change = time.monotonic()
+        while rclpy.ok(context=self.context):
+            now = time.monotonic()
+            if now - last_change >= quiet_s or now - start >= limit_s:
+                break
+            rclpy.spin_once(self, timeout_sec=0.02)
+            if sum(self.counts.values()) != total:
+                total, last_change = sum(self.counts.values()), time.monotonic()
+        self.get_logger().info(f'stop requested: {total - before} more messages recorded '
+                               f'while draining ({time.monotonic() - start:.2f} s)')
+
     def destroy_node(self) -> None:
         """Close the bag, then destroy the node."""
         try:
             self.close()
         finally:
             super().destroy_node()
+
+
+def _stop_on_signals(node: Recorder) -> threading.Event:
+    """SIGINT and SIGTERM end the recording (exit status 0) after a drain; returns the flag."""
+    requested = threading.Event()
+
+    def on_signal(signum, frame):
+        requested.set()
+        if not node.finished.done():
+            node.finished.set_result(0)
+
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, on_signal)
+    return requested
 
 
 def _ignore_sigint() -> None:
@@ -432,16 +468,21 @@ def main(args: list[str] | None = None) -> int:
         The exit status: 0 when recording ended normally, 1 on a configuration or discovery
         error.
     """
-    if not init_ros(args, 'recorder'):
+    # Our own SIGINT/SIGTERM handling: rclpy's would shut the context down at once, and the
+    # messages still on their way (the last frames of a graph stopped just before) be lost.
+    if not init_ros(args, 'recorder', signal_handlers=False):
         return 1
     node = None
     status = 0
     try:
         node = Recorder()
         check_overrides(node)
-        rclpy.spin_until_future_complete(node, node.finished)
-        if node.finished.done():
-            status = node.finished.result()
+        stop = _stop_on_signals(node)
+        while not node.finished.done() and rclpy.ok():
+            rclpy.spin_once(node, timeout_sec=0.1)
+        status = node.finished.result() if node.finished.done() else 0
+        if stop.is_set():
+            node.drain()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except StereoMocapError as exc:

@@ -19,6 +19,7 @@ import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
+from rclpy.signals import SignalHandlerOptions
 
 from stereo_mocap.core.errors import StereoMocapError
 
@@ -101,13 +102,20 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
     return 0
 
 
-def init_ros(args: list[str] | None, name: str) -> bool:
+def init_ros(args: list[str] | None, name: str, signal_handlers: bool = True) -> bool:
     """``rclpy.init``; False after one fatal line when the arguments cannot be used.
 
     A params file that is missing or not valid YAML makes rcl refuse the arguments.
+
+    Args:
+        args: the command line (None: ``sys.argv``).
+        name: the logger name for the failure.
+        signal_handlers: install rclpy's SIGINT/SIGTERM handlers (False: the caller has
+            its own; rclpy's shut the context down at once).
     """
+    options = SignalHandlerOptions.ALL if signal_handlers else SignalHandlerOptions.NO
     try:
-        rclpy.init(args=args)
+        rclpy.init(args=args, signal_handler_options=options)
     except rclpy_implementation.RCLError as error:
         # rcl's message ends in source locations ("..., at /project/src/parser.c:271").
         reason = re.split(r', at /', str(error).replace('\n', ' '))[0]

@@ -530,8 +530,8 @@ class StereoSource(Node):
         self._image_pubs = self._image_publishers(CompressedImage if compressed else Image)
         self._clock_period_s = 1.0 / p['clock_hz'] if p['clock_hz'] > 0 else math.inf
         self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
-        self._publishers_in_order = (self._info_pubs['left'], self._info_pubs['right'],
-                                     self._image_pubs['left'], self._image_pubs['right'])
+        self._publishers_in_order = (self._image_pubs['left'], self._info_pubs['left'],
+                                     self._image_pubs['right'], self._info_pubs['right'])
         self._last_clock_ns = 0
         self._stop = threading.Event()
         self._replay_thread: threading.Thread | None = None
@@ -577,12 +577,15 @@ class StereoSource(Node):
                 if self._stop.is_set():
                     return
                 self._publish_clock(pair.clock_ns)
-                messages = (pair.left_info, pair.right_info, pair.left, pair.right)
+                messages = (pair.left, pair.left_info, pair.right, pair.right_info)
                 if pair.loop:
                     # Later passes are stamped on the replay clock, so stamps keep growing
                     # like /clock (the triangulator's predictors need time to run forward).
                     messages = [cdr_with_header_stamp(data, pair.clock_ns) for data in messages]
-                # camera_info first: a tracker or triangulator that needs it has it in time.
+                # Each image, then its camera_info, as the synthetic source: with camera_info
+                # first, a recorder alongside the graph kept only the first camera_info of
+                # each side (1 of 20 in test_demo_replays_a_bag_through_the_graph; cause in
+                # the middleware not found); the nodes hold early frames for it anyway.
                 for publisher, data in zip(self._publishers_in_order, messages, strict=True):
                     publisher.publish(data)
                 self.frames_published += 1
