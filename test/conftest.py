@@ -2,6 +2,7 @@
 
 import array
 import os
+import random
 import tempfile
 from pathlib import Path
 
@@ -40,3 +41,16 @@ def plain_message(value):
     if isinstance(value, list):
         return [plain_message(v) for v in value]
     return value
+
+
+@pytest.fixture
+def context():
+    """A private rclpy context on a random domain, for in-process node tests."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=random.randrange(100, 230))
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)

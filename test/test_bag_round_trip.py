@@ -219,16 +219,6 @@ def test_replayed_bag_gives_the_live_joint_angles(live_run, storage, tmp_path):
 # ------------------------------------------------------------------------- start-up errors
 
 
-@pytest.fixture
-def context():
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=random.randrange(100, 200))
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
 def _tiny_bag(path: Path, pairs: int = 3, storage: str = 'mcap') -> Path:
     """A bag of small stereo pairs on the default topics (20 fps)."""
     types = (Image, Image, CameraInfo, CameraInfo)

@@ -33,16 +33,6 @@ def scene():
     return SyntheticStereoScene(SceneConfig(motion='walk', duration_s=2.0))
 
 
-@pytest.fixture
-def context():
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=100 + random.randrange(100))
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
 # ------------------------------------------------------------------------------ conversions
 
 

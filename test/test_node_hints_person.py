@@ -6,12 +6,10 @@ callbacks, or travel inside the process through the executor the nodes spin in.
 """
 
 import math
-import random
 import time
 
 import numpy as np
 import pytest
-import rclpy
 import yaml
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
@@ -28,16 +26,6 @@ from stereo_mocap.ros.graph import DEFAULT_PARAMS_FILE
 
 STAMP0 = 1_000_000_000
 STEP = 50_000_000
-
-
-@pytest.fixture
-def context():
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=100 + random.randrange(100))
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
 
 
 def _infos(stamp_ns: int = STAMP0) -> tuple[CameraInfo, CameraInfo]:

@@ -281,18 +281,7 @@ def test_triangulator_says_which_camera_info_it_waits_for(graph):
                      20.0, 'the triangulator to count the dropped joints_2d')
 
 
-@pytest.fixture
-def ros_context():
-    """A private rclpy context for in-process node tests."""
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=100 + random.randrange(100))
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
-def test_parameters_out_of_range_are_refused_at_start_up(ros_context):
+def test_parameters_out_of_range_are_refused_at_start_up(context):
     from rclpy.exceptions import ParameterException
     from rclpy.parameter import Parameter
 
@@ -300,25 +289,29 @@ def test_parameters_out_of_range_are_refused_at_start_up(ros_context):
     from stereo_mocap.nodes.triangulator import Triangulator
 
     with pytest.raises(ParameterException, match='pyramid_levels'):
-        LkTracker(context=ros_context,
+        LkTracker(context=context,
                   parameter_overrides=[Parameter('pyramid_levels', value=20)])
     with pytest.raises(ParameterException, match='window_px'):   # the ROS range has step 2
-        LkTracker(context=ros_context, parameter_overrides=[Parameter('window_px', value=16)])
+        LkTracker(context=context, parameter_overrides=[Parameter('window_px', value=16)])
     with pytest.raises(StereoMocapError, match='predictor'):
-        Triangulator(context=ros_context,
+        Triangulator(context=context,
                      parameter_overrides=[Parameter('predictor', value='magic')])
     with pytest.raises(StereoMocapError, match='max_depth_m'):
-        Triangulator(context=ros_context, parameter_overrides=[
+        Triangulator(context=context, parameter_overrides=[
             Parameter('min_depth_m', value=5.0), Parameter('max_depth_m', value=2.0)])
 
 
-def test_triangulator_pairs_by_stamp_and_counts_what_it_cannot_pair(ros_context):
+def test_triangulator_pairs_by_stamp_and_counts_what_it_cannot_pair(context):
     from rclpy.parameter import Parameter
 
     from stereo_mocap.nodes.triangulator import Triangulator
 
-    node = Triangulator(context=ros_context,
-                        parameter_overrides=[Parameter('sync_buffer_size', value=2)])
+    # (camera_timeout_s 0: a silent camera keeps its partner's frames waiting, so they count
+    # as unpaired; test_triangulator_goes_on_with_one_view_while_a_camera_is_silent has the
+    # other case.)
+    node = Triangulator(context=context,
+                        parameter_overrides=[Parameter('sync_buffer_size', value=2),
+                                             Parameter('camera_timeout_s', value=0.0)])
     try:
         def joints(stamp_ns: int) -> PointCloud2:
             return conversions.observation_to_cloud(ViewObservation.empty(), stamp_ns, 'cam')

@@ -47,7 +47,6 @@ T0 = 1_700_000_000_000_000_000
 # ------------------------------------------------------------------------------ helpers
 
 
-
 def _header(i: int, frame_id: str) -> Header:
     stamp = T0 + i * 33_333_333
     return Header(stamp=Time(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id=frame_id)
@@ -313,16 +312,6 @@ def test_start_up_errors_exit_with_status_1(tmp_path, recorders):
 
 
 # ------------------------------------------------------------------------------ in process
-
-
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=random.SystemRandom().randint(20, 200))
-    try:
-        yield ctx
-    finally:
-        rclpy.try_shutdown(context=ctx)
 
 
 def _params(**values):

@@ -410,16 +410,6 @@ def test_node_camera_source_on_video_files_as_devices(tmp_path):
 # ------------------------------------------------------------------------- start-up errors
 
 
-@pytest.fixture
-def context():
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=random.randrange(130, 230))
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
 def _source(context, **parameters):
     from stereo_mocap.nodes.stereo_source import StereoSource
 
