@@ -33,15 +33,16 @@ from its arrival (a timer releases it), then goes on with the newest hint there 
 tracker carries a hint to the image's stamp with its velocities, or ignores it if it is more
 than ``hint_max_age_s`` old (counted and logged: "hints older than ... ignored"). After
 ``hint_wait_give_up`` waits in a row without any hint (no triangulator, the other tracker
-gone) images stop waiting until hints come again. A stamp that goes back (a bag or scene
-starting again) resets the tracker.
+gone) images stop waiting until hints come again. An image stamped at or before the last
+(late, or delivered twice) is dropped and counted; one more than ``reset_jump_s`` before it
+(a bag or scene starting again) resets the tracker, always logged (``sync.StampOrder``).
 
 Parameters (read once at start-up; ranges checked by ROS, combinations by ``TrackerConfig``):
 ``window_px`` (5-101, odd), ``pyramid_levels`` (1-8), ``fb_max_error_px``,
 ``snap_radius_px``, ``search_radius_px`` (px, > 0), ``predicted_timeout_frames`` (>= 0),
 ``lk_floor`` (0-254), ``predict_motion`` (bool), ``lk_max_iterations`` (1-1000),
 ``lk_epsilon_px`` (> 0), ``hint_max_age_s`` (0-10 s, from the hint's stamp to the image's),
-``hint_wait_s`` (0-10 s; 0 = never wait), ``hint_wait_give_up`` (1-1000),
+``hint_wait_s`` (0-10 s; 0 = never wait), ``hint_wait_give_up`` (1-1000), ``reset_jump_s`` (s),
 ``log_throttle_s`` (s), ``image_transport`` ('raw' | 'compressed'; another value stops the
 node at start-up). Meanings: ``core.tracking.lk_tracker`` and ``core.sync``.
 
