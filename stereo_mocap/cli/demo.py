@@ -50,6 +50,11 @@ COMPRESSED_IMAGE_TOPICS = tuple(f'{topic}/compressed' for topic in IMAGE_TOPICS)
 #: ``--record-images`` values: raw images, or compressed copies in one of these codecs.
 RECORD_IMAGES = ('raw', 'jpeg', 'png')
 STARTUP_TIMEOUT_S = 60.0
+#: Longest scene the synthetic source renders ahead (0.6 MB a pair: 30 s at 30 fps, 550 MB);
+#: a longer one renders on the fly, and the source says when that falls behind real time.
+PRERENDER_MAX_FRAMES = 900
+#: Rendering ahead adds up to this much to the wait for the first joint states, s per frame.
+PRERENDER_S_PER_FRAME = 0.1
 IDLE_END_S = 3.0
 
 
@@ -216,9 +221,13 @@ def main(argv=None) -> int:
     else:
         expected_frames = int(np.ceil(args.duration * args.fps - 1e-9))
         name = f'live-{args.motion}'
+        # Rendered ahead, so the scene holds real time and the latency is the graph's (on
+        # the fly, 2 cores rendered 20 of the 30 frames a second and the demo reported the
+        # source's backlog, seconds, as latency).
         source_parameters = {'motion': args.motion, 'duration_s': args.duration,
                              'fps': args.fps, 'noise_sigma': args.noise,
-                             'blur_sigma_px': args.blur, 'seed': args.seed}
+                             'blur_sigma_px': args.blur, 'seed': args.seed,
+                             'prerender': bool(expected_frames <= PRERENDER_MAX_FRAMES)}
     run_dir = (args.out / f'{datetime.now():%Y%m%d-%H%M%S}-{name}').resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     images = ()
@@ -252,6 +261,8 @@ def main(argv=None) -> int:
     print(f'Starting {len(specs)} nodes (domain {env.get("ROS_DOMAIN_ID", 0)}); logs in '
           f'{run_dir / "logs"}', flush=True)
     interrupted = False
+    startup_timeout_s = STARTUP_TIMEOUT_S + (
+        PRERENDER_S_PER_FRAME * expected_frames if source_parameters.get('prerender') else 0.0)
     graph = GraphProcesses(specs, run_dir / 'logs', env)
     try:
         with graph:
@@ -264,8 +275,8 @@ def main(argv=None) -> int:
                     print(f'\nA node stopped early: {graph.exited()} (see its log in '
                           f'{run_dir / "logs"})')
                     break
-                if watcher.joint_states == 0 and now - started > STARTUP_TIMEOUT_S:
-                    print(f'\nNo joint states after {STARTUP_TIMEOUT_S:.0f} s; see the logs in '
+                if watcher.joint_states == 0 and now - started > startup_timeout_s:
+                    print(f'\nNo joint states after {startup_timeout_s:.0f} s; see the logs in '
                           f'{run_dir / "logs"}')
                     break
                 if watcher.joint_states >= expected_frames or (

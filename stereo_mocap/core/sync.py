@@ -167,9 +167,11 @@ class StampPairer:
         buffer_size: unpaired items kept per side (>= 1); the oldest goes first.
         reset_jump_s: a side's stamp more than this before its last starts a new sequence;
             one less far back is late and dropped (``StampOrder``), seconds.
-        camera_timeout_s: when one side's stamps run this far ahead of the other's last
-            (the other camera or its tracker silent), its items are released alone, as
-            one-view pairs, until the other comes back, seconds (0: never; pairs only).
+        camera_timeout_s: when one side's items have come for this long (by their stamps)
+            with none from the other side in between (the other camera or its tracker
+            silent), they are released alone, as one-view pairs, until the other sends
+            again, seconds (0: never; pairs only). A side that is only behind still sends,
+            and is waited for as before.
     """
 
     def __init__(self, tolerance_ns: int = 1_000_000, buffer_size: int = 10,
@@ -204,7 +206,8 @@ class StampPairer:
         self._last_pair_ns: int | None = None
         self._interval_ns: int | None = None   # the shortest pair interval seen: 1 / fps
         self._restart_pending = False
-        self._first_ns: int | None = None      # the first stamp since the reset
+        # Per side, the stamp of its first item since the other side's last one (its run).
+        self._run_start: dict[str, int | None] = dict.fromkeys(SIDES)
 
     @property
     def last_pair_ns(self) -> int | None:
@@ -235,9 +238,10 @@ class StampPairer:
             self._orders[side].check(stamp_ns)
             self.restarts += 1
             self._restart_pending = restarted = True
-        if self._first_ns is None:
-            self._first_ns = stamp_ns
         other = 'right' if side == 'left' else 'left'
+        if self._run_start[side] is None:
+            self._run_start[side] = stamp_ns
+        self._run_start[other] = None
         match = self._partner(self._buffers[other], stamp_ns)
         unpaired: list[tuple[int, str]] = []
         if match is None:
@@ -273,14 +277,14 @@ class StampPairer:
     def _release_alone(self, side: str, stamp_ns: int) -> tuple[StampPair, ...]:
         """``side``'s buffered items as one-view pairs, if the other side is silent.
 
-        Silent: its last stamp (or, before it sent any, this sequence's first) is more than
-        ``camera_timeout_s`` before ``stamp_ns``. Judged on the stamps, not a clock, so the
-        pipeline and a replay decide alike.
+        Silent: ``side``'s items span more than ``camera_timeout_s`` of stamps with nothing
+        from the other side in between. Judged on the items' order and stamps, not a clock,
+        so a replay decides alike; a tracker that is behind (a restarted one working
+        through its backlog) still sends, and is waited for.
         """
         other = 'right' if side == 'left' else 'left'
-        heard = self._orders[other].last_ns
-        if not self.camera_timeout_ns or stamp_ns - (
-                self._first_ns if heard is None else heard) <= self.camera_timeout_ns:
+        if not self.camera_timeout_ns or stamp_ns - self._run_start[side] <= \
+                self.camera_timeout_ns:
             return ()
         buffer = self._buffers[side]
         out = []

@@ -378,6 +378,11 @@ class StereoSource(Node):
             'body_height_m': (DEFAULT_BODY_HEIGHT_M, _descriptor(
                 'the synthetic person\'s height, m', 0.3, 3.0)),
             'loop': (False, _descriptor('start the scene or bag again when it ends')),
+            'prerender': (False, _descriptor(
+                'synthetic: render every frame before the scene starts (memory: 0.6 MB a '
+                'pair) and stamp each pair when it is published, so the scene holds real time '
+                'and latency measures the graph; off: render on the fly, stamped on the '
+                'scene clock, a warning when that falls behind')),
             'left_frame_id': ('left_camera_optical_frame', _descriptor(
                 'frame_id of the left images and camera_info (all but bag)')),
             'right_frame_id': ('right_camera_optical_frame', _descriptor(
@@ -452,10 +457,24 @@ class StereoSource(Node):
         self._images: dict[str, Image | None] = dict.fromkeys(_SIDES)
         self._truth_solver = JointAngleSolver(self._scene.skeleton)
         self._start_ns: int | None = None
+        self._frames = self._render_ahead() if p['prerender'] else None
+        self._behind_warned = False
         self.get_logger().info(
             f'synthetic scene: {config.motion if config.bvh_path is None else config.bvh_path}'
             f', {self._scene.num_frames} frames at {config.fps:g} fps'
             f'{" (looping)" if self._loop else ""}')
+
+    def _render_ahead(self) -> list:
+        """Every frame of the scene, rendered now (before the start barrier)."""
+        count = self._scene.num_frames
+        frames, started, next_report = [], time.monotonic(), 0.0
+        for index in range(count):
+            frames.append(self._scene.frame(index))
+            if time.monotonic() >= next_report or index == count - 1:
+                self.get_logger().info(f'rendering the scene ahead: {index + 1} of {count} '
+                                       f'frames ({time.monotonic() - started:.1f} s)')
+                next_report = time.monotonic() + 2.0
+        return frames
 
     def _start_scene(self) -> None:
         self._start_ns = self.get_clock().now().nanoseconds
@@ -473,8 +492,15 @@ class StereoSource(Node):
             self._frame_timer.cancel()
             self.get_logger().info(f'scene finished: {number} stereo frames published')
             return
-        frame = self._scene.frame(index)
-        stamp = conversions.ns_to_stamp(self._stamp_ns(number))
+        if self._frames is not None:
+            # Rendered ahead: the pair is captured now, as a camera's would be.
+            frame = self._frames[index]
+            stamp_ns = self.get_clock().now().nanoseconds
+        else:
+            frame = self._scene.frame(index)
+            stamp_ns = self._stamp_ns(number)
+            self._check_real_time(number, stamp_ns)
+        stamp = conversions.ns_to_stamp(stamp_ns)
         for side, pixels in (('left', frame.left_image), ('right', frame.right_image)):
             frame_id = self._frame_ids[side]
             # Reusing the previous message's buffer is safe: publish() serialises at once.
@@ -487,6 +513,16 @@ class StereoSource(Node):
         if self._ground_truth:
             self._publish_truth(frame.truth, stamp)
         self.frames_published += 1
+
+    def _check_real_time(self, number: int, stamp_ns: int) -> None:
+        """Say so, once, when rendering on the fly falls behind the scene clock."""
+        behind_s = (self.get_clock().now().nanoseconds - stamp_ns) * 1e-9
+        if behind_s > 2.0 / self._scene.fps and not self._behind_warned:
+            self._behind_warned = True
+            self.get_logger().warn(
+                f'rendering on the fly is slower than {self._scene.fps:g} fps: frame {number} '
+                f'goes out {1000.0 * behind_s:.0f} ms after its stamp, and latency measured '
+                f'from these stamps includes that; prerender:=true renders the scene first')
 
     def _publish_truth(self, truth, stamp) -> None:
         states = np.full(NUM_JOINTS, int(TrackState.TRACKED), dtype=np.uint8)
