@@ -18,11 +18,12 @@ this shared 2-core machine stays unsaturated: the triangulator (the skeleton tra
 20-48 ms of CPU a frame here, under the other sessions' load, and the five processes together
 50-80 ms, more than a 30 fps frame interval on two cores. ``hint_wait_s`` is raised (10 s)
 for the same reason: a wait that ends before the triangulator answers is a timing effect, not
-what this test is about, and the trackers log every image that went on without its hint (the
-failure message quotes them). ``STEREO_MOCAP_PARITY_RATE`` and
-``STEREO_MOCAP_PARITY_HINT_WAIT`` override the two, e.g. 1.0 and 0.05 for the graph's
-defaults at full speed (measured here, the graph saturated: 86-95 % before the skeleton
-tracker's hints carried velocities, 100 % in two runs since).
+what this test is about (so is the triangulator's ``camera_timeout_s``, raised as much: a
+tracker stalled for half a second by the machine's load is not a camera gone), and the
+trackers log every image that went on without its hint (the failure message quotes them).
+``STEREO_MOCAP_PARITY_RATE`` and ``STEREO_MOCAP_PARITY_HINT_WAIT`` override the two, e.g.
+1.0 and 0.05 for the graph's defaults at full speed (measured here, the graph saturated:
+86-95 % before the skeleton tracker's hints carried velocities, 100 % in two runs since).
 
 Own ``ROS_DOMAIN_ID``, DDS on localhost, ROS logs in ``tmp_path``, bounded waits; every
 process is stopped (SIGINT, then kill).
@@ -178,7 +179,8 @@ def _graph_specs(session: _Session):
     rotation, translation = session.world_from_left
     overrides = {
         'triangulator': {'world_from_left_rotation': [float(v) for v in rotation.ravel()],
-                         'world_from_left_translation': [float(v) for v in translation]},
+                         'world_from_left_translation': [float(v) for v in translation],
+                         'camera_timeout_s': HINT_WAIT_S},
         'tracker_left': {'hint_wait_s': HINT_WAIT_S},
         'tracker_right': {'hint_wait_s': HINT_WAIT_S},
     }

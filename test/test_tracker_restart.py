@@ -1,14 +1,15 @@
-"""One tracker killed mid-run and started again: the graph's JointState output resumes.
+"""One tracker killed mid-run and started again: the output goes on, and both views return.
 
 The whole graph of ``ros/graph.py`` runs as separate processes over DDS in a private
 ``ROS_DOMAIN_ID``. Once joint states flow, the left tracker is killed (SIGKILL, as a crash
-would end it), so the triangulator has no left joints to pair and the output stops; then the
-tracker is started again with the same command line. The new tracker knows nothing of the
-markers: it detects blobs, the triangulator re-labels them from its 3D estimate (hints), and
-joint states flow again. The issue's target is within 2 s of the restart; the test prints the
-time and asserts only that the output comes back within ``RESUME_BOUND_S`` (a timing target is
-a figure to read, not a pass/fail line: on this 2-core machine the same run measured
-0.7-2.1 s, mostly process start-up and DDS discovery under the load of the other tests).
+would end it). After ``camera_timeout_s`` the triangulator goes on with the right view alone
+(joints PREDICTED, none TRACKED), so joint states keep coming; then the tracker is started
+again with the same command line. The new tracker knows nothing of the markers: it detects
+blobs, the triangulator re-labels them from its 3D estimate (hints), and the joints are
+TRACKED again. The issue's target is within 2 s of the restart; the test prints the time and
+asserts only that both views come back within ``RESUME_BOUND_S`` (a timing target is a
+figure to read, not a pass/fail line: on this 2-core machine the same run measured 0.7-2.1 s,
+mostly process start-up and DDS discovery under the load of the other tests).
 """
 
 import random
@@ -87,25 +88,24 @@ def test_killed_tracker_restarted_resumes_joint_states(tmp_path):
             spin_until(lambda: len(output.joint_states) >= 2 * SCENE_FPS, STARTUP_TIMEOUT_S,
                        'two seconds of joint states')
             graph.kill('tracker_left')
-            # What was already in flight drains; then nothing can pair.
-            pause_end = time.monotonic() + 1.0
-            spin_until(lambda: time.monotonic() > pause_end, 5.0, 'a pause')
-            before = len(output.joint_states)
-            # Joint states for newer stamps than any before need the new tracker's joints.
-            # (Not "stamped after the kill": the source stamps its frames on its schedule,
-            # and a source that renders behind it under load stamps them seconds before
-            # they go out.)
-            killed_ns = max(stamp for _, stamp in output.joint_states)
+            killed = time.monotonic()
+
+            def alone_frames() -> list[int]:
+                return [count for received, count in output.tracked
+                        if received > killed and count == 0]
+
+            # Past camera_timeout_s the right view goes on alone (none TRACKED).
+            spin_until(lambda: len(alone_frames()) >= 5, 15.0, 'the right view alone')
             restarted = time.monotonic()
             graph.restart('tracker_left')
 
-            def resumed() -> bool:
-                return any(stamp > killed_ns and received > restarted
-                           for received, stamp in output.joint_states[before:])
+            def resumed() -> bool:     # joints TRACKED again: both views
+                return any(received > restarted and count >= 12
+                           for received, count in output.tracked)
 
-            spin_until(resumed, 30.0, 'joint states after the tracker restart')
-            first = min(received for received, stamp in output.joint_states[before:]
-                        if stamp > killed_ns and received > restarted)
+            spin_until(resumed, 30.0, 'tracked joints after the tracker restart')
+            first = min(received for received, count in output.tracked
+                        if received > restarted and count >= 12)
             # And the skeleton is tracked again, not only published: a second more.
             settle_end = time.monotonic() + 1.5
             spin_until(lambda: time.monotonic() > settle_end, 5.0, 'a second of output')
@@ -116,14 +116,16 @@ def test_killed_tracker_restarted_resumes_joint_states(tmp_path):
         rclpy.try_shutdown(context=context)
 
     resume_s = first - restarted
+    alone = [count for received, count in output.tracked if killed < received < restarted]
+    # (The first few after the kill may still be pairs already in flight.)
     left_after = [t - restarted for t in output.left_joints if t > restarted]
     print(f'\nfirst left joints_2d {left_after[0] if left_after else float("nan"):.2f} s '
           'after the restart')
     tracked_after = [count for received, count in output.tracked if received > first + 0.5]
-    print(f'\njoint states resumed {resume_s:.2f} s after the tracker restart (target '
-          f'{RESUME_TARGET_S:g} s); tracked joints afterwards: median '
-          f'{np.median(tracked_after):.0f} of 16')
-    assert resume_s <= RESUME_BOUND_S, f'joint states resumed only after {resume_s:.2f} s'
+    print(f'\n{len(alone)} frames from the right view alone during the outage; both views '
+          f'again {resume_s:.2f} s after the tracker restart (target {RESUME_TARGET_S:g} s); '
+          f'tracked joints afterwards: median {np.median(tracked_after):.0f} of 16')
+    assert resume_s <= RESUME_BOUND_S, f'both views came back only after {resume_s:.2f} s'
     assert tracked_after and np.median(tracked_after) >= 12, tracked_after
     # The nodes' clean stop on SIGINT is the other graph tests' subject. Here a peer was
     # killed mid-run, and once in about forty runs here a node then acted on SIGINT (its

@@ -50,6 +50,8 @@ COMPRESSED_IMAGE_TOPICS = tuple(f'{topic}/compressed' for topic in IMAGE_TOPICS)
 #: ``--record-images`` values: raw images, or compressed copies in one of these codecs.
 RECORD_IMAGES = ('raw', 'jpeg', 'png')
 STARTUP_TIMEOUT_S = 60.0
+#: Between stopping the source, the rest of the graph and the recorder, s.
+STOP_SETTLE_S = 0.3
 #: Longest scene the synthetic source renders ahead (0.6 MB a pair: 30 s at 30 fps, 550 MB);
 #: a longer one renders on the fly, and the source says when that falls behind real time.
 PRERENDER_MAX_FRAMES = 900
@@ -285,12 +287,10 @@ def main(argv=None) -> int:
                 if now >= next_print:
                     print('\r' + watcher.status(), end='', flush=True)
                     next_print = now + 0.5
-            labels = [spec.label for spec in specs if spec.label != 'recorder']
-            # Stop the graph first and the recorder last, so the bag holds the whole run.
-            codes = graph.stop(first=tuple(labels))
+            codes = _stop(graph)
     except KeyboardInterrupt:
         interrupted = True
-        codes = graph.stop(first=tuple(spec.label for spec in specs if spec.label != 'recorder'))
+        codes = _stop(graph)
     finally:
         executor.shutdown()
         watcher.node.destroy_node()
@@ -310,6 +310,15 @@ def main(argv=None) -> int:
     print(f'Bag: {run_dir / "bag"} (opens in ros2 bag, Foxglove, PlotJuggler); logs: '
           f'{run_dir / "logs"}')
     return 0 if delivered >= 90.0 and not interrupted and not short else 1
+
+
+def _stop(graph) -> dict:
+    """Stop the source first, then the graph, the recorder last.
+
+    Each group after the earlier ones' last messages had time to go through (the recorder
+    then drains), so the bag holds the whole run.
+    """
+    return graph.stop(first=('source',), last=('recorder',), settle_s=STOP_SETTLE_S)
 
 
 def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str,

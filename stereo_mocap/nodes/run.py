@@ -83,7 +83,7 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         executor.add_node(node)
         # spin() of these wheels' EventsExecutor never runs a callback (it busy-loops);
         # spin_once with a timeout runs every event it finds and returns to check shutdown.
-        while rclpy.ok():
+        while rclpy.ok() and not stop_requested.is_set():
             try:
                 executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
             except RuntimeError:
@@ -150,18 +150,20 @@ def check_overrides(node) -> None:
 
 
 def _remember_sigint() -> threading.Event:
-    """Make SIGINT set the returned event, then raise KeyboardInterrupt as Python does.
+    """Make SIGINT set the returned event; the main loop stops between callbacks.
 
-    A Python-level handler, so the main loop can tell a Ctrl-C that the EventsExecutor
-    reported as another error from a real failure. Our loop never blocks longer than
+    A Python-level handler that does not raise: a KeyboardInterrupt raised inside a callback
+    cut the solver between its joint_states and its root_pose, and the last root pose of a
+    run was lost (the demo's bag: 19 of 20). Our loop never blocks longer than
     ``_SPIN_TIMEOUT_S``, so it does not need rclpy's own SIGINT handler (which this replaces)
-    to wake it.
+    to wake it. A second Ctrl-C raises KeyboardInterrupt, for a node stuck in a callback.
     """
     requested = threading.Event()
 
     def on_sigint(signum, frame):
+        if requested.is_set():
+            raise KeyboardInterrupt
         requested.set()
-        raise KeyboardInterrupt
 
     signal.signal(signal.SIGINT, on_sigint)
     return requested

@@ -117,6 +117,7 @@ import threading
 import time
 
 import numpy as np
+from rclpy import logging as rclpy_logging
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.exceptions import ParameterUninitializedException
@@ -935,6 +936,10 @@ class StereoSource(Node):
                 self._replay_thread.join(timeout=5.0)
         if self._source in CAPTURE_SOURCES:
             self._close_capture()
+        # The count a recorder is checked against (``make demo``); not the node's own
+        # logger: at shutdown its context may be gone.
+        rclpy_logging.get_logger(f'{self.get_logger().name}.summary').info(
+            f'{self.frames_published} stereo pairs published')
         super().destroy_node()
 
 

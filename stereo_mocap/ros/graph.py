@@ -233,17 +233,24 @@ class GraphProcesses:
         path = self.log_dir / f'{label}.log'
         return path.read_text(errors='replace') if path.exists() else ''
 
-    def stop(self, timeout_s: float = 15.0, first: tuple[str, ...] = ()) -> dict:
-        """Stop every node: SIGINT (those in ``first`` before the rest), then kill.
+    def stop(self, timeout_s: float = 15.0, first: tuple[str, ...] = (),
+             last: tuple[str, ...] = (), settle_s: float = 0.0) -> dict:
+        """Stop every node: SIGINT to those in ``first``, then the rest, then ``last``.
+
+        Each group is stopped (or killed after ``timeout_s``) before the next gets its
+        SIGINT, ``settle_s`` later: what the earlier ones sent is processed meanwhile.
 
         Returns:
             Exit code per node; None for one that had to be killed.
         """
         codes = {}
-        order = [label for label in first if label in self.processes]
-        order += [label for label in self.processes if label not in order]
-        for group in ([label for label in order if label in first],
-                      [label for label in order if label not in first]):
+        middle = tuple(label for label in self.processes
+                       if label not in first and label not in last)
+        groups = [[label for label in group if label in self.processes]
+                  for group in (first, middle, last)]
+        for index, group in enumerate(group for group in groups if group):
+            if index and settle_s:
+                time.sleep(settle_s)
             for label in group:
                 if self.processes[label].poll() is None:
                     self.processes[label].send_signal(signal.SIGINT)
