@@ -85,6 +85,20 @@ def write_calibration(folder: Path, width: int = WIDTH, height: int = HEIGHT) ->
 # ------------------------------------------------------------------------------ core
 
 
+
+def _collect(live) -> list:
+    """Start a live capture and take its pairs until its inputs end (at most 10 s)."""
+    live.start()
+    pairs = []
+    deadline = time.monotonic() + 10.0
+    try:
+        while not live.ended and time.monotonic() < deadline:
+            if (pair := live.get(timeout_s=0.2)) is not None:
+                pairs.append(pair)
+    finally:
+        live.stop()
+    return pairs
+
 def test_playback_offset_start_end_and_stamps_from_frame_count(tmp_path):
     left = capture.VideoCaptureReader(str(write_video(tmp_path / 'l.avi', 12)), what='left')
     right = capture.VideoCaptureReader(str(write_video(tmp_path / 'r.avi', 12, base=8)),
@@ -212,15 +226,7 @@ def test_live_capture_reads_video_files_as_cameras_in_threads(tmp_path):
     live = capture.LiveStereoCapture(left, right, config=capture.LiveCaptureConfig(
         tolerance_ns=capture.tolerance_for_fps(FPS), queue_size=20))
     before = time.time_ns()
-    live.start()
-    pairs = []
-    deadline = time.monotonic() + 10.0
-    try:
-        while not live.ended and time.monotonic() < deadline:
-            if (pair := live.get(timeout_s=0.2)) is not None:
-                pairs.append(pair)
-    finally:
-        live.stop()
+    pairs = _collect(live)
     after = time.time_ns()
     # Each pair holds the same frame index from both files, stamped on the host clock. A
     # thread the shared CPU delays by more than the tolerance (22 ms) leaves a frame
@@ -242,15 +248,7 @@ def test_live_capture_reads_video_files_as_cameras_in_threads(tmp_path):
     live = capture.LiveStereoCapture(capture.VideoCaptureReader(str(sbs), what='sbs'),
                                      config=capture.LiveCaptureConfig(queue_size=10),
                                      pace_fps=40.0)
-    live.start()
-    pairs = []
-    deadline = time.monotonic() + 10.0
-    try:
-        while not live.ended and time.monotonic() < deadline:
-            if (pair := live.get(timeout_s=0.2)) is not None:
-                pairs.append(pair)
-    finally:
-        live.stop()
+    pairs = _collect(live)
     # One frame, one stamp for both halves: they always pair, whatever the load.
     assert [(level(p.left), level(p.right)) for p in pairs] == [(i, i + 3) for i in range(4)]
     assert np.median(np.diff([p.stamp_ns for p in pairs])) * 1e-9 == pytest.approx(
