@@ -62,12 +62,11 @@ from stereo_mocap.ros.graph import (
 )
 
 CLIP = REPO_ROOT.parent / 'shared' / 'data' / 'real' / 'cmu_mocap_bvh' / '02_01_walk.bvh'
-# 1 s hold + 0.5 s blend + 2.5 s of walk = 120 frames. The person model's calibration ends at
-# its 90th frame, and the solver can get that frame's points before the new person (two
-# topics, no order between them; seen about once in five suite runs with a 90-frame clip,
-# where it was the last frame and 1 of 90 frames is more than the 1 % allowed): a known
-# race, noted in docs/architecture.md, which a longer clip does not turn into a failure.
-MOTION_S = 2.5
+# 1 s hold + 0.5 s blend + 1.5 s of walk = 90 frames; the person model's calibration ends at
+# the last one. Its person and its points go out on two topics, which DDS does not order:
+# before the solver waited for a pair's person while calibrating, the points came first in
+# about one suite run in five, and that frame's angles differed.
+MOTION_S = 1.5
 EPOCH_NS = 1_700_000_000_000_000_000
 BAG_RATE = float(os.environ.get('STEREO_MOCAP_PARITY_RATE', '0.3'))
 HINT_WAIT_S = float(os.environ.get('STEREO_MOCAP_PARITY_HINT_WAIT', '10.0'))

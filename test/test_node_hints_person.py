@@ -89,6 +89,48 @@ def test_tracker_node_waits_for_the_hint_of_the_previous_image(context):
         node.destroy_node()
 
 
+def test_solver_holds_a_pairs_points_until_that_pairs_person_while_calibrating(context):
+    # The triangulator publishes a changed person before that pair's points, on another
+    # topic; here the points come first (as they did under load): the solver waits for the
+    # person and solves on it, as the pipeline does.
+    from stereo_mocap.core.sync import PersonSkeleton
+    from stereo_mocap.nodes.skeleton_solver import SkeletonSolver
+
+    solver = SkeletonSolver(context=context)
+    solved: list[tuple[int, np.ndarray]] = []   # (stamp, the skeleton solved on)
+    solver._joint_pub.publish = lambda msg: solved.append(
+        (conversions.stamp_to_ns(msg.header.stamp), solver._solver.skeleton.offsets.copy()))
+    first, second = Skeleton.from_height(1.7), Skeleton.from_height(1.8)
+    points = first.rest_positions()
+    states = np.full(NUM_JOINTS, TrackState.TRACKED, np.uint8)
+    nan = np.full(NUM_JOINTS, np.nan)
+
+    def cloud(stamp_ns: int):
+        return conversions.joints_to_cloud(points, states, nan, nan, stamp_ns, 'world')
+
+    try:
+        solver._on_person(conversions.person_to_msg(PersonSkeleton(first, 1, False,
+                                                                   stamp_ns=STAMP0)))
+        solver._on_points(cloud(STAMP0))                   # its person is there: solved
+        solver._on_points(cloud(STAMP0 + STEP))            # its person is not: held
+        assert [stamp for stamp, _ in solved] == [STAMP0]
+        solver._on_person(conversions.person_to_msg(PersonSkeleton(second, 2, False,
+                                                                   stamp_ns=STAMP0 + STEP)))
+        assert [stamp for stamp, _ in solved] == [STAMP0, STAMP0 + STEP]
+        np.testing.assert_array_equal(solved[1][1], second.offsets)
+        # A pair whose person did not change goes out with the next points at the latest.
+        solver._on_points(cloud(STAMP0 + 2 * STEP))
+        solver._on_points(cloud(STAMP0 + 3 * STEP))
+        assert [stamp for stamp, _ in solved][-1] == STAMP0 + 2 * STEP
+        # Calibrated: no more waiting.
+        solver._on_person(conversions.person_to_msg(PersonSkeleton(second, 3, True,
+                                                                   stamp_ns=STAMP0 + 3 * STEP)))
+        solver._on_points(cloud(STAMP0 + 4 * STEP))
+        assert [stamp for stamp, _ in solved][-2:] == [STAMP0 + 3 * STEP, STAMP0 + 4 * STEP]
+    finally:
+        solver.destroy_node()
+
+
 # ------------------------------------------------------------------------------ one camera down
 
 

@@ -43,6 +43,7 @@ import sys
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState, PointCloud2
@@ -57,6 +58,9 @@ from stereo_mocap.core.sync import RESET_JUMP_S, StampOrder
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
+
+#: Longest wait of points for their pair's person during the calibration, s.
+PERSON_WAIT_S = 0.1
 
 
 def _same_skeleton(a: Skeleton, b: Skeleton | None) -> bool:
@@ -108,6 +112,9 @@ class SkeletonSolver(Node):
         self._solver = JointAngleSolver(self._default_skeleton, self._twist_rad)
         self._stamps = StampOrder(float(self.get_parameter('reset_jump_s').value))
         self.person = None   # the latest PersonSkeleton received
+        self._pending: PointCloud2 | None = None   # points held for their pair's person
+        self._flush_timer = None
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._urdf_skeleton = None
         self._cpu = CallbackCpu()
         self.frames = 0
@@ -146,6 +153,9 @@ class SkeletonSolver(Node):
                 return
             self.person = person
             self._solver.skeleton = person.skeleton
+            if self._pending is not None and person.stamp_ns is not None and \
+                    person.stamp_ns >= conversions.stamp_to_ns(self._pending.header.stamp):
+                self._solve_pending()
             if person.calibrated and not _same_skeleton(person.skeleton, self._urdf_skeleton):
                 self._publish_urdf(person.skeleton)
                 self.get_logger().info(
@@ -159,7 +169,36 @@ class SkeletonSolver(Node):
 
     def _on_points(self, msg: PointCloud2) -> None:
         with self._cpu:
-            self._solve(msg)
+            # Points held for their person get it from the next points at the latest: a
+            # pair whose person did not change has none coming.
+            self._solve_pending()
+            if self._waits_for_person(conversions.stamp_to_ns(msg.header.stamp)):
+                self._pending = msg
+                # A steady timer: with use_sim_time and a paused /clock, a ROS one never fires.
+                self._flush_timer = self.create_timer(PERSON_WAIT_S, self._solve_pending,
+                                                      clock=self._steady_clock)
+            else:
+                self._solve(msg)
+
+    def _waits_for_person(self, stamp_ns: int) -> bool:
+        """While the person model calibrates, points wait for their pair's person.
+
+        The triangulator publishes a changed person before that pair's points, but on another
+        topic, which DDS does not order with them: under load the points came first and
+        were solved on the previous person (the graph then differed from the pipeline at
+        the calibration's last frame). Once calibrated the person no longer changes.
+        """
+        person = self.person
+        return (person is not None and not person.calibrated
+                and (person.stamp_ns is None or person.stamp_ns < stamp_ns))
+
+    def _solve_pending(self) -> None:
+        if self._flush_timer is not None:
+            self.destroy_timer(self._flush_timer)
+            self._flush_timer = None
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            self._solve(pending)
 
     def _solve(self, msg: PointCloud2) -> None:
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
