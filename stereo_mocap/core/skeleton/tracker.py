@@ -204,31 +204,36 @@ class SkeletonTracker:
         if self.pose is None:
             return self._start(stamp_s, data, warnings)
         result = self._track(stamp_s, dt, data, warnings)
+        return self._search_if_unexplained(stamp_s, dt, data, result)
+
+    def _search_if_unexplained(self, stamp_s: float, dt: float, data: list[ViewCandidates],
+                               result: ReconstructionResult) -> ReconstructionResult:
+        """Search the pose while tracking when blobs stay free (``search.free_frames``).
+
+        At most once per cooldown (doubled for each search in a row that found nothing
+        better); headings near the tracked one first, every heading after such a search.
+        """
         search = self.config.search
-        if (self.pose is not None and self._rivalry is None
-                and self._free_frames >= search.free_frames
-                and stamp_s - self._last_search
-                >= search.cooldown_s * 2.0 ** min(max(self._searches_lost - 1, 0), 3)):
-            # Blobs no joint explains, frame after frame: labels may have gone wrong
-            # (a limb folded onto the wrong markers, a body turned under the model) where
-            # tracking near the prediction cannot undo them. Headings near the tracked one
-            # first; while blobs stay free after a search that found nothing better, every
-            # heading (the body may have turned under the model in a jump).
-            frames, wide = self._free_frames, self._searches_lost > 0
-            self._start_rivals(stamp_s, dt, data,
-                               np.pi if wide else np.radians(search.tracked_turn_deg),
-                               search.min_gain)
-            if self._rivalry.rivals:
-                headings = ('over every heading' if wide
-                            else f'within {search.tracked_turn_deg:g} deg')
-                result = replace(result, warnings=result.warnings + (
-                    f'{frames} frames with markers the pose does not explain: '
-                    f'{len(self._rivalry.rivals)} other poses ({headings}) followed '
-                    f'beside it',))
-            else:
-                self._rivalry = None
-                self._searches_lost += 1
-        return result
+        if (self.pose is None or self._rivalry is not None
+                or self._free_frames < search.free_frames
+                or stamp_s - self._last_search
+                < search.cooldown_s * 2.0 ** min(max(self._searches_lost - 1, 0), 3)):
+            return result
+        # Blobs no joint explains, frame after frame: labels may have gone wrong (a limb
+        # folded onto the wrong markers, a body turned under the model) where tracking near
+        # the prediction cannot undo them; the body may also have turned in a jump.
+        frames, wide = self._free_frames, self._searches_lost > 0
+        self._start_rivals(stamp_s, dt, data,
+                           np.pi if wide else np.radians(search.tracked_turn_deg),
+                           search.min_gain)
+        if not self._rivalry.rivals:
+            self._rivalry = None
+            self._searches_lost += 1
+            return result
+        headings = 'over every heading' if wide else f'within {search.tracked_turn_deg:g} deg'
+        return replace(result, warnings=result.warnings + (
+            f'{frames} frames with markers the pose does not explain: '
+            f'{len(self._rivalry.rivals)} other poses ({headings}) followed beside it',))
 
     def _start_rivals(self, stamp_s: float, dt: float, data: list[ViewCandidates],
                       max_turn_rad: float, margin_per_frame: float) -> None:
