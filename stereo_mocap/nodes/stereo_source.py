@@ -455,6 +455,7 @@ class StereoSource(Node):
         self._truth_joints_pub = self.create_publisher(JointState, 'ground_truth/joint_states',
                                                        default_qos)
         self._camera_infos = dict(zip(_SIDES, stereo_camera_infos(self._scene.rig), strict=True))
+        self._encoding = 'mono8'
         self._images: dict[str, Image | None] = dict.fromkeys(_SIDES)
         self._truth_solver = JointAngleSolver(self._scene.skeleton)
         self._start_ns: int | None = None
@@ -501,19 +502,9 @@ class StereoSource(Node):
             frame = self._scene.frame(index)
             stamp_ns = self._stamp_ns(number)
             self._check_real_time(number, stamp_ns)
-        stamp = conversions.ns_to_stamp(stamp_ns)
-        for side, pixels in (('left', frame.left_image), ('right', frame.right_image)):
-            frame_id = self._frame_ids[side]
-            # Reusing the previous message's buffer is safe: publish() serialises at once.
-            self._images[side] = conversions.array_to_image(
-                pixels, 'mono8', stamp, frame_id, out=self._images[side])
-            self._image_pubs[side].publish(self._images[side])
-            self._publish_compressed(side, pixels, stamp)
-            self._info_pubs[side].publish(conversions.camera_info_to_msg(
-                self._camera_infos[side], stamp, frame_id))
+        self._publish_pair(stamp_ns, frame.left_image, frame.right_image)
         if self._ground_truth:
-            self._publish_truth(frame.truth, stamp)
-        self.frames_published += 1
+            self._publish_truth(frame.truth, conversions.ns_to_stamp(stamp_ns))
 
     def _check_real_time(self, number: int, stamp_ns: int) -> None:
         """Say so, once, when rendering on the fly falls behind the scene clock."""
@@ -788,7 +779,11 @@ class StereoSource(Node):
         self._replay_thread.start()
 
     def _publish_pair(self, stamp_ns: int, left: np.ndarray, right: np.ndarray) -> None:
-        """Publish one pair: both camera_infos first (as the bag replay), then both images."""
+        """Publish one pair: per side the image, then its camera_info (as the bag replay).
+
+        With camera_info first, a recorder beside the graph kept only the first camera_info
+        of each side (the bag replay's 1 of 20); the nodes hold early frames for it anyway.
+        """
         stamp = conversions.ns_to_stamp(stamp_ns)
         pixels = {'left': left, 'right': right}
         for side in _SIDES:
@@ -801,15 +796,14 @@ class StereoSource(Node):
                     f'({self._size_errors} so far)', throttle_duration_sec=self._throttle_s)
                 return
         for side in _SIDES:
-            self._info_pubs[side].publish(conversions.camera_info_to_msg(
-                self._camera_infos[side], stamp, self._frame_ids[side]))
-        for side in _SIDES:
             # Reusing the previous message's buffer is safe: publish() serialises at once.
             self._images[side] = conversions.array_to_image(
                 pixels[side], self._encoding, stamp, self._frame_ids[side],
                 out=self._images[side])
             self._image_pubs[side].publish(self._images[side])
             self._publish_compressed(side, pixels[side], stamp)
+            self._info_pubs[side].publish(conversions.camera_info_to_msg(
+                self._camera_infos[side], stamp, self._frame_ids[side]))
         self.frames_published += 1
 
     def _run_playback(self) -> None:
