@@ -12,6 +12,11 @@ no label is sent and LK keeps tracking.
 import numpy as np
 
 from stereo_mocap.core.body.skeleton import NUM_JOINTS
+from stereo_mocap.core.skeleton.cameras import CameraViews
+from stereo_mocap.core.skeleton.fit import BodyPose
+from stereo_mocap.core.skeleton.kinematics import BodyKinematics
+from stereo_mocap.core.skeleton.labels import ViewCandidates
+from stereo_mocap.core.skeleton.motion import MotionModel
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints
 
@@ -50,3 +55,32 @@ def view_hints(stamp_s: float, dt_s: float, next_pixels: np.ndarray,
         elif lk_tracked[j] and np.all(np.isfinite(positions[j])):
             states[j] = TrackState.TRACKED   # drop the rejected track: re-find j here
     return MarkerHints(positions, states, stamp_s, velocities)
+
+
+def frame_hints(kinematics: BodyKinematics, views: CameraViews, motion: MotionModel,
+                pose: BodyPose, stamp_s: float, dt_s: float, data: list[ViewCandidates],
+                assigned: np.ndarray, fitted_pixels: np.ndarray
+                ) -> tuple[MarkerHints, MarkerHints]:
+    """Both trackers' hints after a frame's fit (``view_hints`` for each view).
+
+    Args:
+        kinematics: the person's body.
+        views: the cameras.
+        motion: the motion model; its prediction of ``pose`` ``dt_s`` on gives the hints'
+            velocities.
+        pose: the frame's fitted pose.
+        stamp_s: the pair's stamp, seconds.
+        dt_s: the frame interval, seconds.
+        data: each view's candidates.
+        assigned: (2, 16) the candidate assigned each joint per view, -1 for none.
+        fitted_pixels: (2, 16, 2) the fitted joints' ideal pixels.
+    """
+    upcoming = motion.predict(pose, dt_s)
+    positions, _ = kinematics.forward(upcoming.root_position, upcoming.root_rotation,
+                                      upcoming.dofs)
+    next_pixels, _ = views.project(positions)
+    left, right = (view_hints(stamp_s, dt_s, views.raw_pixels(v, next_pixels[v]),
+                              views.raw_pixels(v, fitted_pixels[v]), data[v].raw,
+                              assigned[v], data[v].lk_joint, data[v].lk_tracked)
+                   for v in range(2))
+    return left, right

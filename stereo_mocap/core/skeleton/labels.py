@@ -1,24 +1,31 @@
 """One frame's labels: each view's candidate blobs, and the corrections across both views.
 
-The tracker assigns each view's candidates to the joints (``assignment``) as a (2, 16) array
-``assigned`` (candidate index per view and joint, -1 for none). The functions here read and
-correct it in place, in the order the tracker calls them: the epipolar check of each joint's
-two blobs, re-acquisition of limbs from the free blobs (``reacquire``), and the left/right
-decision (``hypotheses``). Pixels are ideal (undistorted) unless called raw; points are in
-the world frame, metres.
+``FrameLabeller`` assigns each view's candidates to the joints (``assignment``) as a (2, 16)
+array ``assigned`` (candidate index per view and joint, -1 for none), then corrects it in
+place with the functions here, in this order: the epipolar check of each joint's two blobs,
+re-acquisition of limbs from the free blobs (``reacquire``), and the left/right decision
+(``hypotheses``). Pixels are ideal (undistorted) unless called raw; points are in the world
+frame, metres.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
+from stereo_mocap.core.body.capsules import hidden_by_body
 from stereo_mocap.core.body.skeleton import NUM_JOINTS
 from stereo_mocap.core.geometry.stereo import StereoRig
-from stereo_mocap.core.skeleton.assignment import symmetric_epipolar_distance
+from stereo_mocap.core.skeleton.assignment import (
+    AssignmentConfig,
+    assign_view,
+    gate_radii,
+    symmetric_epipolar_distance,
+)
 from stereo_mocap.core.skeleton.cameras import CameraViews
 from stereo_mocap.core.skeleton.hypotheses import PAIRS, LimbSwapMonitor, swap_labels
 from stereo_mocap.core.skeleton.initialise import InitialiseConfig, one_to_one_pairs
 from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
+from stereo_mocap.core.skeleton.visibility import JointVisibility
 from stereo_mocap.core.tracking.observation import ViewObservation
 
 VIEW_NAMES = ('left', 'right')
@@ -143,3 +150,64 @@ def decide_left_right(monitor: LimbSwapMonitor, cameras: CameraViews,
         warnings.append(f'left and right {pair} were labelled the wrong way round: labels '
                         f'swapped')
     return changed
+
+
+class FrameLabeller:
+    """Labels a tracked frame's candidates from the predicted pose, in both views.
+
+    Args:
+        rig: the stereo pair (epipolar pairing of free blobs).
+        cameras: the same cameras in the world frame.
+        assignment, pairing, reacquisition: the tunables of each step.
+        monitor: the left/right evidence, kept across frames.
+        min_depth_m: a joint closer to a camera than this takes no blob in that view, metres.
+    """
+
+    def __init__(self, rig: StereoRig, cameras: CameraViews, assignment: AssignmentConfig,
+                 pairing: InitialiseConfig, reacquisition: ReacquireConfig,
+                 monitor: LimbSwapMonitor, min_depth_m: float):
+        self.rig, self.cameras, self.monitor = rig, cameras, monitor
+        self._configs = (assignment, pairing, reacquisition)
+        self._min_depth_m = min_depth_m
+        self.fundamental = rig.fundamental_matrix    # (3, 3) for ideal pixels of both views
+
+    def label(self, stamp_s: float, data: list[ViewCandidates], positions: np.ndarray,
+              fitted_pixels: np.ndarray, visibility: JointVisibility, radii: np.ndarray,
+              bone_lengths: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, list[int]]:
+        """Assign and correct one frame's labels.
+
+        Args:
+            stamp_s: the pair's stamp, seconds.
+            data: both views' candidates.
+            positions: (16, 3) the predicted joints, metres, world frame.
+            fitted_pixels: (2, 16, 2) the last fit's joints, ideal pixels (gates grow with
+                the predicted image motion from there).
+            visibility: when each joint was last seen; records what the body hides.
+            radii: (16,) the body capsules' radii, metres (predicted self-occlusion).
+            bone_lengths: (16,) the person's segment lengths, metres.
+            warnings: the frame's warnings, appended to.
+
+        Returns:
+            (2, 16) ``assigned``, and the joints whose labels re-acquisition or the
+            left/right decision moved away from the prediction.
+        """
+        assignment, pairing, reacquisition = self._configs
+        pixels, depth = self.cameras.project(positions)
+        assigned = np.full((2, NUM_JOINTS), -1, dtype=np.intp)
+        costs = np.full((2, NUM_JOINTS), np.inf)
+        visibility.start_frame()
+        for v in range(2):
+            motion = np.linalg.norm(pixels[v] - fitted_pixels[v], axis=1)
+            gates = gate_radii(motion, stamp_s - visibility.last_seen[v], assignment)
+            occluded = visibility.hidden_in_view(
+                v, hidden_by_body(self.cameras.centres[v], positions, radii))
+            result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint,
+                                 depth[v] > self._min_depth_m, occluded, assignment)
+            assigned[v], costs[v] = result.candidate, result.cost
+        check_epipolar(self.fundamental, data, assigned, costs,
+                       assignment.epipolar_tolerance_px)
+        changed = reacquire(self.rig, self.cameras, data, assigned, positions, bone_lengths,
+                            pairing, reacquisition)
+        changed += decide_left_right(self.monitor, self.cameras, data, assigned, positions,
+                                     bone_lengths, warnings)
+        return assigned, changed

@@ -99,6 +99,18 @@ class PersonModel:
         """Whether every segment's value is fixed."""
         return bool(np.all(self._fixed))
 
+    def start_from(self, labelled: Skeleton, points: np.ndarray, frames: np.ndarray) -> None:
+        """Calibrate afresh about the skeleton the labelling measured in its frame.
+
+        Args:
+            labelled: the skeleton the labelling scaled to the person; the new prior.
+            points: (16, 3) the labelled frame's joints, metres, world frame (NaN: none).
+            frames: (16, 3, 3) the labelled pose's joint frames in the world.
+        """
+        self.prior = labelled
+        self.reset()
+        self.add_frame(points, np.all(np.isfinite(points), axis=1), frames)
+
     def add_frame(self, points: np.ndarray, measured: np.ndarray, frames: np.ndarray) -> None:
         """Add one frame of measured joints.
 

@@ -192,3 +192,49 @@ def search_pose(kinematics: BodyKinematics, views: CameraViews, candidates: list
         if explained >= config.min_markers:
             found.append(SearchResult(result, explained, yaw))
     return sorted(found, key=lambda h: (-h.explained, h.fit.cost))
+
+
+class SearchSchedule:
+    """When the search runs while tracking: blobs no joint explains, frame after frame.
+
+    Such blobs say the labels may have gone wrong (a limb folded onto the wrong markers, a
+    body turned under the model) where tracking near the prediction cannot undo them. The
+    search runs after ``free_frames`` such frames, at most once per ``cooldown_s``, doubled
+    for each search in a row that found nothing better (up to 8 times: a reflection no joint
+    can take must not cost a search every second); after such a search it tries every
+    heading (``wide``).
+
+    Args:
+        config: the search's tunables.
+    """
+
+    def __init__(self, config: SearchConfig):
+        self._config = config
+        self.free_frames = 0          # consecutive frames with blobs no joint explains
+        self.last_search_s = -np.inf
+        self.fruitless = 0            # searches in a row that found nothing better
+
+    def count(self, free_blobs: int) -> None:
+        """Add a fitted frame that left ``free_blobs`` blobs (both views) to no joint."""
+        self.free_frames = self.free_frames + 1 if free_blobs >= self._config.free_blobs else 0
+        if not self.free_frames:
+            self.fruitless = 0
+
+    def due(self, stamp_s: float) -> bool:
+        """Whether a search should run at this frame."""
+        backoff = 2.0 ** min(max(self.fruitless - 1, 0), 3)
+        return (self.free_frames >= self._config.free_frames
+                and stamp_s - self.last_search_s >= self._config.cooldown_s * backoff)
+
+    @property
+    def wide(self) -> bool:
+        """Whether the next search tries every heading (the last found nothing better)."""
+        return self.fruitless > 0
+
+    def started(self, stamp_s: float) -> None:
+        """A search ran at ``stamp_s``."""
+        self.free_frames, self.last_search_s = 0, stamp_s
+
+    def found_nothing(self) -> None:
+        """The last search found no pose better than the tracked one."""
+        self.fruitless += 1

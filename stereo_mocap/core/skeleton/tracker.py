@@ -31,40 +31,33 @@ from dataclasses import replace
 
 import numpy as np
 
-from stereo_mocap.core.body.capsules import hidden_by_body, segment_radii
+from stereo_mocap.core.body.capsules import segment_radii
 from stereo_mocap.core.body.skeleton import NUM_JOINTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.result import ReconstructionResult
-from stereo_mocap.core.skeleton.assignment import (
-    assign_view,
-    gate_radii,
-    symmetric_epipolar_distance,
-)
 from stereo_mocap.core.skeleton.cameras import CameraViews
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
 from stereo_mocap.core.skeleton.fit import BodyPose, fit_labelled
-from stereo_mocap.core.skeleton.hints import view_hints
+from stereo_mocap.core.skeleton.hints import frame_hints
 from stereo_mocap.core.skeleton.hypotheses import LimbSwapMonitor
 from stereo_mocap.core.skeleton.initialise import initialise, one_to_one_pairs
 from stereo_mocap.core.skeleton.kinematics import DOF_MOVES, PARAM_MOVES_JOINT, BodyKinematics
 from stereo_mocap.core.skeleton.labels import (
+    FrameLabeller,
     ViewCandidates,
-    check_epipolar,
-    decide_left_right,
-    reacquire,
     two_view_markers,
     view_candidates,
 )
 from stereo_mocap.core.skeleton.motion import MotionModel
 from stereo_mocap.core.skeleton.offsets import MarkerOffsets
 from stereo_mocap.core.skeleton.person import PersonModel
+from stereo_mocap.core.skeleton.publish import frame_result, published_positions
 from stereo_mocap.core.skeleton.rivalry import Rival, Rivalry
-from stereo_mocap.core.skeleton.search import explained_markers, search_pose
+from stereo_mocap.core.skeleton.search import SearchSchedule, explained_markers, search_pose
 from stereo_mocap.core.skeleton.seed import TriangulatedSeed
 from stereo_mocap.core.skeleton.visibility import JointVisibility
-from stereo_mocap.core.states import TrackState
-from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
+from stereo_mocap.core.tracking.observation import ViewObservation
 
 
 class SkeletonTracker:
@@ -87,12 +80,13 @@ class SkeletonTracker:
                                    'position in metres')
         self._world = (rotation, position)
         self.views = CameraViews.from_stereo(rig, self._world)
-        # F for ideal pixels of both views (the cameras' own K, distortion removed).
-        self._fundamental = rig.fundamental_matrix
         self.person = PersonModel(Skeleton.from_height(self.config.body_height_m),
                                   self.config.person)
         self.motion = MotionModel(self.config.motion)
-        self._swaps = LimbSwapMonitor(self.config.hypotheses)
+        config = self.config
+        self._labeller = FrameLabeller(rig, self.views, config.assignment, config.initialise,
+                                       config.reacquire, LimbSwapMonitor(config.hypotheses),
+                                       config.fit.min_depth_m)
         self._offsets = MarkerOffsets(self.config.offsets)
         self._visibility = JointVisibility(self.config.predicted_timeout_s,
                                            self.config.unexplained_timeout_s)
@@ -103,7 +97,7 @@ class SkeletonTracker:
         """Forget the person, the pose and the labels."""
         self.person.reset()
         self.motion.reset()
-        self._swaps.reset()
+        self._labeller.monitor.reset()
         self._offsets.reset()
         self._visibility.reset()
         self._kinematics = BodyKinematics(self.person.skeleton)
@@ -114,9 +108,7 @@ class SkeletonTracker:
         self._weak_frames = 0
         self._explained = 0           # marker-views the last fit explained (``search``)
         self._rivalry: Rivalry | None = None    # poses the last search found, followed
-        self._free_frames = 0         # consecutive frames with blobs no joint explains
-        self._last_search = -np.inf   # stamp of the last search
-        self._searches_lost = 0       # searches while tracking, in a row, that found no better
+        self._schedule = SearchSchedule(self.config.search)
 
     @property
     def initialised(self) -> bool:
@@ -171,9 +163,8 @@ class SkeletonTracker:
         rivalry, self._rivalry = self._rivalry, None
         winner = rivalry.winner()
         if winner is None:
-            self._searches_lost += 1
+            self._schedule.found_nothing()
             return result
-        self._searches_lost = 0
         self.__dict__.update(winner.tracker.__dict__)   # its whole state: pose, motion, labels
         return replace(winner.result,
                        warnings=winner.result.warnings + (rivalry.verdict(winner),))
@@ -208,27 +199,20 @@ class SkeletonTracker:
 
     def _search_if_unexplained(self, stamp_s: float, dt: float, data: list[ViewCandidates],
                                result: ReconstructionResult) -> ReconstructionResult:
-        """Search the pose while tracking when blobs stay free (``search.free_frames``).
+        """Search the pose while tracking when blobs stay free (``search.SearchSchedule``).
 
-        At most once per cooldown (doubled for each search in a row that found nothing
-        better); headings near the tracked one first, every heading after such a search.
+        Headings near the tracked one first, every heading after a search that found nothing.
         """
         search = self.config.search
-        if (self.pose is None or self._rivalry is not None
-                or self._free_frames < search.free_frames
-                or stamp_s - self._last_search
-                < search.cooldown_s * 2.0 ** min(max(self._searches_lost - 1, 0), 3)):
+        if self.pose is None or self._rivalry is not None or not self._schedule.due(stamp_s):
             return result
-        # Blobs no joint explains, frame after frame: labels may have gone wrong (a limb
-        # folded onto the wrong markers, a body turned under the model) where tracking near
-        # the prediction cannot undo them; the body may also have turned in a jump.
-        frames, wide = self._free_frames, self._searches_lost > 0
+        frames, wide = self._schedule.free_frames, self._schedule.wide
         self._start_rivals(stamp_s, dt, data,
                            np.pi if wide else np.radians(search.tracked_turn_deg),
                            search.min_gain)
         if not self._rivalry.rivals:
             self._rivalry = None
-            self._searches_lost += 1
+            self._schedule.found_nothing()
             return result
         headings = 'over every heading' if wide else f'within {search.tracked_turn_deg:g} deg'
         return replace(result, warnings=result.warnings + (
@@ -244,7 +228,8 @@ class SkeletonTracker:
         found = search_pose(self._kinematics, self.views, [d.ideal for d in data],
                             [d.lk_joint for d in data], markers, self.pose, self.motion.limits,
                             self.config.fit, self.config.assignment, config, max_turn_rad)
-        self._free_frames, self._last_search, self._rivalry = 0, stamp_s, None
+        self._schedule.started(stamp_s)
+        self._rivalry = None
         rivals = []
         for hypothesis in found[:config.rivals]:
             twin = copy.copy(self)
@@ -264,12 +249,9 @@ class SkeletonTracker:
             return ReconstructionResult.lost(stamp_s, tuple(warnings))
         if not self.person.calibrated and start.skeleton is not None:
             # The labelled frame is the calibration's first sample.
-            self.person.prior = start.skeleton
-            self.person.reset()
             _, frames = BodyKinematics(start.skeleton).forward(
                 start.pose.root_position, start.pose.root_rotation, start.pose.dofs)
-            labelled = np.all(np.isfinite(start.points), axis=1)
-            self.person.add_frame(start.points, labelled, frames)
+            self.person.start_from(start.skeleton, start.points, frames)
         self._refresh_kinematics()
         assigned = np.stack([start.left_index, start.right_index])
         sigma = self.motion.prior_sigma(1.0 / 30.0) * config.start_prior_factor
@@ -281,33 +263,14 @@ class SkeletonTracker:
 
     def _track(self, stamp_s: float, dt: float, data: list[ViewCandidates],
                warnings: list[str]) -> ReconstructionResult:
-        config = self.config
         self._refresh_kinematics()
         predicted = self.motion.predict(self.pose, dt)
         positions, _ = self._kinematics.forward(predicted.root_position,
                                                 predicted.root_rotation, predicted.dofs)
-        pixels, depth = self.views.project(positions)
-        assigned = np.full((2, NUM_JOINTS), -1, dtype=np.intp)
-        costs = np.full((2, NUM_JOINTS), np.inf)
-        self._visibility.start_frame()
-        for v in range(2):
-            motion = np.linalg.norm(pixels[v] - self._fitted_pixels[v], axis=1)
-            unseen_s = stamp_s - self._visibility.last_seen[v]
-            gates = gate_radii(motion, unseen_s, config.assignment)
-            usable = depth[v] > config.fit.min_depth_m
-            occluded = self._visibility.hidden_in_view(
-                v, hidden_by_body(self.views.centres[v], positions, self._radii))
-            result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint, usable,
-                                 occluded, config.assignment)
-            assigned[v], costs[v] = result.candidate, result.cost
-        check_epipolar(self._fundamental, data, assigned, costs,
-                       config.assignment.epipolar_tolerance_px)
+        assigned, changed = self._labeller.label(
+            stamp_s, data, positions, self._fitted_pixels, self._visibility, self._radii,
+            self.skeleton.bone_lengths, warnings)
         sigma = self.motion.prior_sigma(dt)
-        lengths = self.skeleton.bone_lengths
-        changed = reacquire(self.rig, self.views, data, assigned, positions, lengths,
-                            config.initialise, config.reacquire)
-        changed += decide_left_right(self._swaps, self.views, data, assigned, positions,
-                                     lengths, warnings)
         if changed:
             # A re-acquired limb may be far from its prediction: the angles that move it
             # (DOF_MOVES) get a wide prior, so its markers can move it.
@@ -331,10 +294,8 @@ class SkeletonTracker:
                                      seed, config.seed_below_px)
         assigned = np.where(outliers, -1, assigned)
         self._explained = explained_markers(fit, config.search)
-        free = sum(len(data[v].ideal) - np.count_nonzero(assigned[v] >= 0) for v in range(2))
-        self._free_frames = self._free_frames + 1 if free >= config.search.free_blobs else 0
-        if not self._free_frames:
-            self._searches_lost = 0
+        self._schedule.count(sum(len(data[v].ideal) - np.count_nonzero(assigned[v] >= 0)
+                                 for v in range(2)))
         seen = assigned >= 0
         any_view = np.any(seen, axis=0)
         states = self._visibility.states(stamp_s, seen, self.person.measured)
@@ -348,9 +309,8 @@ class SkeletonTracker:
         both, markers = two_view_markers(self.views, data, assigned)
         measured = np.full((NUM_JOINTS, 3), np.nan)
         measured[both] = markers
-        is_measured = np.all(np.isfinite(measured), axis=1)
-        if not self.person.calibrated and np.count_nonzero(is_measured) >= 4:
-            self.person.add_frame(measured, is_measured, fit.frames)
+        if not self.person.calibrated and both.size >= 4:
+            self.person.add_frame(measured, np.all(np.isfinite(measured), axis=1), fit.frames)
         self._refresh_kinematics()      # ``skeleton`` is the person's from this frame on
         self.pose = fit.pose
         self._fitted_pixels = fit.pixels
@@ -361,66 +321,20 @@ class SkeletonTracker:
         if lost:
             warnings.append(f'only {count} joints had a marker for {self._weak_frames} '
                             f'frames: tracking lost, re-initialising from the blobs')
-        hints = self._hints(stamp_s, dt, data, assigned, fit.pixels)
-        positions = self._published_positions(fit, measured, is_measured, data, assigned)
-        result = self._result(stamp_s, positions, states, fit.residuals_px, data, assigned,
-                              both, hints, warnings)
+        hints = frame_hints(self._kinematics, self.views, self.motion, self.pose, stamp_s, dt,
+                            data, assigned, fit.pixels)
+        positions = published_positions(self._offsets, self.views, fit, measured, data,
+                                        assigned)
+        result = frame_result(stamp_s, self.to_left, self._labeller.fundamental, positions,
+                              states, fit.residuals_px, data, assigned, both, hints, warnings)
         if lost:
             self.pose = None
             self.motion.reset()
             self._weak_frames = 0
         return result
 
-    def _published_positions(self, fit, measured, is_measured, data, assigned) -> np.ndarray:
-        """(16, 3) the published joints: the markers where measured, the model elsewhere.
-
-        A joint with a marker in both views is its triangulated marker: two views fix its
-        depth to a few millimetres, while the body fit's depth is only as good as the model
-        matches this person (a spine that bends where the model has two rigid bodies shifts
-        the fit in depth at little pixel cost). Any other joint is the model's, moved by the
-        offset its marker had from the model when last measured (``offsets``); one seen in
-        one view is then moved onto that view's ray (exact in the image, depth from the
-        chain).
-        """
-        out = self._offsets.place(np.asarray(fit.positions), fit.frames, measured, is_measured)
-        for v in range(2):
-            one = np.flatnonzero((assigned[v] >= 0) & (assigned[1 - v] < 0))
-            if one.size:
-                out[one] = self.views.onto_rays(v, data[v].ideal[assigned[v, one]], out[one])
-        return out
-
     def _refresh_kinematics(self) -> None:
         if self._kinematics_version != self.person.version:
             self._kinematics = BodyKinematics(self.person.skeleton)
             self._radii = segment_radii(self.person.skeleton)
             self._kinematics_version = self.person.version
-
-    def _hints(self, stamp_s, dt, data, assigned, fitted_pixels
-               ) -> tuple[MarkerHints, MarkerHints]:
-        upcoming = self.motion.predict(self.pose, dt)
-        positions, _ = self._kinematics.forward(upcoming.root_position,
-                                                upcoming.root_rotation, upcoming.dofs)
-        next_pixels, _ = self.views.project(positions)
-        left, right = (view_hints(stamp_s, dt, self.views.raw_pixels(v, next_pixels[v]),
-                                  self.views.raw_pixels(v, fitted_pixels[v]), data[v].raw,
-                                  assigned[v], data[v].lk_joint, data[v].lk_tracked)
-                       for v in range(2))
-        return left, right
-
-    def _result(self, stamp_s, positions, states, residuals, data, assigned, both, hints,
-                warnings) -> ReconstructionResult:
-        points_world = np.where((states == TrackState.LOST)[:, None], np.nan, positions)
-        used = np.isfinite(residuals)
-        with np.errstate(invalid='ignore'):
-            reprojection = (np.where(used, residuals, 0.0).sum(axis=0)
-                            / np.where(used.any(axis=0), used.sum(axis=0), np.nan))
-        epipolar = np.full(NUM_JOINTS, np.nan)
-        if both.size:
-            epipolar[both] = symmetric_epipolar_distance(
-                self._fundamental, data[0].ideal[assigned[0, both]],
-                data[1].ideal[assigned[1, both]])
-        return ReconstructionResult(
-            stamp_s=stamp_s, points_left=self.to_left(points_world), points_world=points_world,
-            states=states, reprojection_error_px=reprojection, epipolar_residual_px=epipolar,
-            hints_left=hints[0], hints_right=hints[1], initialised=self.pose is not None,
-            warnings=tuple(warnings))
