@@ -86,7 +86,16 @@ def check_model(model) -> str:
 Reconstructor = SkeletonTracker | StereoReconstructor
 
 
-def make_reconstructor(rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
+def check_world(world_from_left, model: str) -> None:
+    """A StereoMocapError when the model needs a world pose and none is given."""
+    if world_from_left is None and model != 'skeleton':
+        raise StereoMocapError(
+            f'model {model} needs the world pose of the cameras (world_from_left_rotation and '
+            f'world_from_left_translation, e.g. the params file calibrate --world writes); '
+            f'only model skeleton derives it from the person')
+
+
+def make_reconstructor(rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray] | None,
                        model: str, skeleton: SkeletonTrackerConfig | None = None,
                        reconstruction: ReconstructionConfig | None = None) -> Reconstructor:
     """The per-frame stereo core object of a model (the pipeline's and the triangulator's).
@@ -94,11 +103,16 @@ def make_reconstructor(rig: StereoRig, world_from_left: tuple[np.ndarray, np.nda
     Args:
         rig: the calibrated stereo pair.
         world_from_left: (3, 3) rotation and (3,) position (m) of the left optical frame in
-            the world frame (z up).
+            the world frame (z up); None: the skeleton tracker derives it from the person
+            (``core.skeleton.world``).
         model: one of ``MODELS``.
         skeleton: the skeleton tracker's configuration (model 'skeleton').
         reconstruction: the points reconstruction's configuration (model 'points').
+
+    Raises:
+        StereoMocapError: an unknown model, or no world pose for the points model.
     """
+    check_world(world_from_left, model)
     if check_model(model) == 'skeleton':
         return SkeletonTracker(rig, world_from_left, skeleton or SkeletonTrackerConfig())
     return StereoReconstructor(rig, world_from_left, reconstruction or ReconstructionConfig())
@@ -148,7 +162,8 @@ class StereoPipeline:
     Args:
         rig: the calibrated stereo pair.
         world_from_left: (3, 3) rotation and (3,) position (m) of the left optical frame in
-            the world frame (z up).
+            the world frame (z up); None: derived from the person (skeleton model only), as
+            the triangulator does without ``world_from_left_*``.
         config: tunables.
         skeleton: the solver's skeleton before this person's bone lengths are measured
             (points model; default: proportions for the reconstruction's ``body_height_m``).
@@ -156,7 +171,7 @@ class StereoPipeline:
             pair on.
     """
 
-    def __init__(self, rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
+    def __init__(self, rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray] | None,
                  config: PipelineConfig | None = None, skeleton: Skeleton | None = None):
         self.config = config or PipelineConfig()
         self.rig = rig

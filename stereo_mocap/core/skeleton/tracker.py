@@ -22,6 +22,12 @@ Tracking starts (and restarts after it was lost) by labelling the blobs in the s
 afresh (``search``) and the best hypotheses are followed as rival trackers (``rivalry``).
 The tunables are ``config.SkeletonTrackerConfig``.
 
+Without a given world pose the tracker derives one from the person (``world``): the blobs'
+body axis stands in for the vertical to label the first frame, the labelled person gives
+the world (up: ankles -> head, origin: the floor under the pelvis, x: the facing
+direction), and the median over the start-pose calibration fixes it; each change moves the
+tracked pose with the frame (``world_version`` counts them).
+
 Frames: observations are raw pixels; the fit works in ideal (undistorted) pixels and the world
 frame (z up); results are given in the world and the left optical frame.
 """
@@ -35,6 +41,7 @@ from stereo_mocap.core.body.capsules import segment_radii
 from stereo_mocap.core.body.skeleton import NUM_JOINTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.stereo import StereoRig
+from stereo_mocap.core.geometry.triangulation import triangulate
 from stereo_mocap.core.result import ReconstructionResult
 from stereo_mocap.core.skeleton.cameras import CameraViews
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
@@ -42,7 +49,13 @@ from stereo_mocap.core.skeleton.fit import BodyPose, fit_labelled
 from stereo_mocap.core.skeleton.hints import frame_hints
 from stereo_mocap.core.skeleton.hypotheses import LimbSwapMonitor
 from stereo_mocap.core.skeleton.initialise import initialise, one_to_one_pairs
-from stereo_mocap.core.skeleton.kinematics import DOF_MOVES, PARAM_MOVES_JOINT, BodyKinematics
+from stereo_mocap.core.skeleton.kinematics import (
+    DOF_MOVES,
+    PARAM_MOVES_JOINT,
+    ROOT_POS,
+    ROOT_ROT,
+    BodyKinematics,
+)
 from stereo_mocap.core.skeleton.labels import (
     FrameLabeller,
     ViewCandidates,
@@ -57,6 +70,7 @@ from stereo_mocap.core.skeleton.rivalry import Rival, Rivalry
 from stereo_mocap.core.skeleton.search import SearchSchedule, explained_markers, search_pose
 from stereo_mocap.core.skeleton.seed import TriangulatedSeed
 from stereo_mocap.core.skeleton.visibility import JointVisibility
+from stereo_mocap.core.skeleton.world import WorldFromPerson, body_axis_world
 from stereo_mocap.core.tracking.observation import ViewObservation
 
 
@@ -66,20 +80,25 @@ class SkeletonTracker:
     Args:
         rig: the calibrated stereo pair.
         world_from_left: (3, 3) rotation and (3,) position (m) of the left optical frame in
-            the world frame (z up).
+            the world frame (z up); None: derived from the person (``world``).
         config: tunables.
     """
 
-    def __init__(self, rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray],
+    def __init__(self, rig: StereoRig, world_from_left: tuple[np.ndarray, np.ndarray] | None,
                  config: SkeletonTrackerConfig | None = None):
         self.rig = rig
         self.config = config or SkeletonTrackerConfig()
-        rotation, position = (np.asarray(a, dtype=np.float64) for a in world_from_left)
+        #: The world derived from the person; None when the world pose was given.
+        self.derived_world = None if world_from_left is not None else WorldFromPerson()
+        given = world_from_left if world_from_left is not None else self.derived_world.pose
+        rotation, position = (np.asarray(a, dtype=np.float64) for a in given)
         if rotation.shape != (3, 3) or position.shape != (3,):
             raise StereoMocapError('world_from_left must be a (3, 3) rotation and a (3,) '
                                    'position in metres')
         self._world = (rotation, position)
         self.views = CameraViews.from_stereo(rig, self._world)
+        #: Increments whenever the world frame changes (a derived world: found, settled).
+        self.world_version = 0
         self.person = PersonModel(Skeleton.from_height(self.config.body_height_m),
                                   self.config.person)
         self.motion = MotionModel(self.config.motion)
@@ -94,7 +113,9 @@ class SkeletonTracker:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the person, the pose and the labels."""
+        """Forget the person, the pose and the labels (a derived world, once settled, stays)."""
+        if self.derived_world is not None:
+            self.derived_world.restart()
         self.person.reset()
         self.motion.reset()
         self._labeller.monitor.reset()
@@ -125,10 +146,44 @@ class SkeletonTracker:
         """The person's skeleton as fitted now (the prior until calibrated)."""
         return self._kinematics.skeleton
 
+    @property
+    def world_from_left(self) -> tuple[np.ndarray, np.ndarray]:
+        """(3, 3) rotation and (3,) position (m) of the left optical frame in the world now."""
+        return self._world
+
     def to_left(self, points_world: np.ndarray) -> np.ndarray:
         """(N, 3) world frame -> left optical frame, metres."""
         rotation, position = self._world
         return (np.asarray(points_world) - position) @ rotation
+
+    def to_world(self, points_left: np.ndarray) -> np.ndarray:
+        """(N, 3) left optical frame -> world frame, metres."""
+        rotation, position = self._world
+        return np.asarray(points_left) @ rotation.T + position
+
+    def _move_world(self, world_from_left: tuple[np.ndarray, np.ndarray]) -> None:
+        """Work in another world frame from now on; the tracked pose and velocity move along.
+
+        Everything else the tracker holds is frame-free: pixels, the person's offsets and
+        lengths (in the segments' own frames), the markers' offsets (in the joints' frames),
+        the angles. Rivals of a running search are dropped (they hold the old frame).
+        """
+        old_rotation, old_position = self._world
+        rotation, position = (np.asarray(a, dtype=np.float64) for a in world_from_left)
+        turn = rotation @ old_rotation.T            # new world from old world
+        shift = position - turn @ old_position
+        self._world = (rotation, position)
+        self.views = CameraViews.from_stereo(self.rig, self._world)
+        self._labeller.cameras = self.views
+        if self.pose is not None:
+            self.pose = BodyPose(turn @ self.pose.root_position + shift,
+                                 turn @ self.pose.root_rotation, self.pose.dofs)
+        velocity = self.motion.velocity.copy()
+        velocity[ROOT_POS] = turn @ velocity[ROOT_POS]
+        velocity[ROOT_ROT] = turn @ velocity[ROOT_ROT]   # rotation rates about world axes
+        self.motion.velocity = velocity
+        self._rivalry = None
+        self.world_version += 1
 
     # -- the frame update ---------------------------------------------------------------------
 
@@ -150,6 +205,17 @@ class SkeletonTracker:
         Returns:
             The frame's joints, states, diagnostics and the hints for the next frame.
         """
+        result = self._update_followed(float(stamp_s), left, right)
+        derived = self.derived_world
+        if derived is not None and not derived.settled and self.person.calibrated:
+            # The start-pose calibration is done: fix the world from its frames.
+            derived.settle(self.person.skeleton)
+            self._move_world(derived.pose)
+            result = replace(result, points_world=self.to_world(result.points_left))
+        return result
+
+    def _update_followed(self, stamp_s: float, left: ViewObservation,
+                         right: ViewObservation) -> ReconstructionResult:
         rivalry = self._rivalry
         result = self._update_one(float(stamp_s), left, right)
         if rivalry is not None and self._rivalry is rivalry:
@@ -242,8 +308,7 @@ class SkeletonTracker:
     def _start(self, stamp_s: float, data: list[ViewCandidates],
                warnings: list[str]) -> ReconstructionResult:
         config = self.config
-        start = initialise(self.rig, self._world, data[0].raw, data[1].raw,
-                           self.person.skeleton, not self.person.calibrated, config.initialise)
+        start = self._initialise(data)
         if not start.ok:
             warnings.append('cannot initialise: ' + '; '.join(start.problems))
             return ReconstructionResult.lost(stamp_s, tuple(warnings))
@@ -252,6 +317,7 @@ class SkeletonTracker:
             _, frames = BodyKinematics(start.skeleton).forward(
                 start.pose.root_position, start.pose.root_rotation, start.pose.dofs)
             self.person.start_from(start.skeleton, start.points, frames)
+            self._add_world_sample(start.points)
         self._refresh_kinematics()
         assigned = np.stack([start.left_index, start.right_index])
         sigma = self.motion.prior_sigma(1.0 / 30.0) * config.start_prior_factor
@@ -260,6 +326,39 @@ class SkeletonTracker:
                                        start.pose, sigma, warnings, first=True)
         self._weak_frames = 0
         return result
+
+    def _initialise(self, data: list[ViewCandidates]):
+        """Label the blobs in the start pose (``initialise``) in the world frame.
+
+        Before a derived world is known the person is found in the rig's frame first: the
+        labelling runs in the frame of the blobs' body axis (``world.body_axis_world``), the
+        labelled person gives the world, and the labelling runs again in it.
+        """
+        def label():
+            return initialise(self.rig, self._world, data[0].raw, data[1].raw,
+                              self.person.skeleton, not self.person.calibrated,
+                              self.config.initialise)
+
+        derived = self.derived_world
+        if derived is None or derived.known:
+            return label()
+        pairs = one_to_one_pairs(self.rig, data[0].raw, data[1].raw, self.config.initialise)
+        if len(pairs) < self.config.initialise.min_pairs:
+            return label()      # too few markers: it says so
+        candidates = triangulate(self.rig, data[0].raw[pairs[:, 0]], data[1].raw[pairs[:, 1]])
+        self._move_world(body_axis_world(candidates.points[candidates.valid]))
+        start = label()
+        if not start.ok:
+            return start
+        derived.first(self.to_left(start.points), start.skeleton or self.person.skeleton,
+                      self._world)
+        self._move_world(derived.pose)
+        return label()
+
+    def _add_world_sample(self, points_world: np.ndarray) -> None:
+        """One calibration frame's two-view joints (16, 3, world) for a derived world."""
+        if self.derived_world is not None and not self.derived_world.settled:
+            self.derived_world.add(self.to_left(points_world))
 
     def _track(self, stamp_s: float, dt: float, data: list[ViewCandidates],
                warnings: list[str]) -> ReconstructionResult:
@@ -311,6 +410,7 @@ class SkeletonTracker:
         measured[both] = markers
         if not self.person.calibrated and both.size >= 4:
             self.person.add_frame(measured, np.all(np.isfinite(measured), axis=1), fit.frames)
+            self._add_world_sample(measured)
         self._refresh_kinematics()      # ``skeleton`` is the person's from this frame on
         self.pose = fit.pose
         self._fitted_pixels = fit.pixels
