@@ -149,10 +149,11 @@
     camera_timeout_s: 0.5        # one camera silent this long: go on with the other view alone
     reset_jump_s: 1.0            # this far back (s): new sequence; less far, or equal: dropped
     world_frame: world
-    # Pose of the left optical frame in the world (z up): the synthetic rig,
-    # rig_pose_in_world(3.0, 1.1, 0.3). Rotation row-major; translation in metres.
-    world_from_left_rotation: [0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0]
-    world_from_left_translation: [3.0, -0.15, 1.1]
+    # Pose of the left optical frame in the world (z up), world_from_left_rotation (9,
+    # row-major) and world_from_left_translation (3, m): not set here. Give a rig's with the
+    # params file `make calibrate ARGS="--world ..."` writes (--params-file world.yaml); the
+    # synthetic scene's graph passes config/calibration/synthetic_world.yaml. Unset, model
+    # skeleton derives the world from the person's start pose (logged); model points refuses.
     # -- model skeleton: every SkeletonTrackerConfig field is a parameter skeleton.<field>, and
     # every field of its parts skeleton.<part>.<field> (meanings: core/skeleton/*.py
     # docstrings, or the node's parameter descriptions). None is set here, so the graph runs

@@ -12,20 +12,27 @@ node list can be built and checked where they are not installed.
 
 import os
 
-from stereo_mocap.ros.graph import stereo_graph
+from stereo_mocap.ros.graph import REPO_ROOT, stereo_graph
 
 
 def node_arguments(params_file: str) -> list[dict]:
-    """Keyword arguments of one ``launch_ros.actions.Node`` per node of the graph."""
+    """Keyword arguments of one ``launch_ros.actions.Node`` per node of the graph.
+
+    A node's extra params files (the synthetic rig's world pose) are taken from the same
+    installed ``config/`` folder as ``params_file``.
+    """
+    config = os.path.dirname(params_file)
     nodes = []
     for spec in stereo_graph():
+        files = [os.path.join(config, *extra.relative_to(REPO_ROOT / 'config').parts)
+                 for extra in spec.params_files]
         nodes.append({
             'package': 'stereo_mocap',
             'executable': spec.executable,
             'name': spec.executable,
             'namespace': spec.namespace or '',
-            'parameters': [params_file, dict(spec.parameters)] if spec.parameters
-            else [params_file],
+            'parameters': [params_file, *files] + ([dict(spec.parameters)]
+                                                   if spec.parameters else []),
             'output': 'screen',
         })
     return nodes

@@ -5,6 +5,13 @@ subset of views, fits both cameras and their pose, and writes ``left.yaml`` / ``
 (camera_info, camera_calibration format, the right P with ``Tx = -fx' * B``), ``report.md``,
 ``coverage.png`` and ``per_view_error.png`` into the output folder. Bad input ends with a
 message naming the problem and exit status 2.
+
+With ``--world`` it finds the rig's pose in the world instead, from image pairs of one board
+lying flat on the floor in view of both cameras (``core.calibration.world``) and the rig's
+calibration (``--calibration``: the folder with left.yaml / right.yaml), and writes
+``world.yaml``: the triangulator's ``world_from_left_*`` parameters (z up, the origin on the
+floor at the centre of the board's corner grid, x along the board's rows), to pass as
+``--params-file``.
 """
 
 import argparse
@@ -23,7 +30,14 @@ from stereo_mocap.core.calibration.stereo_calibration import (
     detect_views,
 )
 from stereo_mocap.core.calibration.views import ViewSelectionConfig
-from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.calibration.world import world_from_floor_board
+from stereo_mocap.core.errors import CalibrationError, StereoMocapError
+from stereo_mocap.core.geometry.camera_info_yaml import read_stereo_calibration
+from stereo_mocap.core.geometry.world_pose_yaml import write_world_pose
+from stereo_mocap.core.skeleton.world import describe_world
+
+#: The world pose file ``--world`` writes into the output folder.
+WORLD_FILE = 'world.yaml'
 
 _BAR_WIDTH = 30
 
@@ -85,11 +99,19 @@ def _parse_args(argv):
     fit.add_argument('--radial', type=int, choices=(2, 3), default=2,
                      help='plumb_bob radial terms: 2 (k1, k2) or 3 (k1, k2, k3)')
     fit.add_argument('--no-tangential', action='store_true', help='fix p1 = p2 = 0')
+    world = parser.add_argument_group('world pose (--world)')
+    world.add_argument('--world', action='store_true',
+                       help='find the rig\'s pose in the world from a board lying on the '
+                            'floor (instead of calibrating the cameras); writes world.yaml')
+    world.add_argument('--calibration', type=Path, default=None,
+                       help='--world: the folder with the rig\'s <left-name>.yaml and '
+                            '<right-name>.yaml (what calibrate wrote)')
     out = parser.add_argument_group('output')
     out.add_argument('--left-name', default='left', help='left camera_name (default left)')
     out.add_argument('--right-name', default='right', help='right camera_name (default right)')
     out.add_argument('--out', type=Path, default=None,
-                     help='output folder (default runs/<date>-<time>-calibration/)')
+                     help='output folder (default runs/<date>-<time>-calibration/; '
+                          '--world: the --calibration folder)')
     args = parser.parse_args(argv)
     folders = args.left is not None or args.right is not None
     videos = args.left_video is not None or args.right_video is not None
@@ -99,6 +121,9 @@ def _parse_args(argv):
                      '--right-video')
     if args.board == CHARUCO and args.marker <= 0:
         parser.error('--board charuco needs --marker (the marker side, metres)')
+    if args.world and args.calibration is None:
+        parser.error('--world needs --calibration: the folder with the rig\'s left.yaml and '
+                     'right.yaml (make calibrate writes them)')
     return args
 
 
@@ -106,6 +131,8 @@ def main(argv=None) -> int:
     """Entry point: 0 on success, 2 on bad input (the message names the problem)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = _parse_args(argv)
+    if args.world:
+        return _world(args, argv)
     try:
         board = Board(args.board, args.cols, args.rows, args.square, args.marker,
                       args.dictionary)
@@ -115,10 +142,7 @@ def main(argv=None) -> int:
             right_name=args.right_name,
             selection=ViewSelectionConfig(max_views=args.max_views,
                                           holdout_share=args.holdout))
-        if args.left is not None:
-            pairs = FolderPairs.open(args.left, args.right)
-        else:
-            pairs = VideoPairs.open(args.left_video, args.right_video, args.step)
+        pairs = _pairs(args)
         progress = TextProgress('detecting the board')
         started = time.perf_counter()
         try:
@@ -139,6 +163,56 @@ def main(argv=None) -> int:
         print(f'{name}: {value}')
     print(f'Calibrated in {time.perf_counter() - started:.1f} s; written to {out.resolve()}/: '
           f'{left_yaml.name}, {right_yaml.name}, ' + ', '.join(p.name for p in written))
+    return 0
+
+
+def _pairs(args):
+    """The input's image pairs: two folders / globs, or two videos."""
+    if args.left is not None:
+        return FolderPairs.open(args.left, args.right)
+    return VideoPairs.open(args.left_video, args.right_video, args.step)
+
+
+def _world(args, argv) -> int:
+    """``--world``: the rig's pose from a floor board, written as ``world.yaml``."""
+    try:
+        board = Board(args.board, args.cols, args.rows, args.square, args.marker,
+                      args.dictionary)
+        folder = args.calibration
+        left_yaml = folder / f'{args.left_name}.yaml'
+        right_yaml = folder / f'{args.right_name}.yaml'
+        for path in (left_yaml, right_yaml):
+            if not path.is_file():
+                raise CalibrationError(
+                    f'--calibration {folder}: no {path.name} there (calibrate the rig first: '
+                    f'make calibrate writes {args.left_name}.yaml and {args.right_name}.yaml)')
+        rig = read_stereo_calibration(left_yaml, right_yaml)
+        pairs = _pairs(args)
+        progress = TextProgress('finding the floor board')
+        try:
+            found = world_from_floor_board(pairs, board, rig, progress, len(pairs))
+        finally:
+            progress.finish()
+        out = args.out or folder
+        out.mkdir(parents=True, exist_ok=True)
+        command = 'python -m stereo_mocap.cli.calibrate ' + shlex.join(argv)
+        path = write_world_pose(out / WORLD_FILE, found.world_from_left, (
+            f'The rig\'s pose in the world (z up; origin on the floor at the centre of the '
+            f'board\'s corner grid; x along its rows),\n'
+            f'from {found.used_pairs} of {found.pairs} pairs of a {board.describe()} on the '
+            f'floor, {found.corners} corners,\n'
+            f'reprojection RMS {found.reprojection_rms_px:.3f} px; '
+            f'{describe_world(found.world_from_left)}.\n'
+            f'Written on {datetime.now():%Y-%m-%d %H:%M} by: {command}\n'
+            f'Use: --ros-args --params-file {WORLD_FILE} (the triangulator).'))
+    except (StereoMocapError, OSError) as error:
+        print(f'calibrate --world: {error}', file=sys.stderr)
+        return 2
+    print(f'board found in both cameras in {found.used_pairs} of {found.pairs} pairs, '
+          f'{found.corners} corners, reprojection RMS {found.reprojection_rms_px:.3f} px, '
+          f'corners {1000 * found.residual_rms_m:.1f} mm RMS off the board plane fit')
+    print(f'{describe_world(found.world_from_left)}')
+    print(f'Written to {path.resolve()}: pass it to the triangulator with --params-file')
     return 0
 
 

@@ -53,8 +53,12 @@ dataclasses):
   equal, is late or a duplicate: dropped and counted (``sync.StampOrder``).
 - ``world_frame`` (default 'world'): frame_id of ``skeleton/points``.
 - ``world_from_left_rotation`` (9 doubles, row-major) and ``world_from_left_translation``
-  (3 doubles, m): the left optical frame's pose in the world frame; default the synthetic
-  scene's rig pose ``rig_pose_in_world(3.0, 1.1, 0.3)``.
+  (3 doubles, m): the left optical frame's pose in the world frame (z up), both or neither;
+  ``calibrate --world`` writes them as a params file from a board on the floor, and the
+  synthetic scene's graph passes its rig's (``config/calibration/synthetic_world.yaml``).
+  Unset (the default), model 'skeleton' derives the world from the person's start pose
+  (``core.skeleton.world``: up from the ankles to the head, origin on the floor under the
+  pelvis, x the facing direction) and logs each step; model 'points' refuses to start.
 - model 'skeleton': every ``SkeletonTrackerConfig`` field as ``skeleton.<field>``, its
   parts' fields as ``skeleton.<part>.<field>`` (``skeleton.body_height_m``,
   ``skeleton.fit.iterations``, ``skeleton.person.frames``, ...; see ``core.skeleton``),
@@ -72,17 +76,26 @@ import dataclasses
 import sys
 
 import numpy as np
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_msgs.msg import String
 
 from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.pipeline import MODELS, check_model, make_reconstructor, person_of
+from stereo_mocap.core.pipeline import (
+    MODELS,
+    check_model,
+    check_world,
+    make_reconstructor,
+    person_of,
+)
 from stereo_mocap.core.reconstruction import PREDICTOR_CHOICES, ReconstructionConfig
-from stereo_mocap.core.scene.synthetic import rig_pose_in_world
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
+from stereo_mocap.core.skeleton.tracker import SkeletonTracker
+from stereo_mocap.core.skeleton.world import describe_world
 from stereo_mocap.core.sync import RESET_JUMP_S, SIDES, PersonWatch, StampPair, StampPairer
 from stereo_mocap.core.tracking.observation import ViewObservation
 from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
@@ -178,7 +191,6 @@ class Triangulator(Node):
 
     def __init__(self, node_name: str = 'triangulator', **kwargs):
         super().__init__(node_name, **kwargs)
-        rotation, translation = rig_pose_in_world(3.0, 1.1, 0.3)
         self.declare_parameter('model', 'skeleton', _descriptor(
             f'reconstruction model: {" | ".join(MODELS)} (the skeleton tracker, or the '
             f'per-joint points reconstruction)'))
@@ -195,11 +207,13 @@ class Triangulator(Node):
             'dropped, s', 1e-6, 1e6))
         self.declare_parameter('world_frame', 'world', _descriptor(
             'frame_id of skeleton/points (z up)'))
-        self.declare_parameter('world_from_left_rotation', rotation.reshape(-1).tolist(),
+        # No default: unset, the skeleton model derives the world from the person.
+        self.declare_parameter('world_from_left_rotation', Parameter.Type.DOUBLE_ARRAY,
                                _descriptor('world-from-left-optical rotation, 9 numbers, '
-                                           'row-major'))
-        self.declare_parameter('world_from_left_translation', translation.tolist(),
-                               _descriptor('left optical centre in the world frame, m'))
+                                           'row-major (unset: derived from the person)'))
+        self.declare_parameter('world_from_left_translation', Parameter.Type.DOUBLE_ARRAY,
+                               _descriptor('left optical centre in the world frame, m (unset: '
+                                           'derived from the person)'))
         self.declare_parameter('log_throttle_s', 2.0, _descriptor(
             'at most one log line per condition per this many seconds', 0.0, 3600.0))
         self._model = check_model(self.get_parameter('model').value)
@@ -234,6 +248,8 @@ class Triangulator(Node):
         self._world_frame = self.get_parameter('world_frame').value
         self._throttle_s = float(self.get_parameter('log_throttle_s').value)
         self._world_from_left = self._read_world_from_left()
+        check_world(self._world_from_left, self._model)
+        self._world_version = 0
 
         self._reconstructor = None
         self._person_watch = PersonWatch()
@@ -267,10 +283,25 @@ class Triangulator(Node):
         self._wait_timer = self.create_timer(1.0, self._report_waiting)
         self._report_waiting()
 
-    def _read_world_from_left(self) -> tuple[np.ndarray, np.ndarray]:
-        rotation = np.asarray(self.get_parameter('world_from_left_rotation').value, float)
-        translation = np.asarray(self.get_parameter('world_from_left_translation').value,
-                                 float)
+    def _read_world_from_left(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The world pose parameters; None when neither is set."""
+        values = {}
+        for name in ('world_from_left_rotation', 'world_from_left_translation'):
+            try:
+                values[name] = self.get_parameter(name).value
+            except ParameterUninitializedException:
+                pass
+        if not values:
+            return None
+        if len(values) == 1:
+            given, = values
+            other = ('world_from_left_translation' if given.endswith('rotation')
+                     else 'world_from_left_rotation')
+            raise StereoMocapError(
+                f'{given} is set but not {other}: give both (calibrate --world writes them) '
+                f'or neither (the world is then derived from the person)')
+        rotation = np.asarray(values['world_from_left_rotation'], float)
+        translation = np.asarray(values['world_from_left_translation'], float)
         if rotation.shape != (9,) or translation.shape != (3,):
             raise StereoMocapError(
                 f'world_from_left_rotation must hold 9 numbers and world_from_left_translation '
@@ -330,11 +361,16 @@ class Triangulator(Node):
         self._reconstructor = make_reconstructor(rig, self._world_from_left, self._model,
                                                  self._skeleton_config, self._points_config)
         self._publish_person_if_changed(None)
+        world = (f'world frame from world_from_left_*: {describe_world(self._world_from_left)}'
+                 if self._world_from_left is not None else
+                 'no world_from_left_* given: the world frame will be derived from the '
+                 'person in the start pose (stand still in the A-pose, whole body in both '
+                 'images)')
         self.get_logger().info(
             f'stereo rig from camera_info: {rig.left.width}x{rig.left.height}, baseline '
             f'{rig.baseline_m:.3f} m; model {self._model}, triangulating into '
             f'{self._points_pub.topic_name} ({self.dropped_no_calibration} joints_2d frames '
-            f'dropped while waiting)')
+            f'dropped while waiting); {world}')
         # Pair and reconstruct, oldest first, the frames that waited for the calibration.
         waiting = sorted((stamp, side, msg) for side in SIDES
                          for stamp, msg in self._held[side].items())
@@ -418,6 +454,7 @@ class Triangulator(Node):
         for warning in result.warnings:
             self.get_logger().warn(f'reconstruction: {warning}',
                                    throttle_duration_sec=self._throttle_s)
+        self._report_world()
         # The person first: the solver must have this pair's skeleton before its points.
         self._publish_person_if_changed(pair.stamp_ns)
         for side, hints, msg in (('left', result.hints_left, left_msg),
@@ -432,6 +469,15 @@ class Triangulator(Node):
             result.points_world, result.states, result.reprojection_error_px,
             result.epipolar_residual_px, stamp, self._world_frame, out=self._points_msg)
         self._points_pub.publish(self._points_msg)
+
+    def _report_world(self) -> None:
+        """Log each change of a world frame derived from the person (never throttled)."""
+        tracker = self._reconstructor
+        if (isinstance(tracker, SkeletonTracker) and tracker.derived_world is not None
+                and tracker.world_version != self._world_version):
+            self._world_version = tracker.world_version
+            if tracker.derived_world.known:
+                self.get_logger().info(f'world frame {tracker.derived_world.describe()}')
 
     def _report_silence(self, missing: str | None) -> None:
         """Log when a camera falls silent (one-view pairs begin) and when it is back."""

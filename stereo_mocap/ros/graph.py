@@ -17,6 +17,10 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_PARAMS_FILE = REPO_ROOT / 'config' / 'stereo_mocap.yaml'
 FASTDDS_PROFILES_FILE = REPO_ROOT / 'config' / 'dds' / 'fastdds_profiles.xml'
+#: The synthetic scene's rig in its world, as ``calibrate --world`` writes a rig's: the
+#: triangulator gets it explicitly for ``source:=synthetic`` (any other source brings its own,
+#: or the triangulator derives it from the person).
+SYNTHETIC_WORLD_FILE = REPO_ROOT / 'config' / 'calibration' / 'synthetic_world.yaml'
 
 
 @dataclass(frozen=True)
@@ -27,13 +31,15 @@ class NodeSpec:
         label: a short unique name for logs (``tracker_left``).
         executable: the node's executable and module name under ``stereo_mocap.nodes``.
         namespace: the node's namespace ('' for the root).
-        parameters: parameter overrides on top of the parameters file.
+        parameters: parameter overrides on top of the parameters files.
+        params_files: more parameters files, after the graph's (e.g. a world pose).
     """
 
     label: str
     executable: str
     namespace: str = ''
     parameters: dict = field(default_factory=dict)
+    params_files: tuple[Path, ...] = ()
 
 
 #: The links of the standard graph downstream of the source, as the source's
@@ -79,7 +85,8 @@ def wait_for_topics(record_topics: tuple[str, ...] = ()) -> list[str]:
 def stereo_graph(source_parameters: dict | None = None,
                  record_topics: tuple[str, ...] = (),
                  record_output: str | None = None,
-                 tracker_parameters: dict | None = None) -> tuple[NodeSpec, ...]:
+                 tracker_parameters: dict | None = None,
+                 world_file: Path | None = None) -> tuple[NodeSpec, ...]:
     """The stereo motion-capture graph: source, two trackers, triangulator, solver.
 
     Args:
@@ -88,6 +95,9 @@ def stereo_graph(source_parameters: dict | None = None,
         record_output: the recorder's bag folder.
         tracker_parameters: overrides for both ``lk_tracker`` nodes (e.g.
             ``image_transport``).
+        world_file: the triangulator's world pose params file (``calibrate --world``);
+            None: ``SYNTHETIC_WORLD_FILE`` for the synthetic source, else none (the
+            triangulator derives the world from the person).
     """
     # Downstream first, the source last. The source starts its scene once the whole graph
     # is matched: its own subscribers (the trackers' images and camera_info, the
@@ -103,6 +113,8 @@ def stereo_graph(source_parameters: dict | None = None,
               'wait_for_topics': wait_for_topics(record_topics),
               'start_delay_s': GRAPH_SETTLE_S}
     source.update(source_parameters or {})
+    if world_file is None and source.get('source', 'synthetic') == 'synthetic':
+        world_file = SYNTHETIC_WORLD_FILE
     specs = []
     if record_topics:
         recorder = {'topics': list(record_topics)}
@@ -111,7 +123,8 @@ def stereo_graph(source_parameters: dict | None = None,
         specs.append(NodeSpec('recorder', 'recorder', parameters=recorder))
     specs += [
         NodeSpec('solver', 'skeleton_solver'),
-        NodeSpec('triangulator', 'triangulator'),
+        NodeSpec('triangulator', 'triangulator',
+                 params_files=(Path(world_file),) if world_file is not None else ()),
         NodeSpec('tracker_left', 'lk_tracker', namespace='/stereo/left',
                  parameters=dict(tracker_parameters or {})),
         NodeSpec('tracker_right', 'lk_tracker', namespace='/stereo/right',
@@ -134,6 +147,8 @@ def node_command(spec: NodeSpec, params_file: Path = DEFAULT_PARAMS_FILE) -> lis
     """The command line that runs one node here (``python -m``, as ``ros2 run`` would)."""
     command = [sys.executable, '-m', f'stereo_mocap.nodes.{spec.executable}', '--ros-args',
                '--params-file', str(params_file)]
+    for extra in spec.params_files:
+        command += ['--params-file', str(extra)]
     if spec.namespace:
         command += ['-r', f'__ns:={spec.namespace}']
     for name, value in spec.parameters.items():

@@ -32,12 +32,16 @@ class DetectionConfig:
         subpix_epsilon_px: ``cornerSubPix`` stops when a corner moves less than this.
         min_charuco_corners: a ChArUco view with fewer corners is dropped (a homography and a
             pose need a few points well spread, and fewer are usually one marker's guesses).
+        fast_check: let ``findChessboardCorners`` reject an image quickly when it sees no
+            board (saves most of the time on a video's board-less frames, but also rejects a
+            board seen at a grazing angle: off for a board lying on the floor).
     """
 
     subpix_max_half_window_px: int = 6
     subpix_iterations: int = 50
     subpix_epsilon_px: float = 1e-3
     min_charuco_corners: int = 6
+    fast_check: bool = True
 
 
 @dataclass(frozen=True)
@@ -198,8 +202,9 @@ class BoardDetector:
 
     def _detect_chessboard(self, grey: np.ndarray) -> BoardDetection | None:
         cols, rows = self.board.corner_grid
-        flags = (cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-                 | cv2.CALIB_CB_FAST_CHECK)
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        if self.config.fast_check:
+            flags |= cv2.CALIB_CB_FAST_CHECK
         found, corners = cv2.findChessboardCorners(grey, (cols, rows), flags=flags)
         if not found:
             return None
