@@ -42,6 +42,7 @@ from stereo_mocap.ros.graph import (
     GRAPH_SETTLE_S,
     REPO_ROOT,
     SOURCE_TOPICS,
+    SYNTHETIC_WORLD_FILE,
     GraphProcesses,
     NodeSpec,
     local_ros_environment,
@@ -170,10 +171,11 @@ def live_run(tmp_path_factory):
 
 def _replay_specs(bag: Path, record_output: Path) -> list[NodeSpec]:
     """The standard graph with the bag source; every other node on the source's /clock."""
+    # The bag holds the synthetic scene: its rig's world pose, given as the live graph's was.
     specs = stereo_graph({'source': 'bag', 'bag_path': str(bag),
                           'start_delay_s': GRAPH_SETTLE_S},
                          record_topics=('/skeleton/joint_states',),
-                         record_output=str(record_output))
+                         record_output=str(record_output), world_file=SYNTHETIC_WORLD_FILE)
     return [spec if spec.label == 'source' else dataclasses.replace(
         spec, parameters={**spec.parameters, 'use_sim_time': True}) for spec in specs]
 

@@ -1,17 +1,19 @@
 """Parity: one realistic bag through the node graph and through StereoPipeline, same result.
 
-A realistic session (``SceneConfig.realistic`` on the CMU walk, 1.5 s of motion after the
-1 s A-pose hold and the 0.5 s blend: 90 stereo pairs at 30 fps, the rig fitted to the clip)
-is written to a bag with ``BagWriter``. The bag is replayed through the real graph
-(``stereo_source source:=bag``, both ``lk_tracker`` processes, the ``triangulator`` hosting
-the skeleton tracker, the ``skeleton_solver`` on the published person) over DDS, and the same
-images, camera_info and stamps go through ``StereoPipeline`` in this process. The pipeline
-rounds each stage's output as its message does (float32 pixels and metres), and the graph
-closes its hint loop as the pipeline does (each image tracked with the hints computed from
-the pair before it: the trackers' hint gate waits for them), so the joint states must agree:
-per joint and frame the ``/skeleton/points`` state, the position within 1 mm and the joint's
-angles of ``/skeleton/joint_states`` within ``ANGLE_TOLERANCE_RAD``, in at least 99 % of the
-joint-frames (a frame the graph did not deliver counts as 16 disagreeing joint-frames).
+A realistic session (``SceneConfig.realistic`` on the CMU walk, 1.5 s of motion after the 1 s
+A-pose hold and the 0.5 s blend: 90 stereo pairs at 30 fps, the rig fitted to the clip) is
+written to a bag with ``BagWriter``. Neither side is given the world pose: both derive it from
+the person's A-pose (``core.skeleton.world``), so the points agreeing in the world frame also
+checks that the graph and the pipeline derive the same world. The bag is replayed through the
+real graph (``stereo_source source:=bag``, both ``lk_tracker`` processes, the ``triangulator``
+hosting the skeleton tracker, the ``skeleton_solver`` on the published person) over DDS, and
+the same images, camera_info and stamps go through ``StereoPipeline`` in this process. The
+pipeline rounds each stage's output as its message does (float32 pixels and metres), and the
+graph closes its hint loop as the pipeline does (each image tracked with the hints computed
+from the pair before it: the trackers' hint gate waits for them), so the joint states must
+agree: per joint and frame the ``/skeleton/points`` state, the position within 1 mm and the
+joint's angles of ``/skeleton/joint_states`` within ``ANGLE_TOLERANCE_RAD``, in at least 99 %
+of the joint-frames (a frame the graph did not deliver counts as 16 disagreeing joint-frames).
 
 The pairs are stamped 30 fps apart and replayed at ``BAG_RATE`` (0.3) of that speed, so that
 this shared 2-core machine stays unsaturated: the triangulator (the skeleton tracker) took
@@ -89,7 +91,7 @@ class _Session:
     bag: Path
     stamps: list[int]
     pipeline: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]   # points, states, angles
-    world_from_left: tuple[np.ndarray, np.ndarray]
+    world_from_left: tuple[np.ndarray, np.ndarray]   # as the pipeline derived it
     person_versions: int
 
 
@@ -103,8 +105,8 @@ def session(tmp_path_factory) -> _Session:
                  for side, info in zip(('left', 'right'), infos, strict=True)}
     # The pipeline gets the rig the triangulator will get: from these camera_info messages.
     rig = conversions.stereo_rig_from_camera_infos(info_msgs['left'], info_msgs['right'])
-    world_from_left = (scene.world_from_left, scene.left_position)
-    pipeline = StereoPipeline(rig, world_from_left)
+    # No world pose, in both: each derives it from the person's A-pose, by the same code.
+    pipeline = StereoPipeline(rig, None)
     bag = tmp_path_factory.mktemp('parity') / 'bag'
     stamps, results, versions = [], {}, set()
     with BagWriter(bag) as writer:
@@ -125,7 +127,9 @@ def session(tmp_path_factory) -> _Session:
                               np.asarray(out.pose.dof_positions, dtype=float))
             versions.add(pipeline.person.version)
             stamps.append(stamp)
-    return _Session(bag, stamps, results, world_from_left, len(versions))
+    assert pipeline.reconstructor.derived_world.settled
+    return _Session(bag, stamps, results, pipeline.reconstructor.world_from_left,
+                    len(versions))
 
 
 class _Watcher:
@@ -180,11 +184,8 @@ class _Watcher:
 
 
 def _graph_specs(session: _Session):
-    rotation, translation = session.world_from_left
     overrides = {
-        'triangulator': {'world_from_left_rotation': [float(v) for v in rotation.ravel()],
-                         'world_from_left_translation': [float(v) for v in translation],
-                         'camera_timeout_s': HINT_WAIT_S},
+        'triangulator': {'camera_timeout_s': HINT_WAIT_S},
         'tracker_left': {'hint_wait_s': HINT_WAIT_S},
         'tracker_right': {'hint_wait_s': HINT_WAIT_S},
     }
@@ -268,6 +269,10 @@ def test_graph_and_pipeline_give_the_same_joint_states(session, tmp_path):
           f'{len(watcher.persons)}, versions in-process {session.person_versions}')
     print('\n'.join(waits))
     first_bad = np.flatnonzero(~agree.all(axis=1))
+    # Both derived the world from the person (no world pose given to either): the points
+    # agreeing in the world frame is the check that they derived the same one.
+    assert 'world frame derived from the person\'s start pose' in logs['triangulator'], \
+        logs['triangulator'][-3000:]
     assert share >= MIN_AGREEMENT, (
         f'only {share:.2%} of the joint-frames agree (frames differing from index '
         f'{first_bad[:10].tolist()}); trackers: {waits}\n'

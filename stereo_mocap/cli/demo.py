@@ -20,6 +20,13 @@ stamps are hours old), and the error against ground truth left out (the replay p
 none). A bag whose images are compressed (``/stereo/{left,right}/image_raw/compressed``, as
 ``--record-images=jpeg`` records them) is replayed on the compressed topics, and the trackers
 run with ``image_transport:=compressed``.
+
+With ``--video LEFT RIGHT --calibration DIR`` the source plays two video files
+(``stereo_source source:=video``, camera_info from ``DIR/left.yaml`` and ``DIR/right.yaml``,
+what ``make calibrate`` writes), the graph runs on them as on a camera's, and the demo stops
+at the videos' end. ``--world FILE`` gives the triangulator the rig's world pose (the
+``world.yaml`` of ``make calibrate ARGS="--world ..."``); without it the world is derived from
+the person's start pose, except for the synthetic scene, whose rig's pose is passed.
 """
 
 import argparse
@@ -195,10 +202,51 @@ def _parse_args(argv):
                         help='replay this rosbag2 folder (its stereo images and camera_info) '
                              'instead of the synthetic scene')
     parser.add_argument('--rate', type=float, default=1.0,
-                        help='with --bag: replay speed factor (default 1.0, real time)')
+                        help='with --bag or --video: speed factor (default 1.0, real time)')
+    parser.add_argument('--video', nargs=2, type=Path, default=None, metavar=('LEFT', 'RIGHT'),
+                        help='play these two video files (with --calibration) instead of the '
+                             'synthetic scene')
+    parser.add_argument('--calibration', type=Path, default=None,
+                        help='with --video: the folder with the rig\'s left.yaml and '
+                             'right.yaml (make calibrate writes them)')
+    parser.add_argument('--world', type=Path, default=None,
+                        help='the triangulator\'s world pose params file (make calibrate '
+                             'ARGS="--world ..." writes world.yaml); default: derived from '
+                             'the person (the synthetic scene: its rig\'s)')
     parser.add_argument('--out', type=Path, default=Path('runs'),
                         help='parent folder of the run folder (default runs/)')
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if (args.video is None) != (args.calibration is None):
+        parser.error('--video and --calibration go together')
+    if args.video is not None and args.bag is not None:
+        parser.error('give --video or --bag, not both')
+    return args
+
+
+def _video_source(args) -> tuple[dict, int]:
+    """``stereo_source`` parameters for ``--video`` and the pairs it will play.
+
+    Raises:
+        StereoMocapError: a video or a calibration YAML is missing or unreadable.
+    """
+    import cv2
+
+    parameters = {'source': 'video', 'rate': args.rate}
+    counts = []
+    for side, video in zip(('left', 'right'), args.video, strict=True):
+        capture = cv2.VideoCapture(str(video))
+        opened = capture.isOpened()
+        counts.append(int(capture.get(cv2.CAP_PROP_FRAME_COUNT)))
+        capture.release()
+        if not opened:
+            raise StereoMocapError(f'{side} video {video}: cannot be opened')
+        info = args.calibration / f'{side}.yaml'
+        if not info.is_file():
+            raise StereoMocapError(f'--calibration {args.calibration}: no {side}.yaml (make '
+                                   f'calibrate writes left.yaml and right.yaml)')
+        parameters[f'video_{side}_path'] = str(video.resolve())
+        parameters[f'{side}_camera_info_url'] = f'file://{info.resolve()}'
+    return parameters, min(counts)
 
 
 def main(argv=None) -> int:
@@ -208,7 +256,18 @@ def main(argv=None) -> int:
     import rclpy.executors
 
     tracker_parameters = {}
-    if args.bag is not None:
+    if args.world is not None and not args.world.is_file():
+        print(f'--world {args.world}: no such file (make calibrate ARGS="--world ..." writes '
+              f'world.yaml)', file=sys.stderr)
+        return 2
+    if args.video is not None:
+        try:
+            source_parameters, expected_frames = _video_source(args)
+        except StereoMocapError as error:
+            print(f'--video: {error}', file=sys.stderr)
+            return 2
+        name = f'video-{args.video[0].stem}'
+    elif args.bag is not None:
         try:
             bag_topics = _bag_topics(args.bag)
             expected_frames = _pairs_in_bag(args.bag, bag_topics)
@@ -245,9 +304,12 @@ def main(argv=None) -> int:
     topics = RECORDED_TOPICS + images
     if args.bag is not None:   # a replay publishes no ground truth
         topics = tuple(topic for topic in topics if not topic.startswith('/ground_truth/'))
+    if args.video is not None:   # no ground truth but the synthetic scene's
+        topics = tuple(topic for topic in topics if not topic.startswith('/ground_truth/'))
     specs = stereo_graph(source_parameters=source_parameters, record_topics=topics,
                          record_output=str(run_dir / 'bag'),
-                         tracker_parameters=tracker_parameters)
+                         tracker_parameters=tracker_parameters,
+                         world_file=args.world.resolve() if args.world else None)
     if args.bag is not None:
         # The watcher's camera_info subscription is one more the start barrier must count.
         specs[-1].parameters['min_camera_info_subscribers'] += 1
