@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Keep DDS traffic on this machine unless the user already chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: demo preview calibrate test lint venv clean bench-accuracy bench-graph bench-pose2sim \
+.PHONY: demo preview calibrate example-videos test lint venv clean bench-accuracy bench-graph bench-pose2sim \
 	bench-calibration bench-compressed
 
 venv: $(STAMP)
@@ -25,6 +25,9 @@ preview: $(STAMP)
 
 calibrate: $(STAMP)
 	$(PY) -m stereo_mocap.cli.calibrate $(ARGS)
+
+example-videos: $(STAMP)
+	$(PY) -m stereo_mocap.cli.example_videos $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

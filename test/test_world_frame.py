@@ -7,7 +7,7 @@ import pytest
 from stereo_mocap.cli import calibrate
 from stereo_mocap.core.body.rotations import axis_rotation
 from stereo_mocap.core.calibration.board import Board
-from stereo_mocap.core.calibration.synthetic import BoardPose, render_stereo_views
+from stereo_mocap.core.calibration.synthetic import floor_board_pose, render_stereo_views
 from stereo_mocap.core.calibration.world import world_from_floor_board
 from stereo_mocap.core.errors import CalibrationError, StereoMocapError
 from stereo_mocap.core.geometry.camera_info_yaml import write_stereo_calibration
@@ -101,14 +101,6 @@ def test_the_points_model_needs_a_world_pose():
         make_reconstructor(StereoRig.converged(640, 480, 500.0, 0.3, 0.0), None, 'points')
 
 
-def _floor_board_pose(board: Board, world_from_left) -> BoardPose:
-    """The board printed side up on the floor, its grid centred on the world origin."""
-    rotation, position = world_from_left
-    flip = np.diag([1.0, -1.0, -1.0])           # world axes in the board frame
-    centre = board.object_points.mean(axis=0)
-    return BoardPose(rotation.T @ flip, -rotation.T @ (flip @ centre + position))
-
-
 @pytest.mark.parametrize('case', ['synthetic rig', 'pitched rig'])
 def test_a_floor_board_gives_the_rig_pose(case):
     rig = StereoRig.converged(640, 480, 500.0, 0.3, 0.0)
@@ -116,7 +108,7 @@ def test_a_floor_board_gives_the_rig_pose(case):
         world, board = rig_pose_in_world(3.0, 1.1, 0.3), Board('chessboard', 5, 8, 0.2)
     else:
         world, board = _tilted_rig_pose(30.0, 3.0, 1.8), Board('chessboard', 9, 6, 0.08)
-    views = render_stereo_views(rig, board, [_floor_board_pose(board, world)])
+    views = render_stereo_views(rig, board, [floor_board_pose(board, world)])
     found = world_from_floor_board([('pair', *views[0])], board, rig)
     rotation, position = found.world_from_left
     assert _angle_deg(rotation, world[0]) < ANGLE_TOLERANCE_DEG
@@ -132,7 +124,7 @@ def test_calibrate_world_writes_the_triangulators_params_file(tmp_path, capsys):
     for side in ('left', 'right'):
         (tmp_path / side).mkdir()
     for k, (left, right) in enumerate(render_stereo_views(
-            rig, board, [_floor_board_pose(board, world)] * 2)):
+            rig, board, [floor_board_pose(board, world)] * 2)):
         cv2.imwrite(str(tmp_path / 'left' / f'{k}.png'), left)
         cv2.imwrite(str(tmp_path / 'right' / f'{k}.png'), right)
     code = calibrate.main(['--world', '--left', str(tmp_path / 'left'), '--right',

@@ -190,6 +190,24 @@ def random_board_poses(rig: StereoRig, board: Board, count: int, seed: int = 0,
     return poses
 
 
+def floor_board_pose(board: Board, world_from_left: tuple[np.ndarray, np.ndarray]
+                     ) -> BoardPose:
+    """The pose of a board lying printed side up on the floor, in the left optical frame.
+
+    Its corner grid is centred on the world origin (z = 0 is the floor), its x axis along
+    the world's x.
+
+    Args:
+        board: the board.
+        world_from_left: (3, 3) rotation and (3,) position (m) of the left optical frame in
+            the world (z up).
+    """
+    rotation, position = (np.asarray(a, dtype=np.float64) for a in world_from_left)
+    flip = np.diag([1.0, -1.0, -1.0])         # the world's axes in the board frame, and back
+    centre = board.object_points.mean(axis=0)
+    return BoardPose(rotation.T @ flip, -rotation.T @ (flip @ centre + position))
+
+
 def render_stereo_views(rig: StereoRig, board: Board, poses: list[BoardPose],
                         config: BoardRenderConfig = BoardRenderConfig()
                         ) -> list[tuple[np.ndarray, np.ndarray]]:
