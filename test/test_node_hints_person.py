@@ -190,9 +190,13 @@ def test_triangulator_publishes_the_person_and_the_solver_uses_it(context, model
     from stereo_mocap.nodes.skeleton_solver import SkeletonSolver
     from stereo_mocap.nodes.triangulator import Triangulator
 
+    # The points model needs a world pose (the skeleton model derives one from the person).
+    world = [Parameter('world_from_left_rotation', value=[0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0,
+                                                          -1.0, 0.0]),
+             Parameter('world_from_left_translation', value=[3.0, -0.15, 1.1])]
     triangulator = Triangulator(context=context, parameter_overrides=[
         Parameter('model', value=model), Parameter('skeleton.body_height_m', value=1.9),
-        Parameter('body_height_m', value=1.6)])
+        Parameter('body_height_m', value=1.6)] + (world if model == 'points' else []))
     solver = SkeletonSolver(context=context,
                             parameter_overrides=[Parameter('body_height_m', value=1.75)])
     executor = make_executor(context)
@@ -281,11 +285,18 @@ def test_yaml_lists_every_parameter_with_the_nodes_default(context, node_name, m
     node = getattr(importlib.import_module(f'stereo_mocap.nodes.{module}'), cls)(
         context=context)
     try:
-        declared = {name: node.get_parameter(name).value for name in node._parameters
-                    if name not in ('use_sim_time', 'start_type_description_service')
-                    and not name.startswith('qos_overrides.')}
+        names = [name for name in node._parameters
+                 if name not in ('use_sim_time', 'start_type_description_service')
+                 and not name.startswith('qos_overrides.')]
+        # Parameters without a default (the triangulator's world pose) are described in a
+        # comment of the yaml, not set there.
+        unset = [name for name in names
+                 if node._parameters[name].type_ == Parameter.Type.NOT_SET]
+        declared = {name: node.get_parameter(name).value for name in names
+                    if name not in unset}
     finally:
         node.destroy_node()
+    assert all(name in text for name in unset), unset
     # The skeleton tracker's parameters are listed commented out: the graph runs the code's
     # defaults, which its owner tunes, exactly as StereoPipeline does.
     documented = dict(listed)
