@@ -202,10 +202,12 @@
     #     bone_tolerance: 0.1
     #     max_root_distance_m: 1.2
     #     prediction_scale_m: 0.3
-    #   hypotheses:               # left/right swap evidence
+    #   hypotheses:               # left/right swap and folded-limb evidence
     #     sigma_m: 0.02
     #     decay: 0.8
     #     threshold: 8.0
+    #     fold_sigma_m: 0.012
+    #     fold_gate_m: 0.02
     #   offsets:                  # markers' offsets from the model, for unmeasured joints
     #     smoothing: 0.3
     #   search:                   # the pose searched afresh (after a gap, or when markers

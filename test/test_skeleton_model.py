@@ -15,7 +15,12 @@ from stereo_mocap.core.skeleton.assignment import (
 )
 from stereo_mocap.core.skeleton.cameras import CameraViews
 from stereo_mocap.core.skeleton.fit import BodyPose, FitConfig, fit_pose
-from stereo_mocap.core.skeleton.hypotheses import LimbSwapMonitor, swap_labels
+from stereo_mocap.core.skeleton.hypotheses import (
+    HypothesesConfig,
+    LimbSwapMonitor,
+    exchanged_joints,
+    swap_labels,
+)
 from stereo_mocap.core.skeleton.kinematics import (
     BodyKinematics,
     rotation_from_vector,
@@ -209,6 +214,59 @@ def test_crossed_ankles_alone_are_swapped_and_the_knees_kept():
     assigned = np.arange(32).reshape(2, 16)
     swap_labels(assigned, 'ankles')
     assert assigned[0, J['r_ankle']] == J['l_ankle'] and assigned[0, J['r_knee']] == J['r_knee']
+
+
+def _arm_reaching(reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Standing joints with the right wrist ``reach_m`` from the shoulder, and the lengths."""
+    points = _standing_points()
+    shoulder, elbow, wrist = J['r_shoulder'], J['r_elbow'], J['r_wrist']
+    lengths = np.linalg.norm(points - points[np.maximum(PARENTS, 0)], axis=1)
+    upper, fore = lengths[elbow], lengths[wrist]
+    to_shoulder = (points[shoulder] - points[elbow]) / upper
+    across = np.cross(to_shoulder, [1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    cos = (upper ** 2 + fore ** 2 - reach_m ** 2) / (2 * upper * fore)
+    points[wrist] = points[elbow] + fore * (cos * to_shoulder + np.sqrt(1 - cos ** 2) * across)
+    return points, lengths
+
+
+def test_a_folded_arm_is_unfolded_over_frames_and_a_straight_one_kept():
+    # The elbow on its wrist's marker and the wrist on the elbow's (CMU 131_01): the forearm
+    # keeps its length, only the upper arm's root bone tells, in 3D (here 5 cm off).
+    elbow, wrist = J['r_elbow'], J['r_wrist']
+    points, lengths = _arm_reaching(SKELETON.bone_lengths[elbow] + 0.05)
+    folded = points.copy()
+    folded[[elbow, wrist]] = points[[wrist, elbow]]
+    monitor = LimbSwapMonitor()
+    for _ in range(50):                    # triangulation noise of correct labels: no fold
+        noisy = points + RNG.normal(0.0, 0.003, points.shape)
+        assert monitor.update(noisy, noisy, lengths) == []
+    decided, frames_needed = [], 0
+    while not decided and frames_needed < 10:
+        noisy = folded + RNG.normal(0.0, 0.003, points.shape)
+        decided = monitor.update(noisy, noisy, lengths)
+        frames_needed += 1
+    assert decided == ['right arm'] and frames_needed <= 5
+    assigned = np.arange(32).reshape(2, 16)
+    swap_labels(assigned, 'right arm')
+    assert assigned[0, elbow] == wrist and assigned[1, wrist] == 16 + elbow
+    assert exchanged_joints('right arm') == [elbow, wrist]
+
+
+def test_a_limb_wrong_in_another_way_is_not_taken_for_a_fold():
+    # The elbow on a marker 10 cm off its bone, the wrist 5 cm too far for a fold: the
+    # folded labels beat the own (5 against 10 cm) but do not fit the upper arm either, so
+    # they are no evidence for a fold.
+    shoulder, elbow = J['r_shoulder'], J['r_elbow']
+    points, lengths = _arm_reaching(SKELETON.bone_lengths[elbow] + 0.05)
+    wrong = points.copy()
+    wrong[elbow] = points[shoulder] + (points[elbow] - points[shoulder]) * (
+        (lengths[elbow] + 0.10) / lengths[elbow])
+    monitor = LimbSwapMonitor()
+    for _ in range(30):
+        assert 'right arm' not in monitor.update(wrong, wrong, lengths)
+    loose = LimbSwapMonitor(HypothesesConfig(fold_gate_m=0.1))   # without the gate: a fold
+    assert any('right arm' in loose.update(wrong, wrong, lengths) for _ in range(10))
 
 
 def test_reacquire_unfolds_an_arm_with_elbow_and_wrist_exchanged():

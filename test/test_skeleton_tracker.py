@@ -13,6 +13,7 @@ from stereo_mocap.core.pipeline import PipelineConfig
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.skeleton.cameras import CameraViews
+from stereo_mocap.core.skeleton.hypotheses import HypothesesConfig
 from stereo_mocap.core.skeleton.initialise import InitialiseConfig, initialise
 from stereo_mocap.core.skeleton.search import SearchConfig
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker
@@ -106,23 +107,32 @@ def test_a_wrist_on_its_elbows_marker_is_undone_by_the_search_while_tracking():
     # CMU 01_01, no gap: at frame ~90 the left wrist takes its elbow's marker (the LK
     # trackers follow the wrong labels) and its own marker stays free in both views; going
     # on from the prediction keeps it there for a second (about 20 cm off). Five frames
-    # with free blobs start the search, and its rival, explaining every marker, wins.
+    # with free blobs start the search, and its rival, explaining every marker, wins. (The
+    # folded-limb check, off for this part, undoes it sooner: the last run.)
     scene = SyntheticStereoScene(SceneConfig.realistic(
         CMU_DIR / '01_01_forward_jumps_turn_around.bvh', duration_s=4.5))
     frames = render_frames(scene)
     wrist = JOINT_INDEX['l_wrist']
+    no_folds = HypothesesConfig(fold_gate_m=1e-9)     # a fold never fits: never evidence
     errors = {}
-    for name, search in (('off', SearchConfig(min_markers=10 ** 6)), ('on', SearchConfig())):
+    for name, search, hypotheses in (('off', SearchConfig(min_markers=10 ** 6), no_folds),
+                                     ('on', SearchConfig(), no_folds),
+                                     ('folds', SearchConfig(), HypothesesConfig())):
         config = PipelineConfig(model='skeleton')
-        config = replace(config, skeleton=replace(config.skeleton, search=search))
+        config = replace(config, skeleton=replace(config.skeleton, search=search,
+                                                  hypotheses=hypotheses))
         run = run_scene(scene, config, frames)
         errors[name] = 1000.0 * np.linalg.norm(run.points[110:126, wrist]
                                                - run.truth_points[110:126, wrist], axis=1)
         if name == 'on':
             assert any('markers the pose does not explain' in text
                        for _, text in run.warnings), run.warnings
+        if name == 'folds':
+            assert any('left arm was labelled folded' in text
+                       for _, text in run.warnings), run.warnings
     assert np.nanmean(errors['off']) > 100.0          # the failure the search is for
     assert np.nanmean(errors['on']) < 10.0
+    assert np.nanmean(errors['folds']) < 10.0
 
 
 def test_a_static_reflection_makes_searches_that_leave_the_tracking_alone():

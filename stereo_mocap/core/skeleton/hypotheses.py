@@ -16,6 +16,19 @@ So every frame each hypothesis (identity, swapped) of each pair is scored by the
 errors of its first joints measured in both views, and the difference, in units of
 ``sigma_m``, is accumulated with a decay. When the swapped hypothesis leads by ``threshold``,
 the pair's labels are exchanged and the evidence starts again.
+
+A limb can also be labelled folded: its middle joint on the end's marker and the end on the
+middle's (an elbow on its wrist's marker and the wrist on the elbow's, 19-20 cm off each,
+for up to 40 frames on CMU 131_01 and 01_01 before this check). That passes every image
+test: the second bone keeps its length, and at 4-5 m on a 0.3 m baseline the fit hardly
+feels the first, whose error lies mostly in depth (10 cm of depth is under a pixel in each
+view). Three views of the same bone in 3D do tell: triangulated markers of correctly
+labelled joints gave bone lengths within 8 mm (p99; 40 mm at most, 20 000 joint pairs of the
+five realistic scenes), while a fold puts the end's marker 1-10 cm off the upper segment's
+length from the root. So for each limb whose root, middle and end are all measured in both
+views the folded hypothesis is scored the same way, in units of ``fold_sigma_m``, and only
+while it is itself consistent (its root bone within ``fold_gate_m``): a limb whose labels are
+wrong in some other way is no evidence for a fold.
 """
 
 from dataclasses import dataclass
@@ -23,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stereo_mocap.core.body.skeleton import JOINT_INDEX
+from stereo_mocap.core.errors import StereoMocapError
 
 
 @dataclass(frozen=True)
@@ -58,24 +72,44 @@ PAIRS: dict[str, LimbPair] = {
     'ankles': _pair('knee', 'ankle'),
 }
 
+# Limbs whose middle and end labels may be exchanged: (root, middle, end) joints.
+FOLDS: dict[str, tuple[int, int, int]] = {
+    f'{side} {limb}': tuple(JOINT_INDEX[f'{side[0]}_{name}'] for name in joints)
+    for side in ('right', 'left')
+    for limb, joints in (('arm', ('shoulder', 'elbow', 'wrist')),
+                         ('leg', ('hip', 'knee', 'ankle')))
+}
+
 
 @dataclass(frozen=True)
 class HypothesesConfig:
-    """Tunables of the left/right decision.
+    """Tunables of the left/right and folded-limb decisions.
 
     Attributes:
         sigma_m: expected error of a measured root bone, metres.
         decay: share of the accumulated evidence kept per frame (0-1).
         threshold: accumulated evidence (in sigmas) at which the swapped labels win.
+        fold_sigma_m: the same unit for a folded limb's evidence, metres (its bones are
+            all triangulated: measured in both views, not predicted).
+        fold_gate_m: a folded hypothesis whose root bone is off by more than this is not
+            evidence for the fold, metres.
     """
 
     sigma_m: float = 0.02
     decay: float = 0.8
     threshold: float = 8.0
+    fold_sigma_m: float = 0.012
+    fold_gate_m: float = 0.02
+
+    def __post_init__(self):
+        if not (self.sigma_m > 0 and self.fold_sigma_m > 0 and self.fold_gate_m > 0
+                and 0 <= self.decay <= 1 and self.threshold > 0):
+            raise StereoMocapError('skeleton.hypotheses: sigma_m, fold_sigma_m, fold_gate_m '
+                                   'and threshold must be positive, decay in [0, 1]')
 
 
 class LimbSwapMonitor:
-    """Accumulates the evidence for swapped arm and leg labels.
+    """Accumulates the evidence for swapped (left/right) and folded arm and leg labels.
 
     Args:
         config: tunables.
@@ -87,11 +121,11 @@ class LimbSwapMonitor:
 
     def reset(self) -> None:
         """Forget the evidence."""
-        self.evidence = {name: 0.0 for name in PAIRS}
+        self.evidence = {name: 0.0 for name in (*PAIRS, *FOLDS)}
 
     def update(self, roots: np.ndarray, measured: np.ndarray,
                bone_lengths: np.ndarray) -> list[str]:
-        """Add one frame's evidence; return the pairs whose labels should be swapped now.
+        """Add one frame's evidence; return the pairs and folds to exchange now.
 
         Args:
             roots: (16, 3) where each limb root is, metres, world (fitted or measured).
@@ -110,16 +144,39 @@ class LimbSwapMonitor:
                 own_error = abs(np.linalg.norm(measured[middle] - roots[own]) - length)
                 other_error = abs(np.linalg.norm(measured[middle] - roots[other]) - length)
                 frame += (own_error - other_error) / config.sigma_m
-            evidence = config.decay * self.evidence[name] + frame
-            evidence = max(evidence, 0.0)   # evidence for the labels as they are is not kept
-            if evidence >= config.threshold:
-                out.append(name)
-                evidence = 0.0
-            self.evidence[name] = evidence
+            self._accumulate(name, frame, out)
+        for name, (root, middle, end) in FOLDS.items():
+            if not np.all(np.isfinite(measured[[root, middle, end]])):
+                continue
+            length = bone_lengths[middle]
+            own_error = abs(np.linalg.norm(measured[middle] - measured[root]) - length)
+            folded_error = abs(np.linalg.norm(measured[end] - measured[root]) - length)
+            frame = (own_error - folded_error) / config.fold_sigma_m
+            self._accumulate(name, frame if folded_error <= config.fold_gate_m
+                             else min(frame, 0.0), out)
         return out
 
+    def _accumulate(self, name: str, frame: float, out: list[str]) -> None:
+        """Add a frame's evidence for exchanging ``name``; append it to ``out`` if it wins."""
+        config = self.config
+        evidence = config.decay * self.evidence[name] + frame
+        evidence = max(evidence, 0.0)   # evidence for the labels as they are is not kept
+        if evidence >= config.threshold:
+            out.append(name)
+            evidence = 0.0
+        self.evidence[name] = evidence
 
-def swap_labels(assigned: np.ndarray, pair: str) -> None:
-    """Exchange, in place, the (V, 16) blob labels of a pair's right and left chains."""
-    right, left = list(PAIRS[pair].right), list(PAIRS[pair].left)
+
+def exchanged_joints(name: str) -> list[int]:
+    """The joints whose labels exchanging a pair's chains or a limb's fold moves."""
+    return list(FOLDS[name][1:]) if name in FOLDS else list(PAIRS[name].joints)
+
+
+def swap_labels(assigned: np.ndarray, name: str) -> None:
+    """Exchange, in place, the (V, 16) blob labels of a pair's chains or a folded limb's."""
+    if name in FOLDS:
+        _, middle, end = FOLDS[name]
+        assigned[:, [middle, end]] = assigned[:, [end, middle]]
+        return
+    right, left = list(PAIRS[name].right), list(PAIRS[name].left)
     assigned[:, right + left] = assigned[:, left + right]

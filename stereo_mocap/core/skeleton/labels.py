@@ -22,7 +22,12 @@ from stereo_mocap.core.skeleton.assignment import (
     symmetric_epipolar_distance,
 )
 from stereo_mocap.core.skeleton.cameras import CameraViews
-from stereo_mocap.core.skeleton.hypotheses import PAIRS, LimbSwapMonitor, swap_labels
+from stereo_mocap.core.skeleton.hypotheses import (
+    FOLDS,
+    LimbSwapMonitor,
+    exchanged_joints,
+    swap_labels,
+)
 from stereo_mocap.core.skeleton.initialise import InitialiseConfig, one_to_one_pairs
 from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
 from stereo_mocap.core.skeleton.visibility import JointVisibility
@@ -135,19 +140,22 @@ def decide_left_right(monitor: LimbSwapMonitor, cameras: CameraViews,
                       data: list[ViewCandidates], assigned: np.ndarray,
                       predicted_positions: np.ndarray, bone_lengths: np.ndarray,
                       warnings: list[str]) -> list[int]:
-    """Swap a left/right pair's labels (in place) when the evidence says so (``hypotheses``).
+    """Exchange labels (in place) where the evidence says so (``hypotheses``).
 
-    Returns the joints whose labels moved.
+    A left/right pair's chains, or a folded limb's middle and end. Returns the joints whose
+    labels moved.
     """
     measured = np.full((NUM_JOINTS, 3), np.nan)
     both, markers = two_view_markers(cameras, data, assigned)
     measured[both] = markers
     roots = np.where(np.isfinite(measured), measured, predicted_positions)
     changed = []
-    for pair in monitor.update(roots, measured, bone_lengths):
-        swap_labels(assigned, pair)
-        changed += list(PAIRS[pair].joints)
-        warnings.append(f'left and right {pair} were labelled the wrong way round: labels '
+    for name in monitor.update(roots, measured, bone_lengths):
+        swap_labels(assigned, name)
+        changed += exchanged_joints(name)
+        warnings.append(f'the {name} was labelled folded: its middle and end labels exchanged'
+                        if name in FOLDS else
+                        f'left and right {name} were labelled the wrong way round: labels '
                         f'swapped')
     return changed
 
