@@ -171,21 +171,28 @@ def _standing_points(skeleton: Skeleton = SKELETON) -> np.ndarray:
     return positions
 
 
+def _decision(right: np.ndarray, wrong: np.ndarray, lengths: np.ndarray, frames: int,
+              noise_m: float) -> tuple[list[str], int]:
+    """A monitor fed ``frames`` noisy frames of the right labels (asserting no exchange),
+    then the wrong labels until it decides: what it exchanged, and after how many frames."""
+    monitor = LimbSwapMonitor()
+    for _ in range(frames):
+        noisy = right + RNG.normal(0.0, noise_m, right.shape)
+        assert monitor.update(noisy, noisy, lengths) == []
+    decided, frames_needed = [], 0
+    while not decided and frames_needed < 10:
+        noisy = wrong + RNG.normal(0.0, noise_m, right.shape)
+        decided = monitor.update(noisy, noisy, lengths)
+        frames_needed += 1
+    return decided, frames_needed
+
+
 def test_swapped_legs_are_detected_over_frames_and_correct_labels_are_kept():
     points = _standing_points()
     swapped = points.copy()
     swapped[[J['r_knee'], J['r_ankle'], J['l_knee'], J['l_ankle']]] = points[
         [J['l_knee'], J['l_ankle'], J['r_knee'], J['r_ankle']]]
-    monitor = LimbSwapMonitor()
-    lengths = SKELETON.bone_lengths
-    for _ in range(30):
-        noisy = points + RNG.normal(0.0, 0.005, points.shape)
-        assert monitor.update(noisy, noisy, lengths) == []
-    decided, frames_needed = [], 0
-    while not decided and frames_needed < 10:
-        noisy = swapped + RNG.normal(0.0, 0.005, points.shape)
-        decided = monitor.update(noisy, noisy, lengths)
-        frames_needed += 1
+    decided, frames_needed = _decision(points, swapped, SKELETON.bone_lengths, 30, 0.005)
     assert decided == ['legs'] and 2 <= frames_needed <= 7
     assigned = np.arange(32).reshape(2, 16)
     swap_labels(assigned, 'legs')
@@ -237,15 +244,8 @@ def test_a_folded_arm_is_unfolded_over_frames_and_a_straight_one_kept():
     points, lengths = _arm_reaching(SKELETON.bone_lengths[elbow] + 0.05)
     folded = points.copy()
     folded[[elbow, wrist]] = points[[wrist, elbow]]
-    monitor = LimbSwapMonitor()
-    for _ in range(50):                    # triangulation noise of correct labels: no fold
-        noisy = points + RNG.normal(0.0, 0.003, points.shape)
-        assert monitor.update(noisy, noisy, lengths) == []
-    decided, frames_needed = [], 0
-    while not decided and frames_needed < 10:
-        noisy = folded + RNG.normal(0.0, 0.003, points.shape)
-        decided = monitor.update(noisy, noisy, lengths)
-        frames_needed += 1
+    # 3 mm: the triangulation noise of correctly labelled markers, 50 frames without a fold.
+    decided, frames_needed = _decision(points, folded, lengths, 50, 0.003)
     assert decided == ['right arm'] and frames_needed <= 5
     assigned = np.arange(32).reshape(2, 16)
     swap_labels(assigned, 'right arm')
