@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
 .PHONY: demo preview calibrate example-videos test lint venv clean bench-accuracy bench-graph bench-pose2sim \
-	bench-calibration bench-compressed
+	bench-calibration bench-compressed bench-demo-loop
 
 venv: $(STAMP)
 
@@ -52,3 +52,6 @@ bench-calibration: $(STAMP)
 
 bench-compressed: $(STAMP)
 	$(PY) -m stereo_mocap.cli.bench_compressed $(ARGS)
+
+bench-demo-loop: $(STAMP)
+	$(PY) -m stereo_mocap.cli.bench_demo_loop $(ARGS)

@@ -9,6 +9,7 @@
                                  # camera (two devices) | video (two files) | images (folders)
     loop: false                  # play the scene / bag / video / images again when it ends
     prerender: false             # synthetic: render every frame first, stamp pairs when published (real time)
+    prerender_cache_dir: ''      # prerender: scene cache ('': ~/.cache/stereo_mocap/scenes; none: off)
     # -- synthetic
     motion: walk                 # arm_wave, squat_jump, turn, walk, walk_across
     bvh_path: ''                 # a BVH file to play instead of the motion ('' for none)

@@ -4,7 +4,7 @@ import itertools
 import sys
 from pathlib import Path
 
-from stereo_mocap.cli import demo
+from stereo_mocap.cli import bench_demo_loop, demo
 from stereo_mocap.ros.bag_io import BagReader
 from stereo_mocap.ros.graph import node_command, stereo_graph
 
@@ -27,17 +27,32 @@ def test_graph_description_and_command_lines():
     assert stereo_graph()[-1].parameters['min_camera_info_subscribers'] == 2
 
 
-def test_demo_runs_the_live_graph_and_leaves_a_readable_bag(tmp_path, monkeypatch, capsys):
+def test_two_demo_runs_lose_nothing_and_stop_without_a_traceback(tmp_path, monkeypatch,
+                                                                 capsys):
+    # The loop of make bench-demo-loop, short: every recorded topic complete in both runs (a
+    # shortfall would be named with its cause), no node log with a traceback; the second run
+    # reads the scene the first rendered from the cache.
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)   # the demo picks a private domain
-    code = demo.main(['--duration', '2', '--fps', '10', '--out', str(tmp_path)])
+    results_file = tmp_path / 'demo_loop.md'
+    code = bench_demo_loop.main(['--runs', '2', '--out', str(tmp_path / 'runs'),
+                                 '--results', str(results_file), '--duration', '2',
+                                 '--fps', '10', '--cache', str(tmp_path / 'cache')])
     out = capsys.readouterr().out
-    assert code == 0, out
-    assert 'frames delivered (100 %)' in out or 'frames delivered (9' in out, out
-    (run_dir,) = tmp_path.iterdir()
-    with BagReader(run_dir / 'bag') as bag:
-        counts = bag.message_counts()
-    assert counts.get('/skeleton/joint_states', 0) >= 18, counts
-    assert counts.get('/ground_truth/points', 0) >= 18, counts
+    assert code == 0, out + results_file.read_text()
+    assert '**2 of 2 runs without shortfall** (0 short topics in all); 0 runs with a ' \
+        'traceback' in results_file.read_text()
+    first, second = ((tmp_path / 'runs' / f'run-{n:02d}.txt').read_text() for n in (1, 2))
+    assert 'Scene cached in' in first and 'Scene read from the cache' in second, second
+    assert 'frames delivered (100 %)' in second or 'frames delivered (9' in second, second
+    assert 'latency p50' in second and ' p95 ' in second
+    run_dirs = sorted(path for path in (tmp_path / 'runs').iterdir() if path.is_dir())
+    assert len(run_dirs) == 2
+    for run_dir in run_dirs:
+        with BagReader(run_dir / 'bag') as bag:
+            counts = bag.message_counts()
+        assert counts.get('/skeleton/joint_states', 0) >= 18, counts
+        assert counts['/ground_truth/points'] == counts['/stereo/left/camera_info'] == 20
+        assert 'scene read from the cache' in (run_dir / 'logs' / 'source.log').read_text()
 
 
 def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0,

@@ -210,6 +210,9 @@ def test_records_images_and_joint_states_in_both_storages(tmp_path, recorders, r
         assert qos_b.reliability == QoSReliabilityPolicy.BEST_EFFORT
         assert 'subscribed /b (sensor_msgs/msg/JointState, best_effort' in log, log
         assert 'subscribed /a (sensor_msgs/msg/Image, reliable' in log, log
+        # Every message of the reliable /a, numbered from the publisher's first: no shortfall.
+        assert f'/a: {N_MESSAGES} (sequence 1-{N_MESSAGES})' in log, log
+        assert 'shortfall: /a' not in log, log
         meta = yaml.safe_load((bag / 'metadata.yaml').read_text())
         assert meta['rosbag2_bagfile_information']['storage_identifier'] == storage
 
@@ -332,6 +335,34 @@ def test_node_parameters_and_topic_resolution(tmp_path, context):
         node.destroy_node()
     assert not (tmp_path / 'b').exists()       # closed without a message: removed
     node.close()  # idempotent
+
+
+def test_close_names_the_messages_published_before_the_subscription(tmp_path, context):
+    # The "whole topic with 0 messages" risk: a volatile topic subscribed after its publisher
+    # started. The publication sequence numbers tell the recorder what it never saw.
+    publisher_node = rclpy.create_node('late_publisher', context=context)
+    late = publisher_node.create_publisher(JointState, '/late', 10)
+    for i in range(4):                  # nobody subscribes yet: these are gone
+        late.publish(_joints(i))
+    node = Recorder(context=context, parameter_overrides=_params(
+        topics=['/late'], output=str(tmp_path / 'late')))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(publisher_node)
+    try:
+        _wait_for(lambda: late.get_subscription_count() == 1, 15.0,
+                  'the recorder to subscribe /late', lambda: executor.spin_once(0.05))
+        time.sleep(0.3)                 # the recorder's reader matches our writer too
+        for i in range(4, 10):
+            late.publish(_joints(i))
+        _wait_for(lambda: node.counts.get('/late') == 6, 15.0, 'six messages recorded',
+                  lambda: executor.spin_once(0.05))
+        assert node.close() == {
+            '/late': '4 published before the subscription was matched (sequence 1-4)'}
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        publisher_node.destroy_node()
 
 
 @pytest.mark.parametrize(('values', 'message'), [

@@ -35,6 +35,7 @@ import random
 import re
 import sys
 import time
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
@@ -65,6 +66,8 @@ PRERENDER_MAX_FRAMES = 900
 #: Rendering ahead adds up to this much to the wait for the first joint states, s per frame.
 PRERENDER_S_PER_FRAME = 0.1
 IDLE_END_S = 3.0
+#: What a node's log holds when Python printed an uncaught exception.
+_TRACEBACK = 'Traceback (most recent call last)'
 
 
 class _Watcher:
@@ -132,10 +135,14 @@ class _Watcher:
             error = np.linalg.norm(joints.points - truth, axis=1)
             self.errors_mm.extend((1000.0 * error[np.isfinite(error)]).tolist())
 
-    def status(self) -> str:
-        rate = 0.0
+    def rate(self) -> float:
+        """Joint states a second between the first and the last received (0 before two)."""
         if self.first_receive and self.last_receive and self.joint_states > 1:
-            rate = (self.joint_states - 1) / max(self.last_receive - self.first_receive, 1e-9)
+            return (self.joint_states - 1) / max(self.last_receive - self.first_receive, 1e-9)
+        return 0.0
+
+    def status(self) -> str:
+        rate = self.rate()
         recent = self.latencies_ms[-30:]
         shares = 100.0 * self.states / max(self.states.sum(), 1.0)
         error = np.mean(self.errors_mm[-480:]) if self.errors_mm else float('nan')
@@ -215,6 +222,10 @@ def _parse_args(argv):
                              'the person (the synthetic scene: its rig\'s)')
     parser.add_argument('--out', type=Path, default=Path('runs'),
                         help='parent folder of the run folder (default runs/)')
+    parser.add_argument('--cache', default='',
+                        help='scene cache folder for the rendered-ahead scene (default '
+                             '$STEREO_MOCAP_CACHE_DIR or ~/.cache/stereo_mocap/scenes; '
+                             '"none": render into the source\'s memory every run)')
     args = parser.parse_args(argv)
     if (args.video is None) != (args.calibration is None):
         parser.error('--video and --calibration go together')
@@ -249,9 +260,69 @@ def _video_source(args) -> tuple[dict, int]:
     return parameters, min(counts)
 
 
+@dataclass
+class DemoRun:
+    """What one demo run delivered and recorded (``make bench-demo-loop`` collects these).
+
+    Attributes:
+        code: the demo's exit status (0: every check passed).
+        run_dir: the run's folder (bag, logs).
+        expected_frames: the pairs the source was to publish.
+        joint_states: joint states this process received.
+        latency_ms: (p50, p95) from capture stamp (or camera_info) to joint state, ms.
+        fps: joint states a second while they arrived.
+        recorded: topic -> (messages in the bag, messages sent; None when unknown).
+        shortfalls: topic -> why it is short (every short topic has one).
+        tracebacks: labels of the nodes whose log holds a Python traceback.
+        exit_codes: each node's exit code (None: killed after the stop timeout).
+        interrupted: stopped by Ctrl-C.
+    """
+
+    code: int
+    run_dir: Path
+    expected_frames: int
+    joint_states: int = 0
+    latency_ms: tuple[float, float] = (float('nan'), float('nan'))
+    fps: float = 0.0
+    recorded: dict = field(default_factory=dict)
+    shortfalls: dict = field(default_factory=dict)
+    tracebacks: list = field(default_factory=list)
+    exit_codes: dict = field(default_factory=dict)
+    interrupted: bool = False
+
+
 def main(argv=None) -> int:
     """Entry point (also the ``demo`` console script)."""
-    args = _parse_args(sys.argv[1:] if argv is None else argv)
+    return run(_parse_args(sys.argv[1:] if argv is None else argv)).code
+
+
+def _render_scene_ahead(source_parameters: dict, cache: str) -> None:
+    """Render the source's scene into the scene cache now, with a progress bar.
+
+    The source then reads it from the cache (``prerender_cache_dir``) and starts at once;
+    a scene rendered in an earlier run is not rendered again.
+
+    Raises:
+        StereoMocapError: the scene cannot be built or the cache not written.
+    """
+    from stereo_mocap.core.scene.frame_cache import progress_bar, rendered_frames
+    from stereo_mocap.core.scene.synthetic import SyntheticStereoScene
+    from stereo_mocap.nodes.stereo_source import synthetic_scene_config
+
+    scene = SyntheticStereoScene(synthetic_scene_config(source_parameters))
+    started = time.monotonic()
+
+    def show(done: int, total: int) -> None:
+        print(f'\rRendering the scene ahead {progress_bar(done, total, started)}', end='',
+              flush=True)
+
+    frames, cached = rendered_frames(scene, Path(cache) if cache else None, progress=show)
+    print(('Scene read from the cache ' if cached else '\nScene cached in ')
+          + f'{frames.entry} ({len(frames)} frames, {time.monotonic() - started:.1f} s)')
+
+
+def run(args) -> DemoRun:
+    """Run the demo once (see the module docstring); prints as it goes."""
     import rclpy
     import rclpy.executors
 
@@ -259,13 +330,13 @@ def main(argv=None) -> int:
     if args.world is not None and not args.world.is_file():
         print(f'--world {args.world}: no such file (make calibrate ARGS="--world ..." writes '
               f'world.yaml)', file=sys.stderr)
-        return 2
+        return DemoRun(2, args.world, 0)
     if args.video is not None:
         try:
             source_parameters, expected_frames = _video_source(args)
         except StereoMocapError as error:
             print(f'--video: {error}', file=sys.stderr)
-            return 2
+            return DemoRun(2, args.video[0], 0)
         name = f'video-{args.video[0].stem}'
     elif args.bag is not None:
         try:
@@ -273,7 +344,7 @@ def main(argv=None) -> int:
             expected_frames = _pairs_in_bag(args.bag, bag_topics)
         except StereoMocapError as error:
             print(f'--bag {args.bag}: {error}', file=sys.stderr)
-            return 2
+            return DemoRun(2, args.bag, 0)
         name = f'replay-{args.bag.resolve().name}'
         source_parameters = {'source': 'bag', 'bag_path': str(args.bag.resolve()),
                              'bag_rate': args.rate, **bag_topics}
@@ -288,7 +359,13 @@ def main(argv=None) -> int:
         source_parameters = {'motion': args.motion, 'duration_s': args.duration,
                              'fps': args.fps, 'noise_sigma': args.noise,
                              'blur_sigma_px': args.blur, 'seed': args.seed,
-                             'prerender': bool(expected_frames <= PRERENDER_MAX_FRAMES)}
+                             'prerender': bool(expected_frames <= PRERENDER_MAX_FRAMES),
+                             'prerender_cache_dir': args.cache}
+        if source_parameters['prerender'] and args.cache != 'none':
+            try:
+                _render_scene_ahead(source_parameters, args.cache)
+            except StereoMocapError as error:   # the source renders into memory instead
+                print(f'\nScene cache: {error}')
     run_dir = (args.out / f'{datetime.now():%Y%m%d-%H%M%S}-{name}').resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     images = ()
@@ -359,19 +436,25 @@ def main(argv=None) -> int:
         rclpy.try_shutdown(context=context)
     print('\r' + watcher.status())
     delivered = 100.0 * watcher.joint_states / max(expected_frames, 1)
-    latency = np.percentile(watcher.latencies_ms, [50, 95]) if watcher.latencies_ms else [
-        float('nan')] * 2
+    latency = tuple(np.percentile(watcher.latencies_ms, [50, 95])) if watcher.latencies_ms \
+        else (float('nan'),) * 2
     print(f'{"Interrupted" if interrupted else "Finished"}: {watcher.joint_states} of '
-          f'{expected_frames} frames delivered ({delivered:.0f} %), latency p50 '
-          f'{latency[0]:.1f} ms p95 {latency[1]:.1f} ms, mean joint error '
+          f'{expected_frames} frames delivered ({delivered:.0f} %) at {watcher.rate():.1f} fps, '
+          f'latency p50 {latency[0]:.1f} ms p95 {latency[1]:.1f} ms, mean joint error '
           + (f'{np.mean(watcher.errors_mm):.1f} mm.' if watcher.errors_mm else
              'n/a (no ground truth).'))
     print(f'Node exit codes: {codes}')
-    short = _report_recording(run_dir / 'bag', topics, graph.log('source'),
-                              watcher.joint_states)
+    recorded, shortfalls = _report_recording(run_dir / 'bag', topics, graph.log('source'),
+                                             graph.log('recorder'), watcher.joint_states)
+    tracebacks = [label for label in graph.processes if _TRACEBACK in graph.log(label)]
+    if tracebacks:
+        print(f'Tracebacks in the logs of: {", ".join(tracebacks)}')
     print(f'Bag: {run_dir / "bag"} (opens in ros2 bag, Foxglove, PlotJuggler); logs: '
           f'{run_dir / "logs"}')
-    return 0 if delivered >= 90.0 and not interrupted and not short else 1
+    passed = delivered >= 90.0 and not interrupted and not shortfalls and not tracebacks
+    return DemoRun(0 if passed else 1, run_dir, expected_frames, watcher.joint_states,
+                   latency, watcher.rate(), recorded, shortfalls, tracebacks, codes,
+                   interrupted)
 
 
 def _stop(graph) -> dict:
@@ -383,36 +466,56 @@ def _stop(graph) -> dict:
     return graph.stop(first=('source',), last=('recorder',), settle_s=STOP_SETTLE_S)
 
 
-def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str,
-                      joint_states: int) -> list[str]:
-    """Print what the recorder wrote per topic against what was sent; returns the short ones.
+def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str, recorder_log: str,
+                      joint_states: int) -> tuple[dict, dict]:
+    """Print what the recorder wrote per topic against what was sent, and why any is short.
 
     Sent: the source's own topics carry one message per pair it published (its last log
     line says how many); the skeleton's topics one per joint state this process received
-    (the recorder subscribes to the same publishers, reliably).
+    (the recorder subscribes to the same publishers, reliably). The causes come from the
+    recorder's log: the publication sequence numbers each topic covered, and its
+    ``shortfall:`` lines (messages published before it was matched, or lost in between);
+    what was sent after the last one it received is counted here.
+
+    Returns:
+        topic -> (recorded, sent or None), and topic -> cause for each short topic.
     """
     from stereo_mocap.ros.bag_io import BagReader
 
     found = re.findall(r'(\d+) stereo (?:frames|pairs) published', source_log)
     published = int(found[-1]) if found else None
+    covered = {topic: int(last) for topic, last in
+               re.findall(r'(/[\w/]+): \d+ \(sequence \d+-(\d+)\)', recorder_log)}
+    missed = dict(re.findall(r'shortfall: (/[\w/]+): (.*)', recorder_log))
     try:
         with BagReader(bag) as reader:
             counts = reader.message_counts()
     except StereoMocapError as error:
         print(f'Recorded: cannot read the bag ({error})')
-        return list(topics)
-    short = []
-    cells = []
+        return {}, {topic: f'the bag cannot be read ({error})' for topic in topics}
+    recorded, shortfalls, cells = {}, {}, []
     for topic in topics:
         expected = joint_states if topic.startswith('/skeleton/') else published
         got = counts.get(topic, 0)
+        recorded[topic] = (got, expected)
         cells.append(f'{topic} {got}' + ('' if expected is None else f'/{expected}'))
+        causes = [missed[topic]] if topic in missed else []
         if expected is not None and got < expected:
-            short.append(f'{topic}: {got} of {expected}')
+            last = covered.get(topic)
+            if got == 0:
+                causes.append('none received (so no sequence number says whether the '
+                              'recorder was matched late or lost them all)')
+            elif last is not None and last < expected:
+                causes.append(f'{expected - last} sent after the last one received '
+                              f'(sequence {last + 1}-{expected}): the recorder stopped first')
+            causes = causes or [f'{expected - got} missing, cause unknown']
+        if causes:
+            shortfalls[topic] = '; '.join(causes)
     print('Recorded (got/sent): ' + ', '.join(cells))
-    if short:
-        print('The bag is short: ' + '; '.join(short))
-    return short
+    if shortfalls:
+        print('The bag is short: ' + '; '.join(f'{topic}: {why}'
+                                               for topic, why in shortfalls.items()))
+    return recorded, shortfalls
 
 
 if __name__ == '__main__':

@@ -52,7 +52,16 @@ Parameters (all read-only, validated at start-up; a bad value stops the node wit
 
 Shutdown: on SIGINT/SIGTERM, an external rclpy shutdown, ``max_duration_s`` or a discovery
 failure the bag is closed in a ``finally`` block (summary and metadata.yaml written; a second
-Ctrl-C during closing is ignored), and the node logs the bag path and per-topic message counts.
+Ctrl-C during closing is ignored), and the node logs the bag path and per-topic message counts,
+each with the publication sequence numbers it covered (``/a: 300 (sequence 1-300)``).
+
+Shortfall: every DDS publisher numbers its messages 1, 2, 3, ... and the number comes with each
+message, so for a topic with one publisher the recorder knows, at close, how many were
+published before its subscription was matched (first number - 1) and how many were lost in
+between (skipped numbers); each topic that missed some is logged as a warning
+``shortfall: <topic>: <how many, and where>`` and ``Recorder.close()`` returns them. What a
+publisher sent after the last message that arrived only its own count shows (``make demo``
+compares the bag with the source's pair count and names those too; see ``ros.delivery``).
 A bag that got no message at all is removed (the recorder created its folder; left behind it
 would only block a rerun with the same ``output``).
 
@@ -95,6 +104,7 @@ from rclpy.task import Future
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.nodes.run import check_overrides, init_ros
 from stereo_mocap.ros.bag_io import DEFAULT_QOS, STORAGES, BagWriter, message_class
+from stereo_mocap.ros.delivery import DeliveryLedger
 
 #: History depth of every recording subscription.
 QUEUE_DEPTH = 100
@@ -201,6 +211,8 @@ class Recorder(Node):
         self.finished = Future()
         #: Messages written per topic (only subscribed topics appear).
         self.counts: dict[str, int] = {}
+        #: What each topic delivered, by publication sequence number (what it missed).
+        self.delivery = DeliveryLedger()
         self._dropped = 0
         self._subscriptions_by_topic: dict[str, Any] = {}
         self._classes: dict[str, type] = {}
@@ -327,6 +339,7 @@ class Recorder(Node):
             self.get_logger().warn(f'{topic}: offered QoS not recorded ({exc})')
             self._bag.add_topic(topic, msgtype, qos=[])
         self.counts[topic] = 0
+        self.delivery.saw_publishers(topic, len(offered))
         self._classes[topic] = cls
         qos = subscription_qos(offered)
         self._create_subscription(topic, qos)
@@ -368,8 +381,9 @@ class Recorder(Node):
 
     # -- recording --
 
-    def _on_message(self, topic: str, data: bytes) -> None:
+    def _on_message(self, topic: str, data: bytes, info: dict) -> None:
         stamp_ns = self.get_clock().now().nanoseconds
+        self.delivery.add(topic, info.get('publication_sequence_number'))
         try:
             self._bag.write_serialized(topic, data, stamp_ns)
         except StereoMocapError as exc:
@@ -392,28 +406,47 @@ class Recorder(Node):
 
     # -- shutdown --
 
-    def close(self) -> None:
-        """Close the bag (summary and metadata.yaml) and log its path and counts; idempotent."""
+    def close(self) -> dict[str, str]:
+        """Close the bag (summary and metadata.yaml), log its counts and what was missed.
+
+        Each topic's count comes with the publication sequence numbers it covered; a topic
+        that is known to have missed messages (published before it was matched, or lost in
+        between: see ``ros.delivery``) is logged as a warning ``shortfall: <topic>: ...``.
+        Idempotent.
+
+        Returns:
+            Topic -> what it missed, for the topics known to have missed messages.
+        """
         if self._closed:
-            return
+            return self.delivery.shortfalls()
         self._closed = True
+        # After Ctrl-C the context is shut down and the node logger cannot reach /rosout.
+        alive = self.context.ok()
+        for topic in self._subscriptions_by_topic if alive else ():
+            # A second publisher seen only now makes the sequence numbers meaningless.
+            self.delivery.saw_publishers(topic, self.count_publishers(topic))
         for subscription in self._subscriptions_by_topic.values():
             self.destroy_subscription(subscription)
         self._subscriptions_by_topic.clear()
         self._bag.close()
         total = sum(self.counts.values())
-        per_topic = ', '.join(f'{t}: {n}' for t, n in self.counts.items()) or 'no topic'
+        per_topic = ', '.join(
+            f'{t}: {n} {self.delivery.topics[t].summary()}'.rstrip()
+            for t, n in self.counts.items()) or 'no topic'
         dropped = f', {self._dropped} dropped' if self._dropped else ''
-        # After Ctrl-C the context is shut down and the node logger cannot reach /rosout.
-        logger = (self.get_logger() if self.context.ok()
+        logger = (self.get_logger() if alive
                   else rclpy.logging.get_logger(f'{self.get_name()}_shutdown'))
         logger.info(
             f'bag {self.output} closed: {total} messages ({per_topic}){dropped}')
+        shortfalls = self.delivery.shortfalls()
+        for topic, missed in shortfalls.items():
+            logger.warn(f'shortfall: {topic}: {missed}')
         if total == 0:
             # The folder is ours (an existing path is refused) and holds nothing: left
             # behind, it would only block a rerun with the same output.
             shutil.rmtree(self.output, ignore_errors=True)
             logger.info(f'no message recorded: removed the empty bag {self.output}')
+        return shortfalls
 
     def drain(self, quiet_s: float = DRAIN_QUIET_S, limit_s: float = DRAIN_LIMIT_S) -> None:
         """Record on after a stop request until no message came for ``quiet_s`` seconds.

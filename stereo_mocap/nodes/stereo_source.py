@@ -115,6 +115,8 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 from rclpy import logging as rclpy_logging
@@ -138,6 +140,7 @@ from stereo_mocap.core.geometry.camera_info_yaml import (
     stereo_rig_from_infos,
 )
 from stereo_mocap.core.io import capture
+from stereo_mocap.core.scene.frame_cache import progress_bar, rendered_frames
 from stereo_mocap.core.scene.motions import MOTIONS
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
@@ -241,6 +244,25 @@ def _capture_parameters() -> dict:
         'rate': (1.0, _descriptor(
             'source:=video, images: playback speed factor (1 = real time)', 0.01, 100.0)),
     }
+
+
+def synthetic_scene_config(parameters: dict) -> SceneConfig:
+    """The synthetic scene of this node's parameters (``make demo`` renders the same one).
+
+    Args:
+        parameters: ``motion``, ``duration_s``, ``fps`` and optionally ``bvh_path``,
+            ``body_height_m``, ``seed``, ``noise_sigma``, ``blur_sigma_px`` (the node's
+            defaults otherwise).
+    """
+    render = RenderOptions()
+    return SceneConfig(
+        motion=parameters['motion'], bvh_path=parameters.get('bvh_path') or None,
+        duration_s=float(parameters['duration_s']), fps=float(parameters['fps']),
+        body_height_m=float(parameters.get('body_height_m', DEFAULT_BODY_HEIGHT_M)),
+        seed=int(parameters.get('seed', SceneConfig.seed)),
+        render=RenderOptions(
+            noise_sigma=float(parameters.get('noise_sigma', render.noise_sigma)),
+            blur_sigma_px=float(parameters.get('blur_sigma_px', render.blur_sigma_px))))
 
 
 def camera_info_path(url: str) -> str:
@@ -380,10 +402,14 @@ class StereoSource(Node):
                 'the synthetic person\'s height, m', 0.3, 3.0)),
             'loop': (False, _descriptor('start the scene or bag again when it ends')),
             'prerender': (False, _descriptor(
-                'synthetic: render every frame before the scene starts (memory: 0.6 MB a '
-                'pair) and stamp each pair when it is published, so the scene holds real time '
-                'and latency measures the graph; off: render on the fly, stamped on the '
-                'scene clock, a warning when that falls behind')),
+                'synthetic: render every frame before the scene starts, into the scene cache '
+                '(disk: 0.6 MB a pair; a scene rendered before is read from it at once), and '
+                'stamp each pair when it is published, so the scene holds real time and '
+                'latency measures the graph; off: render on the fly, stamped on the scene '
+                'clock, a warning when that falls behind')),
+            'prerender_cache_dir': ('', _descriptor(
+                'prerender: the scene cache folder ("": $STEREO_MOCAP_CACHE_DIR or '
+                '~/.cache/stereo_mocap/scenes; "none": no cache, rendered into memory)')),
             'left_frame_id': ('left_camera_optical_frame', _descriptor(
                 'frame_id of the left images and camera_info (all but bag)')),
             'right_frame_id': ('right_camera_optical_frame', _descriptor(
@@ -440,11 +466,7 @@ class StereoSource(Node):
     # -- synthetic scene --
 
     def _init_synthetic(self, p: dict) -> None:
-        config = SceneConfig(
-            motion=p['motion'], bvh_path=p['bvh_path'] or None, duration_s=p['duration_s'],
-            fps=p['fps'], body_height_m=p['body_height_m'], seed=p['seed'],
-            render=RenderOptions(noise_sigma=p['noise_sigma'],
-                                 blur_sigma_px=p['blur_sigma_px']))
+        config = synthetic_scene_config(p)
         self._scene = SyntheticStereoScene(config)
         self._frame_ids = {'left': p['left_frame_id'], 'right': p['right_frame_id']}
         self._world_frame = p['world_frame']
@@ -459,23 +481,43 @@ class StereoSource(Node):
         self._images: dict[str, Image | None] = dict.fromkeys(_SIDES)
         self._truth_solver = JointAngleSolver(self._scene.skeleton)
         self._start_ns: int | None = None
-        self._frames = self._render_ahead() if p['prerender'] else None
+        self._frames = self._render_ahead(p['prerender_cache_dir']) if p['prerender'] else None
         self._behind_warned = False
         self.get_logger().info(
             f'synthetic scene: {config.motion if config.bvh_path is None else config.bvh_path}'
             f', {self._scene.num_frames} frames at {config.fps:g} fps'
             f'{" (looping)" if self._loop else ""}')
 
-    def _render_ahead(self) -> list:
-        """Every frame of the scene, rendered now (before the start barrier)."""
-        count = self._scene.num_frames
-        frames, started, next_report = [], time.monotonic(), 0.0
-        for index in range(count):
-            frames.append(self._scene.frame(index))
-            if time.monotonic() >= next_report or index == count - 1:
-                self.get_logger().info(f'rendering the scene ahead: {index + 1} of {count} '
-                                       f'frames ({time.monotonic() - started:.1f} s)')
+    def _render_ahead(self, cache_dir: str) -> Sequence:
+        """Every frame of the scene: from the scene cache, or rendered now (into it).
+
+        Before the start barrier, so the scene then plays at its rate. An unusable cache
+        folder is logged, and the scene rendered into memory instead.
+        """
+        started = next_report = time.monotonic()
+
+        def report(done: int, total: int) -> None:
+            nonlocal next_report
+            if time.monotonic() >= next_report or done == total:
+                self.get_logger().info(
+                    f'rendering the scene ahead {progress_bar(done, total, started)}')
                 next_report = time.monotonic() + 2.0
+
+        if cache_dir != 'none':
+            try:
+                frames, cached = rendered_frames(self._scene, Path(cache_dir) if cache_dir
+                                                 else None, progress=report)
+            except StereoMocapError as error:
+                self.get_logger().warn(f'{error}: rendering the scene into memory instead')
+            else:
+                self.get_logger().info(
+                    f'scene {"read from" if cached else "rendered into"} the cache '
+                    f'{frames.entry} ({time.monotonic() - started:.1f} s)')
+                return frames
+        frames = []
+        for index in range(self._scene.num_frames):
+            frames.append(self._scene.frame(index))
+            report(index + 1, self._scene.num_frames)
         return frames
 
     def _start_scene(self) -> None:

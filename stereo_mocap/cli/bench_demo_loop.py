@@ -1,0 +1,114 @@
+"""`make bench-demo-loop`: ``make demo`` N times in a row, and whether the recorder lost anything.
+
+Each run is the whole demo (``cli/demo.py``: the graph started, the scene played, the graph
+stopped source first and recorder last, the bag read back), on a private ROS domain. Per run
+it lists the joint states delivered, the frame rate and latency the demo printed, each
+recorded topic's count against what was sent, every shortfall with its cause (from the
+recorder's publication sequence numbers and the source's pair count: published before the
+recorder was matched, lost in between, sent after the recorder stopped), the nodes whose logs
+hold a traceback, and exit codes other than 0. Writes a Markdown report (default
+``benchmarks/results/demo_loop.md``); each run's own output goes to ``<out>/run-NN.txt``.
+Exit status 1 when any run failed its checks.
+"""
+
+import argparse
+import contextlib
+import io
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stereo_mocap.cli import demo
+from stereo_mocap.cli.bench_accuracy import _commit
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def run_loop(runs: int, demo_argv: list[str], out: Path) -> list[demo.DemoRun]:
+    """Run the demo ``runs`` times with ``demo_argv`` (``--out`` is set to ``out``)."""
+    results = []
+    for number in range(1, runs + 1):
+        captured = io.StringIO()
+        started = time.monotonic()
+        with contextlib.redirect_stdout(captured):
+            result = demo.run(demo._parse_args([*demo_argv, '--out', str(out)]))
+        (out / f'run-{number:02d}.txt').write_text(captured.getvalue())
+        results.append(result)
+        print(f'run {number:2d}/{runs}: {_verdict(result)} ({time.monotonic() - started:.0f} s, '
+              f'{result.joint_states}/{result.expected_frames} joint states, p95 '
+              f'{result.latency_ms[1]:.0f} ms)', flush=True)
+    return results
+
+
+def _verdict(result: demo.DemoRun) -> str:
+    problems = [f'{topic} short: {why}' for topic, why in result.shortfalls.items()]
+    problems += [f'traceback in {label}' for label in result.tracebacks]
+    problems += [f'{label} exited {code}' for label, code in result.exit_codes.items()
+                 if code != 0]
+    if result.joint_states < result.expected_frames:
+        problems.append(f'{result.expected_frames - result.joint_states} joint states not '
+                        f'received')
+    return '; '.join(problems) or 'ok'
+
+
+def report(results: list[demo.DemoRun], demo_argv: list[str], commit: str) -> str:
+    """The Markdown report of a loop."""
+    clean = sum(1 for r in results if not r.shortfalls)
+    topics = list(results[0].recorded) if results else []
+    p95 = [r.latency_ms[1] for r in results]
+    lines = [
+        '# Demo loop: does the recorder lose anything?', '',
+        f'Command: `make bench-demo-loop ARGS="--runs {len(results)} '
+        f'{" ".join(demo_argv)}"` (`python -m stereo_mocap.cli.bench_demo_loop`): the whole '
+        f'`make demo` {len(results)} times in a row, each on its own ROS domain. Commit '
+        f'{commit}. Machine: {os.cpu_count()} cores ({platform.machine()}), shared: other '
+        f'engineers\' test suites ran on it at the same time.', '',
+        f'**{clean} of {len(results)} runs without shortfall** '
+        f'({sum(len(r.shortfalls) for r in results)} short topics in all); '
+        f'{sum(1 for r in results if r.tracebacks)} runs with a traceback in a node log; '
+        f'{sum(1 for r in results if r.code)} runs failed a check. Latency p95 over the runs: '
+        f'median {np.median(p95):.0f} ms, worst {max(p95):.0f} ms.', '',
+        'Recorded: messages in the bag / sent (the source\'s topics: the pairs it '
+        'published; the skeleton\'s: the joint states the demo received). A shortfall names '
+        'its cause, from the recorder\'s publication sequence numbers.', '',
+        '| run | joint states | fps | latency p50 / p95 (ms) | '
+        + ' | '.join(topics) + ' | verdict |',
+        '|---|---|---|---|' + '---|' * len(topics) + '---|',
+    ]
+    for number, r in enumerate(results, 1):
+        cells = [f'{got}/{"?" if sent is None else sent}' for got, sent in r.recorded.values()]
+        lines.append(f'| {number} | {r.joint_states}/{r.expected_frames} | {r.fps:.1f} | '
+                     f'{r.latency_ms[0]:.0f} / {r.latency_ms[1]:.0f} | ' + ' | '.join(cells)
+                     + f' | {_verdict(r)} |')
+    return '\n'.join(lines) + '\n'
+
+
+def main(argv=None) -> int:
+    """Entry point: run the loop, write the report; 1 when any run failed a check."""
+    parser = argparse.ArgumentParser(
+        prog='stereo_mocap bench-demo-loop',
+        description='Run make demo N times and report every recorded topic\'s shortfall.')
+    parser.add_argument('--runs', type=int, default=20)
+    parser.add_argument('--out', type=Path, default=None,
+                        help='folder of the runs (default: a new temporary folder)')
+    parser.add_argument('--results', type=Path,
+                        default=REPO_ROOT / 'benchmarks' / 'results' / 'demo_loop.md')
+    args, demo_argv = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+    demo._parse_args(demo_argv)   # the demo's own options, checked before the first run
+    out = args.out or Path(tempfile.mkdtemp(prefix='stereo_mocap_demo_loop_'))
+    out.mkdir(parents=True, exist_ok=True)
+    print(f'{args.runs} demo runs ({" ".join(demo_argv) or "defaults"}) in {out}', flush=True)
+    results = run_loop(args.runs, demo_argv, out)
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    args.results.write_text(report(results, demo_argv, _commit()))
+    print(f'written to {args.results}')
+    return 1 if any(r.code for r in results) else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
