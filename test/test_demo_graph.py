@@ -21,6 +21,7 @@ def test_graph_description_and_command_lines():
     source = node_command(specs[-1])
     assert 'motion:=arm_wave' in source and 'loop:=false' in source
     assert 'topics:=[/a,/b]' in node_command(specs[0])
+    assert "prerender_cache_dir:=''" in node_command(stereo_graph({'prerender_cache_dir': ''})[-1])
     info = ('/stereo/left/camera_info', '/stereo/right/camera_info')
     recorded = stereo_graph(record_topics=info)
     assert recorded[-1].parameters['min_camera_info_subscribers'] == 3   # + the recorder

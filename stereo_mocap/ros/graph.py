@@ -140,6 +140,8 @@ def _parameter_text(value) -> str:
         return 'true' if value else 'false'
     if isinstance(value, (list, tuple)):
         return '[' + ','.join(_parameter_text(v) for v in value) + ']'
+    if value == '':
+        return "''"   # 'name:=' alone is refused by rcl's argument parser
     return str(value)
 
 
