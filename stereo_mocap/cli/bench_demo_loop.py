@@ -52,7 +52,7 @@ def _verdict(result: demo.DemoRun) -> str:
                  if code != 0]
     if result.joint_states < result.expected_frames:
         problems.append(f'{result.expected_frames - result.joint_states} joint states not '
-                        f'received')
+                        f'received (lost inside the graph, not by the recorder)')
     return '; '.join(problems) or 'ok'
 
 
@@ -77,14 +77,14 @@ def report(results: list[demo.DemoRun], demo_argv: list[str], commit: str) -> st
         'published; the skeleton\'s: the joint states the demo received). A shortfall names '
         'its cause, from the recorder\'s publication sequence numbers.', '',
         '| run | joint states | fps | latency p50 / p95 (ms) | '
-        + ' | '.join(topics) + ' | verdict |',
-        '|---|---|---|---|' + '---|' * len(topics) + '---|',
+        + ' | '.join(topics) + ' | verdict | losses the nodes logged |',
+        '|---|---|---|---|' + '---|' * len(topics) + '---|---|',
     ]
     for number, r in enumerate(results, 1):
         cells = [f'{got}/{"?" if sent is None else sent}' for got, sent in r.recorded.values()]
         lines.append(f'| {number} | {r.joint_states}/{r.expected_frames} | {r.fps:.1f} | '
                      f'{r.latency_ms[0]:.0f} / {r.latency_ms[1]:.0f} | ' + ' | '.join(cells)
-                     + f' | {_verdict(r)} |')
+                     + f' | {_verdict(r)} | {r.losses or "-"} |')
     return '\n'.join(lines) + '\n'
 
 

@@ -48,6 +48,7 @@ from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.ros.graph import (
     GraphProcesses,
     local_ros_environment,
+    logged_losses,
     stereo_graph,
     use_graph_dds_profile,
 )
@@ -58,16 +59,6 @@ _SIDES = ('left', 'right')
 _FRAME_IDS = {'left': 'left_camera_optical_frame', 'right': 'right_camera_optical_frame'}
 # Bag stamps start here (2026-01-01), any fixed epoch does: the latency is not taken from them.
 _BAG_EPOCH_NS = 1_767_225_600 * 1_000_000_000
-# What the nodes log when they lose a frame, so a drop is always attributed.
-_LOSS_PATTERNS = {
-    'triangulator': (r'(\d+) joints_2d frames left unpaired', r'(\d+) frames skipped between',
-                     r'\((\d+) joints_2d frames dropped while waiting'),
-    'tracker_left': (r'bad image dropped \((\d+) so far', r'(\d+) hints older than'),
-    'tracker_right': (r'bad image dropped \((\d+) so far', r'(\d+) hints older than'),
-    'solver': (r'frame dropped',),
-}
-
-
 def _cpu_seconds(pid: int) -> float:
     """User + system CPU seconds a process has used so far (Linux /proc)."""
     with open(f'/proc/{pid}/stat') as stat:
@@ -173,21 +164,6 @@ class _Watcher:
                            for stamp, received in self.received.items()])
 
 
-def _losses(graph: GraphProcesses) -> str:
-    """The last count each node logged of each kind of loss ('' if none)."""
-    found = []
-    for label, patterns in _LOSS_PATTERNS.items():
-        text = graph.log(label)
-        for pattern in patterns:
-            matches = re.findall(pattern, text)
-            if matches:
-                count = matches[-1] if matches[-1] else str(len(matches))
-                if count == '0':
-                    continue
-                found.append(f'{label}: {count} x "{pattern.split(")", 1)[-1].strip()}"')
-    return '; '.join(found)
-
-
 def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: float,
              work_dir: Path, node_env: dict, idle_timeout_s: float = 3.0) -> dict:
     """Run the graph once, replaying ``bag`` at ``bag_rate``; what was delivered and how fast.
@@ -244,7 +220,7 @@ def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: fl
                 span_s = max(watcher.last_joint_s - watcher.first_info_s, 1e-6)
             exited = graph.exited()
             graph.stop()
-            losses = _losses(graph)
+            losses = logged_losses(graph)
             callbacks = {}
             for label in graph.processes:
                 found = re.findall(r'callback CPU: ([\d.]+) ms per frame', graph.log(label))

@@ -46,6 +46,7 @@ from stereo_mocap.core.states import TrackState
 from stereo_mocap.ros.graph import (
     GraphProcesses,
     local_ros_environment,
+    logged_losses,
     stereo_graph,
     use_graph_dds_profile,
 )
@@ -274,6 +275,7 @@ class DemoRun:
         recorded: topic -> (messages in the bag, messages sent; None when unknown).
         shortfalls: topic -> why it is short (every short topic has one).
         tracebacks: labels of the nodes whose log holds a Python traceback.
+        losses: what the nodes logged as lost inside the graph (``ros.graph.LOSS_PATTERNS``).
         exit_codes: each node's exit code (None: killed after the stop timeout).
         interrupted: stopped by Ctrl-C.
     """
@@ -287,6 +289,7 @@ class DemoRun:
     recorded: dict = field(default_factory=dict)
     shortfalls: dict = field(default_factory=dict)
     tracebacks: list = field(default_factory=list)
+    losses: str = ''
     exit_codes: dict = field(default_factory=dict)
     interrupted: bool = False
 
@@ -407,27 +410,14 @@ def run(args) -> DemoRun:
     graph = GraphProcesses(specs, run_dir / 'logs', env)
     try:
         with graph:
-            started = time.monotonic()
-            next_print = 0.0
-            while True:
-                executor.spin_once(timeout_sec=0.05)
-                now = time.monotonic()
-                if graph.exited():
-                    print(f'\nA node stopped early: {graph.exited()} (see its log in '
-                          f'{run_dir / "logs"})')
-                    break
-                if watcher.joint_states == 0 and now - started > startup_timeout_s:
-                    print(f'\nNo joint states after {startup_timeout_s:.0f} s; see the logs in '
-                          f'{run_dir / "logs"}')
-                    break
-                if watcher.joint_states >= expected_frames or (
-                        watcher.last_receive and now - watcher.last_receive > IDLE_END_S):
-                    break
-                if now >= next_print:
-                    print('\r' + watcher.status(), end='', flush=True)
-                    next_print = now + 0.5
+            try:
+                _watch(graph, watcher, executor, expected_frames, startup_timeout_s)
+            except KeyboardInterrupt:
+                # Ctrl-C reaches this process alone (the nodes have a process group of
+                # their own), so the graph is stopped in order here, as at the scene's end.
+                interrupted = True
             codes = _stop(graph)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:   # a second Ctrl-C while stopping: every node at once
         interrupted = True
         codes = _stop(graph)
     finally:
@@ -453,8 +443,32 @@ def run(args) -> DemoRun:
           f'{run_dir / "logs"}')
     passed = delivered >= 90.0 and not interrupted and not shortfalls and not tracebacks
     return DemoRun(0 if passed else 1, run_dir, expected_frames, watcher.joint_states,
-                   latency, watcher.rate(), recorded, shortfalls, tracebacks, codes,
-                   interrupted)
+                   latency, watcher.rate(), recorded, shortfalls, tracebacks,
+                   logged_losses(graph), codes, interrupted)
+
+
+def _watch(graph, watcher: _Watcher, executor, expected_frames: int,
+           startup_timeout_s: float) -> None:
+    """Print the status line until the scene is delivered, idle, or a node stopped early."""
+    started = time.monotonic()
+    next_print = 0.0
+    while True:
+        executor.spin_once(timeout_sec=0.05)
+        now = time.monotonic()
+        if graph.exited():
+            print(f'\nA node stopped early: {graph.exited()} (see its log in '
+                  f'{graph.log_dir})')
+            return
+        if watcher.joint_states == 0 and now - started > startup_timeout_s:
+            print(f'\nNo joint states after {startup_timeout_s:.0f} s; see the logs in '
+                  f'{graph.log_dir}')
+            return
+        if watcher.joint_states >= expected_frames or (
+                watcher.last_receive and now - watcher.last_receive > IDLE_END_S):
+            return
+        if now >= next_print:
+            print('\r' + watcher.status(), end='', flush=True)
+            next_print = now + 0.5
 
 
 def _stop(graph) -> dict:

@@ -155,6 +155,8 @@ SOURCES = ('synthetic', 'bag', 'camera', 'video', 'images')
 #: The sources whose frames come from files or devices, with camera_info from YAML files.
 CAPTURE_SOURCES = ('camera', 'video', 'images')
 _SIDES = ('left', 'right')
+#: The ground truth's states: every joint TRACKED.
+_ALL_TRACKED = np.full(NUM_JOINTS, int(TrackState.TRACKED), dtype=np.uint8)
 _WAIT_POLL_S = 0.1
 #: The bag topics replayed by default: what the recorder records from this node.
 DEFAULT_BAG_TOPICS = {
@@ -482,6 +484,10 @@ class StereoSource(Node):
         self._truth_solver = JointAngleSolver(self._scene.skeleton)
         self._start_ns: int | None = None
         self._frames = self._render_ahead(p['prerender_cache_dir']) if p['prerender'] else None
+        # Rendered ahead, the true joint angles are solved ahead too (2.3 ms a frame here,
+        # which the source would otherwise spend beside the graph at publication).
+        self._truth_poses = ([self._truth_pose(frame.truth) for frame in self._frames]
+                             if self._frames is not None and self._ground_truth else None)
         self._behind_warned = False
         self.get_logger().info(
             f'synthetic scene: {config.motion if config.bvh_path is None else config.bvh_path}'
@@ -546,7 +552,9 @@ class StereoSource(Node):
             self._check_real_time(number, stamp_ns)
         self._publish_pair(stamp_ns, frame.left_image, frame.right_image)
         if self._ground_truth:
-            self._publish_truth(frame.truth, conversions.ns_to_stamp(stamp_ns))
+            pose = (self._truth_poses[index] if self._truth_poses is not None
+                    else self._truth_pose(frame.truth))
+            self._publish_truth(frame.truth, pose, conversions.ns_to_stamp(stamp_ns))
 
     def _check_real_time(self, number: int, stamp_ns: int) -> None:
         """Say so, once, when rendering on the fly falls behind the scene clock."""
@@ -558,17 +566,22 @@ class StereoSource(Node):
                 f'goes out {1000.0 * behind_s:.0f} ms after its stamp, and latency measured '
                 f'from these stamps includes that; prerender:=true renders the scene first')
 
-    def _publish_truth(self, truth, stamp) -> None:
-        states = np.full(NUM_JOINTS, int(TrackState.TRACKED), dtype=np.uint8)
+    def _truth_pose(self, truth):
+        """The joint angles the solver finds from the true joints, or why it found none."""
+        try:
+            return self._truth_solver.solve(truth.joints_world, _ALL_TRACKED)
+        except StereoMocapError as error:
+            return error
+
+    def _publish_truth(self, truth, pose, stamp) -> None:
         nan = np.full(NUM_JOINTS, np.nan)
         self._truth_points_pub.publish(conversions.joints_to_cloud(
-            truth.joints_world, states, nan, nan, stamp, self._world_frame))
-        try:
-            pose = self._truth_solver.solve(truth.joints_world, states)
-            self._truth_joints_pub.publish(conversions.pose_to_joint_state(pose, stamp))
-        except StereoMocapError as error:
-            self.get_logger().error(f'ground truth joint states not published: {error}',
+            truth.joints_world, _ALL_TRACKED, nan, nan, stamp, self._world_frame))
+        if isinstance(pose, StereoMocapError):
+            self.get_logger().error(f'ground truth joint states not published: {pose}',
                                     throttle_duration_sec=self._throttle_s)
+        else:
+            self._truth_joints_pub.publish(conversions.pose_to_joint_state(pose, stamp))
 
     # -- bag replay --
 

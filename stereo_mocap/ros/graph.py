@@ -7,6 +7,7 @@ DDS here, where no ``ros2 launch`` exists.
 """
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -65,6 +66,17 @@ SOURCE_TOPICS = ('/stereo/left/image_raw', '/stereo/right/image_raw',
 #: benchmark's) is matched as fast only if its process loads the graph's Fast DDS profile too
 #: (``use_graph_dds_profile``); one announcing every 3 s may miss the first frames.
 GRAPH_SETTLE_S = 0.5
+
+
+#: What the nodes log when they lose a frame (a count in the group), so a drop is always
+#: attributed: node label -> patterns.
+LOSS_PATTERNS = {
+    'triangulator': (r'(\d+) joints_2d frames left unpaired', r'(\d+) frames skipped between',
+                     r'\((\d+) joints_2d frames dropped while waiting'),
+    'tracker_left': (r'bad image dropped \((\d+) so far', r'(\d+) hints older than'),
+    'tracker_right': (r'bad image dropped \((\d+) so far', r'(\d+) hints older than'),
+    'solver': (r'frame dropped',),
+}
 
 
 def wait_for_topics(record_topics: tuple[str, ...] = ()) -> list[str]:
@@ -216,9 +228,14 @@ class GraphProcesses:
 
     def _spawn(self, spec: NodeSpec, log_mode: str = 'wb') -> None:
         with open(self.log_dir / f'{spec.label}.log', log_mode) as log:
+            # A process group of its own: a Ctrl-C in the terminal reaches only the process
+            # that started the graph, which stops the nodes in its order (source first,
+            # recorder last); sent to all at once, the recorder stopped with the source and
+            # the run's last messages were lost.
             self.processes[spec.label] = subprocess.Popen(
                 node_command(spec, self.params_file), cwd=REPO_ROOT, env=self.env,
-                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                process_group=0)
 
     def kill(self, label: str) -> int:
         """Kill one node at once (SIGKILL, as a crash would end it); returns its exit code."""
@@ -281,3 +298,18 @@ class GraphProcesses:
                     process.wait(timeout=timeout_s)
                     codes[label] = None
         return codes
+
+
+def logged_losses(graph: GraphProcesses) -> str:
+    """The last count each node logged of each kind of loss (``LOSS_PATTERNS``; '' if none)."""
+    found = []
+    for label, patterns in LOSS_PATTERNS.items():
+        text = graph.log(label)
+        for pattern in patterns:
+            matches = re.findall(pattern, text)
+            if matches:
+                count = matches[-1] if matches[-1] else str(len(matches))
+                if count == '0':
+                    continue
+                found.append(f'{label}: {count} x "{pattern.split(")", 1)[-1].strip()}"')
+    return '; '.join(found)
