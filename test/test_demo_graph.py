@@ -1,12 +1,18 @@
 """The graph description and `make demo` (the live graph) end to end."""
 
+import ast
 import itertools
+import os
+import re
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 from stereo_mocap.cli import bench_demo_loop, demo
 from stereo_mocap.ros.bag_io import BagReader
-from stereo_mocap.ros.graph import node_command, stereo_graph
+from stereo_mocap.ros.graph import REPO_ROOT, node_command, stereo_graph
 
 
 def test_graph_description_and_command_lines():
@@ -54,6 +60,41 @@ def test_two_demo_runs_lose_nothing_and_stop_without_a_traceback(tmp_path, monke
         assert counts.get('/skeleton/joint_states', 0) >= 18, counts
         assert counts['/ground_truth/points'] == counts['/stereo/left/camera_info'] == 20
         assert 'scene read from the cache' in (run_dir / 'logs' / 'source.log').read_text()
+
+
+def test_ctrl_c_stops_the_demo_in_order_and_the_bag_keeps_what_was_sent(tmp_path):
+    # A terminal's Ctrl-C reaches the demo alone (the nodes have their own process group):
+    # it stops the graph in order, says it was interrupted (exit 1), and the bag holds every
+    # pair the source sent; no node log has a traceback.
+    env = {key: value for key, value in os.environ.items() if key != 'ROS_DOMAIN_ID'}
+    output = tmp_path / 'demo.out'
+    with open(output, 'wb') as out:
+        # A process group as a terminal's foreground job, SIGINT as a terminal leaves it (a
+        # background job of a script would ignore it).
+        demo_process = subprocess.Popen(
+            [sys.executable, '-m', 'stereo_mocap.cli.demo', '--duration', '8', '--fps', '10',
+             '--out', str(tmp_path / 'runs'), '--cache', str(tmp_path / 'cache')],
+            cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, process_group=0,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 90.0
+        while not re.search(r'\s[1-9]\d* joint states', output.read_text(errors='replace')):
+            assert demo_process.poll() is None and time.monotonic() < deadline, \
+                output.read_text(errors='replace')
+            time.sleep(0.2)
+        os.killpg(demo_process.pid, signal.SIGINT)   # Ctrl-C: the whole foreground group
+        code = demo_process.wait(timeout=60.0)
+    finally:
+        if demo_process.poll() is None:
+            demo_process.kill()
+            demo_process.wait(timeout=10.0)
+    text = output.read_text(errors='replace')
+    assert code == 1 and 'Interrupted: ' in text, text
+    codes = re.search(r'Node exit codes: (\{.*\})', text).group(1)
+    assert set(ast.literal_eval(codes).values()) == {0}, text
+    assert 'Tracebacks in' not in text and 'The bag is short' not in text, text
+    sent = re.search(r'/stereo/left/camera_info (\d+)/(\d+)', text)
+    assert sent and sent.group(1) == sent.group(2) and int(sent.group(2)) < 80, text
 
 
 def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0,

@@ -328,6 +328,7 @@ def run(args) -> DemoRun:
     """Run the demo once (see the module docstring); prints as it goes."""
     import rclpy
     import rclpy.executors
+    import rclpy.signals
 
     tracker_parameters = {}
     if args.world is not None and not args.world.is_file():
@@ -398,7 +399,11 @@ def run(args) -> DemoRun:
     env = local_ros_environment(run_dir / 'logs', domain)
     use_graph_dds_profile()       # the watcher is matched as fast as the nodes
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=int(env.get('ROS_DOMAIN_ID', 0)))
+    # No rclpy signal handlers: Python's KeyboardInterrupt stops the graph in order. Theirs
+    # shut this context down on SIGINT even where Python ignores it (a background job): the
+    # watcher went deaf, and the demo waited out IDLE_END_S and called the run finished.
+    rclpy.init(context=context, domain_id=int(env.get('ROS_DOMAIN_ID', 0)),
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     watcher = _Watcher(context, latency_from_camera_info=args.bag is not None)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(watcher.node)
