@@ -8,6 +8,15 @@ stamp to reception, joints tracked / predicted / lost, and the position error ag
 ground truth. It stops at the scene's end or on Ctrl-C (every process ended, the bag closed),
 then prints a summary and where the bag and the logs are.
 
+The scene is rendered ahead, with a progress bar, into the scene cache
+(``core/scene/frame_cache.py``; ``--cache``), before the graph starts; the source reads it
+from there and stamps each pair when it publishes it, so the scene holds real time and the
+latency is the graph's. At the end each recorded topic's count in the bag is checked against
+what was sent, and a short topic is named with its cause (the recorder's publication
+sequence numbers: published before it was matched, lost in between; or sent after its last
+message received); a short topic, or a Python traceback in any node's log, fails the run
+(exit 1). ``run()`` returns all of it as a ``DemoRun`` (``make bench-demo-loop``).
+
 ``--record-images`` also records the raw image topics (about 18 MB/s at 30 fps);
 ``--record-images=jpeg`` (or ``png``) makes the source publish compressed copies on
 ``/stereo/{left,right}/image_raw/compressed`` too and records those instead (about 0.5 MB/s
@@ -61,10 +70,12 @@ RECORD_IMAGES = ('raw', 'jpeg', 'png')
 STARTUP_TIMEOUT_S = 60.0
 #: Between stopping the source, the rest of the graph and the recorder, s.
 STOP_SETTLE_S = 0.3
-#: Longest scene the synthetic source renders ahead (0.6 MB a pair: 30 s at 30 fps, 550 MB);
-#: a longer one renders on the fly, and the source says when that falls behind real time.
+#: Longest scene the synthetic source renders ahead (0.6 MB a pair in the scene cache: 30 s
+#: at 30 fps, 550 MB); a longer one renders on the fly, and the source says when that falls
+#: behind real time.
 PRERENDER_MAX_FRAMES = 900
-#: Rendering ahead adds up to this much to the wait for the first joint states, s per frame.
+#: The source rendering ahead itself (no usable cache) adds up to this much to the wait for
+#: the first joint states, s per frame.
 PRERENDER_S_PER_FRAME = 0.1
 IDLE_END_S = 3.0
 #: What a node's log holds when Python printed an uncaught exception.

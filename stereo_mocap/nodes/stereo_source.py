@@ -6,7 +6,10 @@ Sources (``source`` parameter):
   of the calibrated synthetic rig) at ``fps``, and publishes its exact ground truth too.
   Stamps are ``start + frame_index / fps`` (ROS time at the start), so they stay on the frame
   grid even if rendering (~13 ms a pair) is late; the frame index keeps counting across loops,
-  so stamps only grow.
+  so stamps only grow. With ``prerender`` every frame is rendered before the start barrier,
+  into the scene cache (``core.scene.frame_cache``, ``prerender_cache_dir``: a scene rendered
+  before, by this node or ``make demo``, is read from it memory-mapped), the true joint
+  angles solved ahead too, and each pair is stamped when it is published, as a camera's.
 - ``bag``: replays the stereo pairs of a rosbag2 bag (``bag_path``: the folder, MCAP or
   sqlite3, e.g. one the ``recorder`` node wrote) with ``ros.bag_replay.StereoBagReplay``:
   left and right images paired by equal stamp, each with its camera_info. Each pair is
@@ -97,7 +100,8 @@ Parameters (read once at start-up): ``source`` ('synthetic' | 'bag' | 'camera' |
 (see ``core.scene.motions.MOTIONS``), ``bvh_path`` ('' for a procedural motion),
 ``duration_s`` (0.1-3600 s), ``fps`` (1-240), ``seed`` (>= 0), ``noise_sigma`` (grey levels,
 0-100), ``blur_sigma_px`` (0-20), ``body_height_m`` (0.3-3.0), ``left_frame_id``,
-``right_frame_id``, ``world_frame``, ``publish_ground_truth`` (bool); all but bag:
+``right_frame_id``, ``world_frame``, ``publish_ground_truth`` (bool), ``prerender`` (bool),
+``prerender_cache_dir`` ('': the default cache, 'none': none); all but bag:
 ``publish_compressed`` (bool), ``compressed_format`` ('jpeg' | 'png'), ``jpeg_quality``
 (1-100); bag: ``bag_path``,
 ``bag_left_image_topic``, ``bag_right_image_topic``, ``bag_left_info_topic``,
