@@ -97,6 +97,39 @@ def test_ctrl_c_stops_the_demo_in_order_and_the_bag_keeps_what_was_sent(tmp_path
     assert sent and sent.group(1) == sent.group(2) and int(sent.group(2)) < 80, text
 
 
+def test_a_short_topic_is_named_with_its_cause(tmp_path, capsys):
+    # What the demo makes of the bag, the source's count and the recorder's log: published
+    # before the recorder was matched, sent after it stopped, none received.
+    from sensor_msgs.msg import JointState
+
+    from stereo_mocap.ros.bag_io import BagWriter
+
+    topics = ('/stereo/left/camera_info', '/stereo/right/camera_info', '/skeleton/joint_states',
+              '/ground_truth/points')
+    with BagWriter(tmp_path / 'bag') as bag:
+        for topic, count in zip(topics[:3], (8, 7, 5), strict=True):
+            bag.add_topic(topic, JointState)
+            for k in range(count):
+                bag.write(topic, JointState(), k + 1)
+    recorder_log = ('bag closed: 20 messages (/stereo/left/camera_info: 8 (sequence 3-10), '
+                    '/stereo/right/camera_info: 7 (sequence 1-7), /skeleton/joint_states: 5 '
+                    '(sequence 1-5))\n'
+                    '[WARN] shortfall: /stereo/left/camera_info: 2 published before the '
+                    'subscription was matched (sequence 1-2)\n')
+    recorded, short = demo._report_recording(tmp_path / 'bag', topics,
+                                             '[INFO] 10 stereo pairs published', recorder_log, 5)
+    assert recorded == {'/stereo/left/camera_info': (8, 10), '/stereo/right/camera_info': (7, 10),
+                        '/skeleton/joint_states': (5, 5), '/ground_truth/points': (0, 10)}
+    assert short == {
+        '/stereo/left/camera_info': '2 published before the subscription was matched '
+                                    '(sequence 1-2)',
+        '/stereo/right/camera_info': '3 sent after the last one received (sequence 8-10): '
+                                     'the recorder stopped first',
+        '/ground_truth/points': 'none received (so no sequence number says whether the '
+                                'recorder was matched late or lost them all)'}
+    assert 'The bag is short: /stereo/left/camera_info: 2 published' in capsys.readouterr().out
+
+
 def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0,
                order: list[int] | None = None) -> Path:
     """A bag of the synthetic walk's stereo pairs on the topics the source replays.
