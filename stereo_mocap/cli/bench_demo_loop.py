@@ -39,6 +39,9 @@ def run_loop(runs: int, demo_argv: list[str], out: Path) -> list[demo.DemoRun]:
             result = demo.run(demo._parse_args([*demo_argv, '--out', str(out)]))
         (out / f'run-{number:02d}.txt').write_text(captured.getvalue())
         results.append(result)
+        if result.interrupted:   # Ctrl-C: the loop stops with the run it was in
+            print(f'run {number:2d}/{runs}: interrupted')
+            break
         print(f'run {number:2d}/{runs}: {_verdict(result)} ({time.monotonic() - started:.0f} s, '
               f'{result.joint_states}/{result.expected_frames} joint states, p95 '
               f'{result.latency_ms[1]:.0f} ms)', flush=True)
@@ -50,9 +53,15 @@ def _verdict(result: demo.DemoRun) -> str:
     problems += [f'traceback in {label}' for label in result.tracebacks]
     problems += [f'{label} exited {code}' for label, code in result.exit_codes.items()
                  if code != 0]
-    if result.joint_states < result.expected_frames:
-        problems.append(f'{result.expected_frames - result.joint_states} joint states not '
-                        f'received (lost inside the graph, not by the recorder)')
+    published = next((sent for topic, (_, sent) in result.recorded.items()
+                      if topic.endswith('/camera_info')), None)
+    if published is not None and published < result.expected_frames:
+        problems.append(f'the source published {published} of {result.expected_frames} pairs '
+                        f'(the run ended early: no joint state for {demo.IDLE_END_S:g} s)')
+    if result.joint_states < (published or result.expected_frames):
+        problems.append(f'{(published or result.expected_frames) - result.joint_states} of the '
+                        f'pairs published gave no joint state here (lost inside the graph, '
+                        f'not by the recorder)')
     return '; '.join(problems) or 'ok'
 
 

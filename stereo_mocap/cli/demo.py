@@ -427,7 +427,8 @@ def run(args) -> DemoRun:
     try:
         with graph:
             try:
-                _watch(graph, watcher, executor, expected_frames, startup_timeout_s)
+                _watch(graph, watcher, executor, expected_frames, startup_timeout_s,
+                       args.duration if args.bag is None and args.video is None else 0.0)
             except KeyboardInterrupt:
                 # Ctrl-C reaches this process alone (the nodes have a process group of
                 # their own), so the graph is stopped in order here, as at the scene's end.
@@ -464,8 +465,12 @@ def run(args) -> DemoRun:
 
 
 def _watch(graph, watcher: _Watcher, executor, expected_frames: int,
-           startup_timeout_s: float) -> None:
-    """Print the status line until the scene is delivered, idle, or a node stopped early."""
+           startup_timeout_s: float, scene_s: float) -> None:
+    """Print the status line until the scene is delivered, idle, or a node stopped early.
+
+    Idle: no joint state for ``IDLE_END_S``, and not before ``scene_s`` after the first (a
+    graph stalled by a loaded machine for a few seconds is waited for while the scene plays).
+    """
     started = time.monotonic()
     next_print = 0.0
     while True:
@@ -480,7 +485,8 @@ def _watch(graph, watcher: _Watcher, executor, expected_frames: int,
                   f'{graph.log_dir}')
             return
         if watcher.joint_states >= expected_frames or (
-                watcher.last_receive and now - watcher.last_receive > IDLE_END_S):
+                watcher.last_receive and now - watcher.last_receive > IDLE_END_S
+                and now - watcher.first_receive > scene_s):
             return
         if now >= next_print:
             print('\r' + watcher.status(), end='', flush=True)

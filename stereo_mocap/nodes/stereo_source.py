@@ -86,10 +86,10 @@ Topics (relative; in the default namespace they are the architecture's names):
   bag mode the bag's compressed images instead of ``image_raw``. The start barrier counts a
   side's raw and compressed subscribers together against ``min_image_subscribers``.
 - ``stereo/left/camera_info``, ``stereo/right/camera_info`` (pub, ``sensor_msgs/CameraInfo``,
-  default QoS): the same stamp as the images, published just before them.
+  reliable, volatile, keep last 100): the same stamp as the images, published just after each.
 - ``ground_truth/points`` (pub, ``sensor_msgs/PointCloud2``, the /skeleton/points layout,
-  reliable keep last 10; synthetic only): the true 16 joints in ``world_frame``, all TRACKED.
-- ``ground_truth/joint_states`` (pub, ``sensor_msgs/JointState``, reliable keep last 10;
+  reliable keep last 100; synthetic only): the true 16 joints in ``world_frame``, all TRACKED.
+- ``ground_truth/joint_states`` (pub, ``sensor_msgs/JointState``, reliable keep last 100;
   synthetic only): the joint angles that the solver computes from the true joints (names
   ``DOF_NAMES``).
 - ``/clock`` (pub, ``rosgraph_msgs/Clock``, bag mode only; absolute name, like ROS's time
@@ -159,6 +159,11 @@ SOURCES = ('synthetic', 'bag', 'camera', 'video', 'images')
 #: The sources whose frames come from files or devices, with camera_info from YAML files.
 CAPTURE_SOURCES = ('camera', 'video', 'images')
 _SIDES = ('left', 'right')
+#: History of the small per-pair topics (camera_info, ground truth). A reliable keep-last
+#: writer drops what a slow reader has not acknowledged once its history is full: with 10,
+#: a recorder starved on a loaded machine lost 5 of 300 camera_info (its sequence numbers
+#: showed the gaps); 100 is 3.3 s at 30 fps, a few kB a message.
+SMALL_TOPIC_DEPTH = 100
 #: The ground truth's states: every joint TRACKED.
 _ALL_TRACKED = np.full(NUM_JOINTS, int(TrackState.TRACKED), dtype=np.uint8)
 _WAIT_POLL_S = 0.1
@@ -332,9 +337,9 @@ class StereoSource(Node):
                               in parse_wait_for_topics(p['wait_for_topics'])]
         self._throttle_s = float(p['log_throttle_s'])
 
-        default_qos = QoSProfile(depth=10)
         self._info_pubs = {side: self.create_publisher(
-            CameraInfo, f'stereo/{side}/camera_info', default_qos) for side in _SIDES}
+            CameraInfo, f'stereo/{side}/camera_info', QoSProfile(depth=SMALL_TOPIC_DEPTH))
+            for side in _SIDES}
         # Bag mode publishes what the bag holds (raw or compressed images), so its image
         # publishers are made once the bag is open.
         self._image_pubs: dict = {}
@@ -477,11 +482,10 @@ class StereoSource(Node):
         self._frame_ids = {'left': p['left_frame_id'], 'right': p['right_frame_id']}
         self._world_frame = p['world_frame']
         self._ground_truth = bool(p['publish_ground_truth'])
-        default_qos = QoSProfile(depth=10)
-        self._truth_points_pub = self.create_publisher(PointCloud2, 'ground_truth/points',
-                                                       default_qos)
+        deep = QoSProfile(depth=SMALL_TOPIC_DEPTH)
+        self._truth_points_pub = self.create_publisher(PointCloud2, 'ground_truth/points', deep)
         self._truth_joints_pub = self.create_publisher(JointState, 'ground_truth/joint_states',
-                                                       default_qos)
+                                                       deep)
         self._camera_infos = dict(zip(_SIDES, stereo_camera_infos(self._scene.rig), strict=True))
         self._encoding = 'mono8'
         self._images: dict[str, Image | None] = dict.fromkeys(_SIDES)
