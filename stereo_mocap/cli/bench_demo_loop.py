@@ -62,6 +62,11 @@ def _verdict(result: demo.DemoRun) -> str:
         problems.append(f'{(published or result.expected_frames) - result.joint_states} of the '
                         f'pairs published gave no joint state here (lost inside the graph, '
                         f'not by the recorder)')
+    excess = {topic: got - sent for topic, (got, sent) in result.recorded.items()
+              if topic.startswith('/skeleton/') and sent is not None and got > sent}
+    if excess:   # not a loss: the graph published some stamps twice (the bag has them all)
+        problems.append('more in the bag than the demo received: ' + ', '.join(
+            f'{topic} +{count}' for topic, count in excess.items()))
     return '; '.join(problems) or 'ok'
 
 

@@ -16,6 +16,7 @@ import threading
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -25,6 +26,8 @@ from stereo_mocap.core.errors import StereoMocapError
 
 EXECUTORS = ('events', 'single')
 _SPIN_TIMEOUT_S = 0.25   # how often the spin loop checks for shutdown, s
+#: Longest wait at shutdown for the subscribers to acknowledge what a node published, s.
+ACK_WAIT_S = 2.0
 
 
 def make_executor(context=None, kind: str | None = None):
@@ -97,9 +100,34 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         pass
     finally:
         executor.shutdown()
+        if hasattr(node, 'stop_publishing'):   # a source's own thread: nothing new meanwhile
+            node.stop_publishing()
+        wait_for_acknowledgements(node)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def wait_for_acknowledgements(node, timeout_s: float = ACK_WAIT_S) -> None:
+    """Before a node goes, let its subscribers acknowledge what it published (reliable).
+
+    A message lost on the way is sent again only while its writer exists: a source that
+    exited right after its last pairs left them lost for a recorder that had not received
+    them yet (make demo's loop under load: the last 34 ground-truth messages of a run). A
+    stop waits at most ``timeout_s`` in all; what was not acknowledged by then is logged.
+    """
+    if not node.context.ok():
+        return
+    deadline = time.monotonic() + timeout_s
+    waiting = []
+    for publisher in node.publishers:
+        left = Duration(seconds=max(0.0, deadline - time.monotonic()))
+        if not publisher.wait_for_all_acked(left):
+            waiting.append(publisher.topic_name)
+    if waiting:
+        rclpy.logging.get_logger(f'{node.get_logger().name}.shutdown').warn(
+            f'not acknowledged by every subscriber within {timeout_s:g} s: '
+            f'{", ".join(waiting)}')
 
 
 def init_ros(args: list[str] | None, name: str, signal_handlers: bool = True) -> bool:

@@ -985,12 +985,21 @@ class StereoSource(Node):
         else:
             self._start_scene()
 
-    def destroy_node(self) -> None:
-        """Stop the replay or capture thread (if any), then destroy the node."""
+    def stop_publishing(self) -> None:
+        """Stop the replay or capture thread (if any); ``run_node`` calls it first at a stop.
+
+        So nothing more is published while the subscribers acknowledge the last pairs.
+        """
         if self._bag_mode or self._source in CAPTURE_SOURCES:
             self._stop.set()
             if self._replay_thread is not None:
                 self._replay_thread.join(timeout=5.0)
+        elif self._frame_timer is not None:
+            self._frame_timer.cancel()
+
+    def destroy_node(self) -> None:
+        """Stop the replay or capture thread (if any), then destroy the node."""
+        self.stop_publishing()
         if self._source in CAPTURE_SOURCES:
             self._close_capture()
         # The count a recorder is checked against (``make demo``); not the node's own
