@@ -77,8 +77,9 @@ def report(results: list[demo.DemoRun], demo_argv: list[str], commit: str) -> st
     p95 = [r.latency_ms[1] for r in results]
     lines = [
         '# Demo loop: does the recorder lose anything?', '',
-        f'Command: `make bench-demo-loop ARGS="--runs {len(results)} '
-        f'{" ".join(demo_argv)}"` (`python -m stereo_mocap.cli.bench_demo_loop`): the whole '
+        f'Command: `make bench-demo-loop ARGS="'
+        f'{" ".join([f"--runs {len(results)}", *demo_argv])}"` '
+        f'(`python -m stereo_mocap.cli.bench_demo_loop`): the whole '
         f'`make demo` {len(results)} times in a row, each on its own ROS domain. Commit '
         f'{commit}. Machine: {os.cpu_count()} cores ({platform.machine()}), shared: other '
         f'engineers\' test suites ran on it at the same time.', '',
