@@ -113,6 +113,21 @@
     predict_motion: true
     lk_max_iterations: 30
     lk_epsilon_px: 0.01
+    # Marker blob detection (core/tracking/detection.py DetectorConfig): white markers on a
+    # darker scene. Real cameras: lower threshold for dim markers, threshold_mode: local for
+    # uneven light, the areas for the markers' size in pixels at the working distance.
+    detector:
+      threshold_mode: fixed      # fixed: brighter than threshold | local: than the local mean
+      threshold: 150.0           # grey level a marker pixel exceeds (fixed)
+      local_contrast: 60.0       # grey levels above the local mean (local)
+      local_window_px: 31        # local-mean box side, px, odd (local)
+      min_area_px: 6.0           # fewest pixels of a marker (rejects noise)
+      max_area_px: 600.0         # most pixels of a marker (rejects lamps, reflections)
+      min_roundness: 0.86        # minor/major axis ratio, 0-1 (refuses half-hidden markers)
+      small_area_px: 30.0        # blobs smaller than this ...
+      min_roundness_small: 0.75  # ... need only this roundness (the pixel grid elongates them)
+      pre_blur_sigma_px: 0.0     # blur before thresholding, px (0: none; high noise)
+      centroid_margin_px: 2.5    # centroid window beyond the blob, px
     hint_max_age_s: 0.1          # use hints up to this much older than the image, s
     hint_wait_s: 0.05            # longest wait of an image for the previous image's hint, s
     hint_wait_give_up: 3         # waits in a row without any hint before images stop waiting

@@ -41,6 +41,7 @@ from stereo_mocap.core.result import ReconstructionResult
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 from stereo_mocap.core.tracking.prediction import make_predictor
+from stereo_mocap.core.tunables import tunable
 
 PREDICTOR_CHOICES = ('kalman', 'weighted', 'none')
 # Within this many seconds of losing track, a re-initialisation may not turn the person by
@@ -90,25 +91,54 @@ class ReconstructionConfig:
             median epipolar residual of tracked pairs exceeds this many tolerances.
     """
 
-    epipolar_tolerance_px: float = 2.0
-    max_reprojection_px: float = 2.0
-    bone_tolerance: float = 0.08
-    torso_bone_tolerance: float = 0.2
-    max_jump_m: float = 0.3
-    reacquire_radius_m: float = 0.3
-    predictor: str = 'kalman'
-    max_extrapolation_s: float = 0.05
-    predicted_timeout_s: float = 1.0
-    stale_after_s: float = 0.3
-    search_radius_px: float = 20.0
-    body_depth_m: float = 0.6
-    min_depth_m: float = 0.5
-    max_depth_m: float = 15.0
-    reinitialise_below: int = 6
-    reinitialise_after_frames: int = 5
-    bone_length_frames: int = 30
-    body_height_m: float = 1.75
-    calibration_warning_factor: float = 4.0
+    epipolar_tolerance_px: float = tunable(
+        2.0, 'largest accepted symmetric epipolar distance', 'px', 1e-06, 1000.0)
+    max_reprojection_px: float = tunable(
+        2.0, 'largest accepted mean reprojection error', 'px', 1e-06, 1000.0)
+    bone_tolerance: float = tunable(
+        0.08, 'largest accepted relative bone-length deviation of a limb segment (0.08 = 8 %)',
+        '', 1e-06, 10.0)
+    torso_bone_tolerance: float = tunable(
+        0.2, 'the same for the torso segments (pelvis-chest-neck-head, pelvis-hips, '
+        'chest-shoulders), which a real spine bends and stretches', '', 1e-06, 10.0)
+    max_jump_m: float = tunable(
+        0.3, 'largest accepted distance between a measurement and where the joint is expected, '
+        'metres (rejects swaps and wrong pairings)', '', 1e-06, 100.0)
+    reacquire_radius_m: float = tunable(
+        0.3, 'how far from where it is expected a joint that was hidden for longer may be '
+        'measured again', 'm', 1e-06, 100.0)
+    predictor: str = tunable(
+        'kalman', "'kalman', 'weighted' (the paper's) or 'none' (no prediction: a joint that is "
+        'not measured is LOST at once; the baseline)', choices=PREDICTOR_CHOICES)
+    max_extrapolation_s: float = tunable(
+        0.05, 'how long a hidden joint keeps moving with its last velocity relative to the '
+        'pelvis before its predicted pose is held', 's', 1e-06, 100.0)
+    predicted_timeout_s: float = tunable(
+        1.0, 'a prediction older than this becomes LOST', 's', 1e-06, 3600.0)
+    stale_after_s: float = tunable(
+        0.3, 'the re-acquisition radius grows with the time a joint has been unmeasured, '
+        'doubling after this many seconds', '', 1e-06, 3600.0)
+    search_radius_px: float = tunable(
+        20.0, "how far from its predicted position a joint's partner blob may be found along the "
+        'epipolar line', 'px', 1e-06, 1000.0)
+    body_depth_m: float = tunable(
+        0.6, "how far in depth (along the left optical axis) a marker may lie from the body's "
+        'median depth, metres; wrong left/right pairings land farther', '', 1e-06, 100.0)
+    min_depth_m: float = tunable(
+        0.5, 'accepted depth range of triangulated points', 'm', 1e-06, 1000.0)
+    max_depth_m: float = tunable(
+        15.0, 'accepted depth range of triangulated points', 'm', 1e-06, 1000.0)
+    reinitialise_below: int = tunable(
+        6, 're-initialise when fewer joints than this are TRACKED ...', '', 1, 16)
+    reinitialise_after_frames: int = tunable(
+        5, '... for this many consecutive frames', '', 1, 1000000)
+    bone_length_frames: int = tunable(
+        30, "frames of measured bones whose median fixes the person's bone lengths", '', 1, 100000)
+    body_height_m: float = tunable(
+        1.75, 'prior body height for labelling before lengths are measured', '', 0.3, 3.0)
+    calibration_warning_factor: float = tunable(
+        4.0, 'warn about calibration or synchronisation when the median epipolar residual of '
+        'tracked pairs exceeds this many tolerances', '', 1e-06, 1000.0)
 
     def __post_init__(self):
         positive = ('epipolar_tolerance_px', 'max_reprojection_px', 'bone_tolerance',

@@ -42,6 +42,7 @@ from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
+from stereo_mocap.core.tunables import tunable
 
 SIDES = ('left', 'right')
 _NS_PER_S = 1_000_000_000
@@ -339,10 +340,16 @@ class HintGateConfig:
             (``StampOrder``), seconds.
     """
 
-    wait_s: float = 0.05
-    give_up_after: int = 3
+    wait_s: float = tunable(
+        0.05, 'an image waits at most this long (from its arrival) for the hint computed from '
+        'the image before it (0: never wait)', 's', 0.0, 10.0, name='hint_wait_s')
+    give_up_after: int = tunable(
+        3, 'after this many waits in a row without any hint, stop waiting until hints come '
+        'again', '', 1, 1000, name='hint_wait_give_up')
     max_pending: int = 30
-    reset_jump_s: float = RESET_JUMP_S
+    reset_jump_s: float = tunable(
+        RESET_JUMP_S, 'an image stamped more than this before the last starts a new sequence '
+        '(tracker reset); one less far back, or equal, is late: dropped', 's', 1e-6, 1e6)
 
     def __post_init__(self):
         if not 0.0 <= float(self.wait_s) <= 10.0:

@@ -51,6 +51,7 @@ Single-threaded: one callback runs at a time, so the tracker state needs no lock
 
 import sys
 import time
+from dataclasses import dataclass
 
 import rclpy
 from rclpy.clock import Clock, ClockType
@@ -62,13 +63,23 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.sync import HintGate, HintGateConfig, ReleasedImage
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
-from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
+from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 _ENCODINGS = ('mono8', 'bgr8', 'rgb8')
 #: image_transport transports the tracker can subscribe with (the suffix of the topic).
 TRANSPORTS = ('raw', 'compressed')
+
+
+@dataclass(frozen=True)
+class LkTrackerSettings:
+    """The tracker node's own parameter (the tracking ones are ``TrackerConfig``'s)."""
+
+    image_transport: str = tunable(
+        'raw', 'raw: subscribe image_raw (sensor_msgs/Image); compressed: image_raw/compressed '
+        '(sensor_msgs/CompressedImage, JPEG or PNG)', choices=TRANSPORTS)
 
 
 class LkTracker(Node):
@@ -86,64 +97,11 @@ class LkTracker(Node):
 
     def __init__(self, node_name: str = 'lk_tracker', **kwargs):
         super().__init__(node_name, **kwargs)
-        defaults = TrackerConfig()
-        gate_defaults = HintGateConfig()
-        params = {
-            'window_px': (defaults.window_px, _descriptor(
-                'LK window side at every pyramid level, pixels (odd)', 5, 101, 2)),
-            'pyramid_levels': (defaults.pyramid_levels, _descriptor(
-                'pyramid levels (1 = single-level LK)', 1, 8)),
-            'fb_max_error_px': (defaults.fb_max_error_px, _descriptor(
-                'largest accepted forward-backward LK error, pixels', 1e-6, 1000.0)),
-            'snap_radius_px': (defaults.snap_radius_px, _descriptor(
-                'a tracked joint snaps to the nearest blob within this distance, pixels',
-                1e-6, 1000.0)),
-            'search_radius_px': (defaults.search_radius_px, _descriptor(
-                'radius searched around a hint for a blob, pixels', 1e-6, 1000.0)),
-            'predicted_timeout_frames': (defaults.predicted_timeout_frames, _descriptor(
-                'frames a joint without marker stays PREDICTED before it is LOST',
-                0, 1_000_000)),
-            'lk_floor': (defaults.lk_floor, _descriptor(
-                'grey level subtracted before LK so it follows the markers', 0.0, 254.0)),
-            'predict_motion': (defaults.predict_motion, _descriptor(
-                'start LK at the constant-velocity prediction')),
-            'lk_max_iterations': (defaults.lk_max_iterations, _descriptor(
-                'LK iterations per pyramid level', 1, 1000)),
-            'lk_epsilon_px': (defaults.lk_epsilon_px, _descriptor(
-                'LK convergence threshold, pixels', 1e-9, 10.0)),
-            'hint_max_age_s': (defaults.hint_max_age_s, _descriptor(
-                'use hints at most this much older than the image (their stamp to its), s; '
-                'they are carried to the image with their velocities', 0.0, 10.0)),
-            'hint_wait_s': (gate_defaults.wait_s, _descriptor(
-                'an image waits at most this long (from its arrival) for the hint computed '
-                'from the image before it, s (0: never wait)', 0.0, 10.0)),
-            'hint_wait_give_up': (gate_defaults.give_up_after, _descriptor(
-                'after this many waits in a row without any hint, stop waiting until hints '
-                'come again', 1, 1000)),
-            'reset_jump_s': (gate_defaults.reset_jump_s, _descriptor(
-                'an image stamped more than this before the last starts a new sequence '
-                '(tracker reset); one less far back, or equal, is late: dropped, s',
-                1e-6, 1e6)),
-            'log_throttle_s': (2.0, _descriptor(
-                'at most one log line per condition per this many seconds', 0.0, 3600.0)),
-            'image_transport': ('raw', _descriptor(
-                'raw: subscribe image_raw (sensor_msgs/Image); compressed: image_raw/compressed '
-                '(sensor_msgs/CompressedImage, JPEG or PNG)')),
-        }
-        for name, (value, descriptor) in params.items():
-            self.declare_parameter(name, value, descriptor)
-        value = {name: self.get_parameter(name).value for name in params}
-        self._throttle_s = float(value.pop('log_throttle_s'))
-        transport = value.pop('image_transport')
-        if transport not in TRANSPORTS:
-            raise StereoMocapError(
-                f'image_transport:={transport!r} is not one of {", ".join(TRANSPORTS)} (raw: '
-                f'image_raw, compressed: image_raw/compressed)')
-        self._compressed = transport == 'compressed'
-        self._gate = HintGate(HintGateConfig(wait_s=float(value.pop('hint_wait_s')),
-                                             give_up_after=int(value.pop('hint_wait_give_up')),
-                                             reset_jump_s=float(value.pop('reset_jump_s'))))
-        self._tracker = MarkerTracker(TrackerConfig(**value))
+        settings = declare_config(self, LkTrackerSettings)
+        self._throttle_s = declare_config(self, LogSettings).log_throttle_s
+        self._compressed = settings.image_transport == 'compressed'
+        self._gate = HintGate(declare_config(self, HintGateConfig))
+        self._tracker = MarkerTracker(declare_config(self, TrackerConfig))
         self._hint_max_age_s = self._tracker.config.hint_max_age_s
 
         self._camera_size: tuple[int, int] | None = None

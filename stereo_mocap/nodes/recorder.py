@@ -79,19 +79,18 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from datetime import datetime
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import QoSRequestedIncompatibleQoSInfo, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidTopicNameException, ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import (
     QoSDurabilityPolicy,
     QoSHistoryPolicy,
@@ -102,6 +101,8 @@ from rclpy.qos import (
 from rclpy.task import Future
 
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.parameters import declare_config
 from stereo_mocap.nodes.run import check_overrides, init_ros
 from stereo_mocap.ros.bag_io import DEFAULT_QOS, STORAGES, BagWriter, message_class
 from stereo_mocap.ros.delivery import DeliveryLedger
@@ -170,6 +171,25 @@ def recordable_qos(offered: QoSProfile) -> QoSProfile:
         avoid_ros_namespace_conventions=offered.avoid_ros_namespace_conventions)
 
 
+@dataclass(frozen=True)
+class RecorderSettings:
+    """The recorder's parameters."""
+
+    topics: tuple[str, ...] = tunable(
+        (), 'topics to record (required, non-empty), e.g. [/a, /b]; resolved against the '
+        'namespace and remappings', item_type=str)
+    output: str = tunable(
+        '', 'bag folder to create (must not exist); empty: runs/<YYYYmmdd>-<HHMMSS>-bag in the '
+        'working directory')
+    # Checked by the node (its message lists STORAGES), not as ``choices``.
+    storage: str = tunable('mcap', f'rosbag2 storage plugin: {" or ".join(STORAGES)}')
+    discovery_timeout_s: float = tunable(
+        10.0, 'how long to wait for a publisher of every topic, then fail naming the topics '
+        'without one (0: forever)', 's', 0.0, 3600.0)
+    max_duration_s: float = tunable(
+        0.0, 'stop recording this long after start-up (0: until shut down)', 's', 0.0, 1e6)
+
+
 def default_output(now: datetime | None = None) -> Path:
     """The default bag folder, ``runs/<YYYYmmdd>-<HHMMSS>-bag`` (local time)."""
     return Path('runs') / f'{(now or datetime.now()):%Y%m%d-%H%M%S}-bag'
@@ -190,22 +210,22 @@ class Recorder(Node):
     def __init__(self, node_name: str = 'recorder', **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         try:
-            self._declare_parameters()
+            settings = declare_config(self, RecorderSettings)
         except ParameterException as exc:
             raise StereoMocapError(f'recorder: invalid parameter: {exc}') from None
-        self.topics = self._requested_topics()
-        storage = self.get_parameter('storage').value
+        self.topics = self._requested_topics(settings.topics)
+        storage = settings.storage
         if storage not in STORAGES:
             raise StereoMocapError(
                 f'recorder: storage {storage!r} is not one of {list(STORAGES)}')
-        output = self.get_parameter('output').value or str(default_output())
+        output = settings.output or str(default_output())
         self.output = Path(output).absolute()
         if self.output.exists():
             raise StereoMocapError(
                 f'recorder: output {self.output} exists already; bags are never overwritten '
                 f'or appended to: pass a new path with -p output:=<path> or remove the old one')
-        self.discovery_timeout_s = float(self.get_parameter('discovery_timeout_s').value)
-        self.max_duration_s = float(self.get_parameter('max_duration_s').value)
+        self.discovery_timeout_s = settings.discovery_timeout_s
+        self.max_duration_s = settings.max_duration_s
 
         #: Resolves to the exit status (0 done, 1 failed) when the recorder stops by itself.
         self.finished = Future()
@@ -238,34 +258,7 @@ class Recorder(Node):
 
     # -- start-up --
 
-    def _declare_parameters(self) -> None:
-        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-            description='Topics to record (required, non-empty), e.g. [/a, /b]; resolved '
-                        'against the namespace and remappings',
-            read_only=True))
-        self.declare_parameter('output', '', ParameterDescriptor(
-            description='Bag folder to create (must not exist); empty: '
-                        'runs/<YYYYmmdd>-<HHMMSS>-bag in the working directory',
-            read_only=True))
-        self.declare_parameter('storage', 'mcap', ParameterDescriptor(
-            description='rosbag2 storage plugin',
-            additional_constraints=f'Must be one of: {", ".join(STORAGES)}',
-            read_only=True))
-        self.declare_parameter('discovery_timeout_s', 10.0, ParameterDescriptor(
-            description='Seconds to wait for a publisher of every topic, then fail naming '
-                        'the topics without one; 0 waits forever',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)],
-            read_only=True))
-        self.declare_parameter('max_duration_s', 0.0, ParameterDescriptor(
-            description='Stop recording this many seconds after start-up; 0: until shutdown',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6)],
-            read_only=True))
-
-    def _requested_topics(self) -> list[str]:
-        try:
-            requested = self.get_parameter('topics').value
-        except ParameterException:
-            requested = None
+    def _requested_topics(self, requested: tuple[str, ...]) -> list[str]:
         if not requested:
             raise StereoMocapError(
                 "recorder: parameter 'topics' is required and must list at least one topic, "

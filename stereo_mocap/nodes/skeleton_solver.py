@@ -40,6 +40,7 @@ no lock needed.
 
 import math
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
@@ -55,12 +56,33 @@ from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.sync import RESET_JUMP_S, StampOrder
-from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
+from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
 #: Longest wait of points for their pair's person during the calibration, s.
 PERSON_WAIT_S = 0.1
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """The solver node's parameters."""
+
+    body_height_m: float = tunable(
+        DEFAULT_BODY_HEIGHT_M, 'body height of the skeleton used until the person '
+        '(skeleton/person) arrives', 'm', 0.3, 3.0)
+    twist_min_bend_deg: float = tunable(
+        math.degrees(DEFAULT_TWIST_MIN_BEND_RAD), 'a limb bent less than this keeps its last '
+        'twist', 'deg', 0.0, 89.9)
+    robot_name: str = tunable('human', 'robot name in the published URDF')
+    publish_markers: bool = tunable(True, 'publish skeleton/markers for RViz')
+    markers_rate_hz: float = tunable(
+        30.0, "largest rate of skeleton/markers, by the points' stamps (0: every frame)", 'Hz',
+        0.0, 1000.0)
+    reset_jump_s: float = tunable(
+        RESET_JUMP_S, 'points stamped more than this before the last start a new sequence '
+        '(solver reset); less far back, or equal: late, dropped', 's', 1e-6, 1e6)
 
 
 def _same_skeleton(a: Skeleton, b: Skeleton | None) -> bool:
@@ -82,35 +104,17 @@ class SkeletonSolver(Node):
 
     def __init__(self, node_name: str = 'skeleton_solver', **kwargs):
         super().__init__(node_name, **kwargs)
-        self.declare_parameter('body_height_m', DEFAULT_BODY_HEIGHT_M, _descriptor(
-            'body height of the skeleton used until the person (skeleton/person) arrives, m',
-            0.3, 3.0))
-        self.declare_parameter('twist_min_bend_deg', math.degrees(DEFAULT_TWIST_MIN_BEND_RAD),
-                               _descriptor('a limb bent less than this keeps its last twist, '
-                                           'degrees', 0.0, 89.9))
-        self.declare_parameter('robot_name', 'human', _descriptor(
-            'robot name in the published URDF'))
-        self.declare_parameter('publish_markers', True, _descriptor(
-            'publish skeleton/markers for RViz'))
-        self.declare_parameter('markers_rate_hz', 30.0, _descriptor(
-            'largest rate of skeleton/markers, Hz, by the points\' stamps (0: every frame)',
-            0.0, 1000.0))
-        self.declare_parameter('reset_jump_s', RESET_JUMP_S, _descriptor(
-            'points stamped more than this before the last start a new sequence (solver '
-            'reset); less far back, or equal: late, dropped, s', 1e-6, 1e6))
-        self.declare_parameter('log_throttle_s', 2.0, _descriptor(
-            'at most one log line per condition per this many seconds', 0.0, 3600.0))
-        self._default_skeleton = Skeleton.from_height(
-            float(self.get_parameter('body_height_m').value))
-        self._twist_rad = math.radians(float(self.get_parameter('twist_min_bend_deg').value))
-        self._robot_name = self.get_parameter('robot_name').value
-        self._publish_markers = bool(self.get_parameter('publish_markers').value)
-        rate_hz = float(self.get_parameter('markers_rate_hz').value)
+        settings = declare_config(self, SolverSettings)
+        self._throttle_s = declare_config(self, LogSettings).log_throttle_s
+        self._default_skeleton = Skeleton.from_height(settings.body_height_m)
+        self._twist_rad = math.radians(settings.twist_min_bend_deg)
+        self._robot_name = settings.robot_name
+        self._publish_markers = settings.publish_markers
+        rate_hz = settings.markers_rate_hz
         self._markers_period_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
         self._last_markers_ns: int | None = None
-        self._throttle_s = float(self.get_parameter('log_throttle_s').value)
         self._solver = JointAngleSolver(self._default_skeleton, self._twist_rad)
-        self._stamps = StampOrder(float(self.get_parameter('reset_jump_s').value))
+        self._stamps = StampOrder(settings.reset_jump_s)
         self.person = None   # the latest PersonSkeleton received
         self._pending: PointCloud2 | None = None   # points held for their pair's person
         self._flush_timer = None

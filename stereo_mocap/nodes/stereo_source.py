@@ -120,16 +120,15 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 from rclpy import logging as rclpy_logging
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.logging import get_logger
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rosgraph_msgs.msg import Clock
@@ -145,17 +144,19 @@ from stereo_mocap.core.geometry.camera_info_yaml import (
 )
 from stereo_mocap.core.io import capture
 from stereo_mocap.core.scene.frame_cache import progress_bar, rendered_frames
-from stereo_mocap.core.scene.motions import MOTIONS
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
-from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
+from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import run_node
+from stereo_mocap.nodes.stereo_source_settings import (
+    DEFAULT_BAG_TOPICS,
+    StereoSourceSettings,
+)
 from stereo_mocap.ros import conversions
 from stereo_mocap.ros.bag_io import cdr_with_header_stamp
 from stereo_mocap.ros.bag_replay import StereoBagReplay, clock_message
 
-SOURCES = ('synthetic', 'bag', 'camera', 'video', 'images')
 #: The sources whose frames come from files or devices, with camera_info from YAML files.
 CAPTURE_SOURCES = ('camera', 'video', 'images')
 _SIDES = ('left', 'right')
@@ -167,13 +168,6 @@ SMALL_TOPIC_DEPTH = 100
 #: The ground truth's states: every joint TRACKED.
 _ALL_TRACKED = np.full(NUM_JOINTS, int(TrackState.TRACKED), dtype=np.uint8)
 _WAIT_POLL_S = 0.1
-#: The bag topics replayed by default: what the recorder records from this node.
-DEFAULT_BAG_TOPICS = {
-    'bag_left_image_topic': '/stereo/left/image_raw',
-    'bag_right_image_topic': '/stereo/right/image_raw',
-    'bag_left_info_topic': '/stereo/left/camera_info',
-    'bag_right_info_topic': '/stereo/right/camera_info',
-}
 #: ``/clock`` QoS, as ``ros2 bag play`` offers it (rclcpp::ClockQoS); ROS's time source
 #: subscribes best effort, keep last 1.
 CLOCK_QOS = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.BEST_EFFORT)
@@ -201,60 +195,6 @@ def parse_wait_for_topics(entries: list[str] | None) -> list[tuple[str, int, int
                 f'<min subscribers>" with counts >= 0, e.g. "/skeleton/points 1 1"') from None
         parsed.append((topic, publishers, subscribers))
     return parsed
-
-
-def _capture_parameters() -> dict:
-    """The camera, video and images sources' parameters: name -> (default, descriptor)."""
-    return {
-        'left_camera_info_url': ('', _descriptor(
-            'camera, video, images: the left camera_info YAML (file:///abs/path.yaml, '
-            'package://<pkg>/<path> or a plain path; make calibrate writes it)')),
-        'right_camera_info_url': ('', _descriptor(
-            'camera, video, images: the right camera_info YAML')),
-        'side_by_side': (False, _descriptor(
-            'camera, video, images: one input whose frames hold the left image in their '
-            'left half and the right in their right half (the left_* input; right_* unused)')),
-        'colour': (False, _descriptor(
-            'camera, video, images: publish bgr8 colour images instead of mono8')),
-        'camera_left_device': ('0', _descriptor(
-            'source:=camera: the left camera, an index ("0") or a path (/dev/video0)')),
-        'camera_right_device': ('1', _descriptor(
-            'source:=camera: the right camera, an index or a path')),
-        'camera_width': (0, _descriptor(
-            'source:=camera: frame width to ask for, px (0: the device default; the whole '
-            'frame when side by side)', 0, 16384)),
-        'camera_height': (0, _descriptor(
-            'source:=camera: frame height to ask for, px (0: the device default)', 0, 16384)),
-        'camera_fps': (0.0, _descriptor(
-            'source:=camera: frame rate to ask for, frames per second (0: the device '
-            'default)', 0.0, 1000.0)),
-        'camera_exposure': (-1.0, _descriptor(
-            'source:=camera: manual exposure in the backend\'s units (V4L2: 100 us steps); '
-            'negative: automatic', -1.0, 1e6)),
-        'camera_gain': (-1.0, _descriptor(
-            'source:=camera: gain in the backend\'s units; negative: untouched', -1.0, 1e6)),
-        'camera_fourcc': ('', _descriptor(
-            'source:=camera: pixel format to ask for, e.g. MJPG ("" for the default)')),
-        'pair_tolerance_s': (0.0, _descriptor(
-            'source:=camera: largest stamp difference of a left and a right frame that '
-            'pair, s (0: 0.45 of a frame period)', 0.0, 1.0)),
-        'video_left_path': ('', _descriptor('source:=video: the left video file')),
-        'video_right_path': ('', _descriptor('source:=video: the right video file')),
-        'video_right_offset_frames': (0, _descriptor(
-            'source:=video: right frame i + offset pairs with left frame i (positive: the '
-            'right video started earlier)', -100000, 100000)),
-        'start_s': (0.0, _descriptor(
-            'source:=video, images: first frame played, s into the left input', 0.0, 1e6)),
-        'end_s': (0.0, _descriptor(
-            'source:=video, images: stop before the frame at this time, s (0: the end)',
-            0.0, 1e6)),
-        'images_left': ('', _descriptor(
-            'source:=images: the left images, a folder or a glob pattern ("left/*.png"), '
-            'played in sorted order')),
-        'images_right': ('', _descriptor('source:=images: the right images')),
-        'rate': (1.0, _descriptor(
-            'source:=video, images: playback speed factor (1 = real time)', 0.01, 100.0)),
-    }
 
 
 def synthetic_scene_config(parameters: dict) -> SceneConfig:
@@ -323,9 +263,6 @@ class StereoSource(Node):
     def __init__(self, node_name: str = 'stereo_source', **kwargs):
         super().__init__(node_name, **kwargs)
         p = self._declare_parameters()
-        if p['source'] not in SOURCES:
-            raise StereoMocapError(f'source:={p["source"]!r} is not one of '
-                                   f'{", ".join(SOURCES)}')
         self._source = p['source']
         self._bag_mode = p['source'] == 'bag'
         self._loop = bool(p['loop'])
@@ -350,10 +287,6 @@ class StereoSource(Node):
         self._compressed_pubs: dict = {}
         self._compressed_format = p['compressed_format']
         self._jpeg_quality = int(p['jpeg_quality'])
-        if self._compressed_format not in conversions.COMPRESSED_FORMATS:
-            raise StereoMocapError(
-                f'compressed_format:={self._compressed_format!r} is not one of '
-                f'{", ".join(conversions.COMPRESSED_FORMATS)}')
         if p['publish_compressed'] and not self._bag_mode:
             self._compressed_pubs = self._image_publishers(CompressedImage)
         self.frames_published = 0
@@ -392,86 +325,10 @@ class StereoSource(Node):
                 self._jpeg_quality))
 
     def _declare_parameters(self) -> dict:
-        defaults = SceneConfig()
-        params = {
-            'source': ('synthetic', _descriptor(f'image source: {" or ".join(SOURCES)}')),
-            'motion': (defaults.motion, _descriptor(
-                f'synthetic motion: one of {", ".join(sorted(MOTIONS))}')),
-            'bvh_path': ('', _descriptor('a BVH file to play instead of the motion ('
-                                         '"" for none)')),
-            'duration_s': (10.0, _descriptor('scene length, s', 0.1, 3600.0)),
-            'fps': (defaults.fps, _descriptor(
-                'frame rate, frames per second (synthetic; images: the rate the images were '
-                'taken at)', 1.0, 240.0)),
-            'seed': (defaults.seed, _descriptor('seed of the motion variations and noise',
-                                                0, 2 ** 31 - 1)),
-            'noise_sigma': (defaults.render.noise_sigma, _descriptor(
-                'additive Gaussian pixel noise, grey levels', 0.0, 100.0)),
-            'blur_sigma_px': (defaults.render.blur_sigma_px, _descriptor(
-                'Gaussian blur (defocus), pixels', 0.0, 20.0)),
-            'body_height_m': (DEFAULT_BODY_HEIGHT_M, _descriptor(
-                'the synthetic person\'s height, m', 0.3, 3.0)),
-            'loop': (False, _descriptor('start the scene or bag again when it ends')),
-            'prerender': (False, _descriptor(
-                'synthetic: render every frame before the scene starts, into the scene cache '
-                '(disk: 0.6 MB a pair; a scene rendered before is read from it at once), and '
-                'stamp each pair when it is published, so the scene holds real time and '
-                'latency measures the graph; off: render on the fly, stamped on the scene '
-                'clock, a warning when that falls behind')),
-            'prerender_cache_dir': ('', _descriptor(
-                'prerender: the scene cache folder ("": $STEREO_MOCAP_CACHE_DIR or '
-                '~/.cache/stereo_mocap/scenes; "none": no cache, rendered into memory)')),
-            'left_frame_id': ('left_camera_optical_frame', _descriptor(
-                'frame_id of the left images and camera_info (all but bag)')),
-            'right_frame_id': ('right_camera_optical_frame', _descriptor(
-                'frame_id of the right images and camera_info (all but bag)')),
-            'world_frame': ('world', _descriptor('frame_id of the ground truth (z up)')),
-            'bag_path': ('', _descriptor('source:=bag: the rosbag2 folder (MCAP or sqlite3) '
-                                         'to replay')),
-            **{name: (topic, _descriptor(f'source:=bag: the bag topic of the '
-                                         f'{name.split("_")[1]} '
-                                         f'{"images" if "image" in name else "camera_info"}'))
-               for name, topic in DEFAULT_BAG_TOPICS.items()},
-            'bag_rate': (1.0, _descriptor('source:=bag: playback speed factor (2 = twice as '
-                                          'fast)', 0.01, 100.0)),
-            'clock_hz': (100.0, _descriptor('source:=bag: /clock messages a second between '
-                                            'pairs (0: only at each pair)', 0.0, 1000.0)),
-            **_capture_parameters(),
-            'wait_for_subscribers_s': (30.0, _descriptor(
-                'longest wait for the start barrier (subscribers, wait_for_topics), s',
-                0.0, 3600.0)),
-            'min_image_subscribers': (1, _descriptor(
-                'subscribers each image_raw topic needs before the scene starts', 0, 100)),
-            'min_camera_info_subscribers': (1, _descriptor(
-                'subscribers each camera_info topic needs before the scene starts (2 in the '
-                'graph: the tracker and the triangulator)', 0, 100)),
-            'start_delay_s': (0.5, _descriptor(
-                'pause after the barrier is met, for discovery between the other nodes to '
-                'settle, s', 0.0, 60.0)),
-            'publish_ground_truth': (True, _descriptor(
-                'publish ground_truth/points and ground_truth/joint_states (synthetic)')),
-            'publish_compressed': (False, _descriptor(
-                'also publish each image compressed on stereo/{left,right}/image_raw/compressed '
-                '(sensor_msgs/CompressedImage; all but bag, which replays what it holds)')),
-            'compressed_format': ('jpeg', _descriptor(
-                f'publish_compressed: {" or ".join(conversions.COMPRESSED_FORMATS)}')),
-            'jpeg_quality': (90, _descriptor(
-                'publish_compressed with jpeg: JPEG quality (90: image_transport\'s default)',
-                1, 100)),
-            'log_throttle_s': (2.0, _descriptor(
-                'at most one log line per condition per this many seconds', 0.0, 3600.0)),
-        }
-        for name, (value, descriptor) in params.items():
-            self.declare_parameter(name, value, descriptor)
-        # A string array without a default: an empty list cannot be declared with a type.
-        self.declare_parameter('wait_for_topics', Parameter.Type.STRING_ARRAY, _descriptor(
-            'start barrier on other links of the graph: "<topic> <min publishers> '
-            '<min subscribers>" entries (unset: none)'))
-        values = {name: self.get_parameter(name).value for name in params}
-        try:
-            values['wait_for_topics'] = self.get_parameter('wait_for_topics').value
-        except ParameterUninitializedException:
-            values['wait_for_topics'] = []
+        """Every parameter's value by name (``StereoSourceSettings``, ``log_throttle_s``)."""
+        settings = declare_config(self, StereoSourceSettings)
+        values = {field.name: getattr(settings, field.name) for field in fields(settings)}
+        values['log_throttle_s'] = declare_config(self, LogSettings).log_throttle_s
         return values
 
     # -- synthetic scene --

@@ -72,13 +72,11 @@ dataclasses):
 Single-threaded: one callback runs at a time, so the buffers and the reconstructor need no lock.
 """
 
-import dataclasses
 import sys
+from dataclasses import dataclass
 
 import numpy as np
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_msgs.msg import String
@@ -92,89 +90,80 @@ from stereo_mocap.core.pipeline import (
     make_reconstructor,
     person_of,
 )
-from stereo_mocap.core.reconstruction import PREDICTOR_CHOICES, ReconstructionConfig
+from stereo_mocap.core.reconstruction import ReconstructionConfig
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker
 from stereo_mocap.core.skeleton.world import describe_world
 from stereo_mocap.core.sync import RESET_JUMP_S, SIDES, PersonWatch, StampPair, StampPairer
 from stereo_mocap.core.tracking.observation import ViewObservation
-from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
+from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
-# Ranges of the ReconstructionConfig parameters (low, high); ints get an integer range.
-_RANGES = {
-    'epipolar_tolerance_px': (1e-6, 1000.0),
-    'max_reprojection_px': (1e-6, 1000.0),
-    'bone_tolerance': (1e-6, 10.0),
-    'torso_bone_tolerance': (1e-6, 10.0),
-    'max_jump_m': (1e-6, 100.0),
-    'reacquire_radius_m': (1e-6, 100.0),
-    'max_extrapolation_s': (1e-6, 100.0),
-    'predicted_timeout_s': (1e-6, 3600.0),
-    'stale_after_s': (1e-6, 3600.0),
-    'search_radius_px': (1e-6, 1000.0),
-    'body_depth_m': (1e-6, 100.0),
-    'min_depth_m': (1e-6, 1000.0),
-    'max_depth_m': (1e-6, 1000.0),
-    'reinitialise_below': (1, 16),
-    'reinitialise_after_frames': (1, 1_000_000),
-    'bone_length_frames': (1, 100_000),
-    'body_height_m': (0.3, 3.0),
-    'calibration_warning_factor': (1e-6, 1000.0),
-}
+
+@dataclass(frozen=True)
+class TriangulatorSettings:
+    """The triangulator's own parameters (the models' are their config dataclasses')."""
+
+    # No ``choices``: check_model's message is the one the pipeline gives too.
+    model: str = tunable(
+        'skeleton', f'reconstruction model: {" | ".join(MODELS)} (the skeleton tracker, or the '
+        f'per-joint points reconstruction)')
+    sync_tolerance_s: float = tunable(
+        0.001, 'largest stamp difference of a left/right joints_2d pair', 's', 0.0, 1.0)
+    sync_buffer_size: int = tunable(10, 'unpaired joints_2d frames kept per camera', '', 1,
+                                    1000)
+    camera_timeout_s: float = tunable(
+        0.5, "when one camera's joints_2d stop for longer than this (by the other's stamps), go "
+        'on with the other view alone (0: never)', 's', 0.0, 60.0)
+    reset_jump_s: float = tunable(
+        RESET_JUMP_S, "a joints_2d frame stamped more than this before its camera's last starts "
+        'a new sequence (reconstruction reset); one less far back, or equal, is late: '
+        'dropped', 's', 1e-6, 1e6)
+    world_frame: str = tunable('world', 'frame_id of skeleton/points (z up)')
+    # No default: unset, the skeleton model derives the world from the person.
+    world_from_left_rotation: tuple[float, ...] = tunable(
+        (), 'world-from-left-optical rotation, 9 numbers, row-major (unset: derived from the '
+        'person)', item_type=float)
+    world_from_left_translation: tuple[float, ...] = tunable(
+        (), 'left optical centre in the world frame (unset: derived from the person)', 'm',
+        item_type=float)
+
+
 SKELETON_PREFIX = 'skeleton.'
 
 
-def _field_description(cls, name: str) -> str:
-    """A config dataclass docstring's ``Attributes:`` entry for a field (its description)."""
-    lines = (cls.__doc__ or '').splitlines()
-    for index, line in enumerate(lines):
-        stripped = line.strip()
-        head = stripped.split(':', 1)[0] if ':' in stripped else ''
-        if name not in (part.strip() for part in head.split(',')):
-            continue
-        indent = len(line) - len(line.lstrip())
-        text = [stripped.split(':', 1)[1].strip()]
-        for following in lines[index + 1:]:
-            if not following.strip() or len(following) - len(following.lstrip()) <= indent:
-                break
-            text.append(following.strip())
-        return ' '.join(text)
-    return f'{cls.__name__}.{name}'
+def _world_from_left(settings: TriangulatorSettings) -> tuple[np.ndarray, np.ndarray] | None:
+    """The left optical frame's (3, 3) rotation and (3,) position (m) in the world frame.
 
-
-def skeleton_parameters(config=None, prefix: str = SKELETON_PREFIX) -> dict[str, tuple]:
-    """The skeleton tracker's tunables as ROS parameters: name -> (default, description).
-
-    Every field of ``SkeletonTrackerConfig``, its config parts' fields one level down
-    (``skeleton.fit.iterations``); tuples become double arrays.
+    None when neither parameter is set (the skeleton model then derives the world).
     """
-    config = SkeletonTrackerConfig() if config is None else config
-    out = {}
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if dataclasses.is_dataclass(value):
-            out.update(skeleton_parameters(value, f'{prefix}{field.name}.'))
-            continue
-        if isinstance(value, tuple):
-            value = [float(v) for v in value]
-        out[prefix + field.name] = (value, _field_description(type(config), field.name))
-    return out
-
-
-def skeleton_config(values: dict, config=None, prefix: str = SKELETON_PREFIX):
-    """A ``SkeletonTrackerConfig`` from parameter values (``skeleton_parameters``' names)."""
-    config = SkeletonTrackerConfig() if config is None else config
-    changes = {}
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if dataclasses.is_dataclass(value):
-            changes[field.name] = skeleton_config(values, value, f'{prefix}{field.name}.')
-        elif prefix + field.name in values:
-            given = values[prefix + field.name]
-            changes[field.name] = tuple(given) if isinstance(value, tuple) else given
-    return dataclasses.replace(config, **changes)
+    values = {name: value for name, value in (
+        ('world_from_left_rotation', settings.world_from_left_rotation),
+        ('world_from_left_translation', settings.world_from_left_translation)) if value}
+    if not values:
+        return None
+    if len(values) == 1:
+        given, = values
+        other = ('world_from_left_translation' if given.endswith('rotation')
+                 else 'world_from_left_rotation')
+        raise StereoMocapError(
+            f'{given} is set but not {other}: give both (calibrate --world writes them) '
+            f'or neither (the world is then derived from the person)')
+    rotation = np.asarray(values['world_from_left_rotation'], float)
+    translation = np.asarray(values['world_from_left_translation'], float)
+    if rotation.shape != (9,) or translation.shape != (3,):
+        raise StereoMocapError(
+            f'world_from_left_rotation must hold 9 numbers and world_from_left_translation '
+            f'3, got {rotation.size} and {translation.size}')
+    rotation = rotation.reshape(3, 3)
+    if (not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
+            or np.linalg.det(rotation) <= 0):
+        raise StereoMocapError(
+            f'world_from_left_rotation is not a rotation (R R^T = I, det +1): '
+            f'{rotation.tolist()}')
+    return rotation, translation
 
 
 class Triangulator(Node):
@@ -191,63 +180,21 @@ class Triangulator(Node):
 
     def __init__(self, node_name: str = 'triangulator', **kwargs):
         super().__init__(node_name, **kwargs)
-        self.declare_parameter('model', 'skeleton', _descriptor(
-            f'reconstruction model: {" | ".join(MODELS)} (the skeleton tracker, or the '
-            f'per-joint points reconstruction)'))
-        self.declare_parameter('sync_tolerance_s', 0.001, _descriptor(
-            'largest stamp difference of a left/right joints_2d pair, s', 0.0, 1.0))
-        self.declare_parameter('sync_buffer_size', 10, _descriptor(
-            'unpaired joints_2d frames kept per camera', 1, 1000))
-        self.declare_parameter('camera_timeout_s', 0.5, _descriptor(
-            'when one camera\'s joints_2d stop for longer than this (by the other\'s stamps), '
-            'go on with the other view alone, s (0: never)', 0.0, 60.0))
-        self.declare_parameter('reset_jump_s', RESET_JUMP_S, _descriptor(
-            'a joints_2d frame stamped more than this before its camera\'s last starts a new '
-            'sequence (reconstruction reset); one less far back, or equal, is late: '
-            'dropped, s', 1e-6, 1e6))
-        self.declare_parameter('world_frame', 'world', _descriptor(
-            'frame_id of skeleton/points (z up)'))
-        # No default: unset, the skeleton model derives the world from the person.
-        self.declare_parameter('world_from_left_rotation', Parameter.Type.DOUBLE_ARRAY,
-                               _descriptor('world-from-left-optical rotation, 9 numbers, '
-                                           'row-major (unset: derived from the person)'))
-        self.declare_parameter('world_from_left_translation', Parameter.Type.DOUBLE_ARRAY,
-                               _descriptor('left optical centre in the world frame, m (unset: '
-                                           'derived from the person)'))
-        self.declare_parameter('log_throttle_s', 2.0, _descriptor(
-            'at most one log line per condition per this many seconds', 0.0, 3600.0))
-        self._model = check_model(self.get_parameter('model').value)
-        defaults = ReconstructionConfig()
-        config = {}
-        for field in dataclasses.fields(ReconstructionConfig):
-            default = getattr(defaults, field.name)
-            description = _field_description(ReconstructionConfig, field.name)
-            if field.name == 'predictor':
-                descriptor = _descriptor(
-                    f'{description}; one of {", ".join(PREDICTOR_CHOICES)} (model points)')
-            else:
-                descriptor = _descriptor(f'{description} (model points)',
-                                         *_RANGES[field.name])
-            self.declare_parameter(field.name, default, descriptor)
-            config[field.name] = self.get_parameter(field.name).value
-        self._points_config = ReconstructionConfig(**config)
-        values = {}
-        for name, (default, description) in skeleton_parameters().items():
-            self.declare_parameter(name, default, _descriptor(f'{description} (model '
-                                                              f'skeleton)'))
-            values[name] = self.get_parameter(name).value
-        self._skeleton_config = skeleton_config(values)
+        settings = declare_config(self, TriangulatorSettings)
+        self._throttle_s = declare_config(self, LogSettings).log_throttle_s
+        self._model = check_model(settings.model)
+        self._points_config = declare_config(self, ReconstructionConfig, note='model points')
+        self._skeleton_config = declare_config(self, SkeletonTrackerConfig, SKELETON_PREFIX,
+                                               note='model skeleton')
         self._default_skeleton = Skeleton.from_height(self._points_config.body_height_m)
 
-        tolerance_ns = round(self.get_parameter('sync_tolerance_s').value * 1e9)
-        self._buffer_size = int(self.get_parameter('sync_buffer_size').value)
-        self._reset_jump_s = float(self.get_parameter('reset_jump_s').value)
-        self._pairer = StampPairer(tolerance_ns, self._buffer_size, self._reset_jump_s,
-                                   float(self.get_parameter('camera_timeout_s').value))
+        self._buffer_size = settings.sync_buffer_size
+        self._reset_jump_s = settings.reset_jump_s
+        self._pairer = StampPairer(round(settings.sync_tolerance_s * 1e9), self._buffer_size,
+                                   self._reset_jump_s, settings.camera_timeout_s)
         self._silent: str | None = None     # the camera whose joints_2d stopped, if one did
-        self._world_frame = self.get_parameter('world_frame').value
-        self._throttle_s = float(self.get_parameter('log_throttle_s').value)
-        self._world_from_left = self._read_world_from_left()
+        self._world_frame = settings.world_frame
+        self._world_from_left = _world_from_left(settings)
         check_world(self._world_from_left, self._model)
         self._world_version = 0
 
@@ -282,37 +229,6 @@ class Triangulator(Node):
             for side in SIDES}
         self._wait_timer = self.create_timer(1.0, self._report_waiting)
         self._report_waiting()
-
-    def _read_world_from_left(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The world pose parameters; None when neither is set."""
-        values = {}
-        for name in ('world_from_left_rotation', 'world_from_left_translation'):
-            try:
-                values[name] = self.get_parameter(name).value
-            except ParameterUninitializedException:
-                pass
-        if not values:
-            return None
-        if len(values) == 1:
-            given, = values
-            other = ('world_from_left_translation' if given.endswith('rotation')
-                     else 'world_from_left_rotation')
-            raise StereoMocapError(
-                f'{given} is set but not {other}: give both (calibrate --world writes them) '
-                f'or neither (the world is then derived from the person)')
-        rotation = np.asarray(values['world_from_left_rotation'], float)
-        translation = np.asarray(values['world_from_left_translation'], float)
-        if rotation.shape != (9,) or translation.shape != (3,):
-            raise StereoMocapError(
-                f'world_from_left_rotation must hold 9 numbers and world_from_left_translation '
-                f'3, got {rotation.size} and {translation.size}')
-        rotation = rotation.reshape(3, 3)
-        if (not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
-                or np.linalg.det(rotation) <= 0):
-            raise StereoMocapError(
-                f'world_from_left_rotation is not a rotation (R R^T = I, det +1): '
-                f'{rotation.tolist()}')
-        return rotation, translation
 
     # The pairer's counters, under the names the node has always had.
 

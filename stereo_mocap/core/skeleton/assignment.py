@@ -24,6 +24,7 @@ import numpy as np
 from stereo_mocap.core.assignment import linear_sum_assignment
 from stereo_mocap.core.body.skeleton import NUM_JOINTS
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.tunables import tunable
 
 _BIG = 1e6
 
@@ -49,15 +50,26 @@ class AssignmentConfig:
         epipolar_tolerance_px: largest symmetric epipolar distance of a joint's two blobs.
     """
 
-    min_gate_px: float = 10.0
-    max_gate_px: float = 60.0
-    speed_gate_factor: float = 0.5
-    unseen_gate_px_per_s: float = 60.0
-    lk_cost_factor: float = 0.2
-    lk_gate_px: float = 80.0
-    null_cost: float = 1.0
-    occluded_null_cost: float = 0.05
-    epipolar_tolerance_px: float = 3.0
+    min_gate_px: float = tunable(
+        10.0, 'gate radius of a joint seen in the last frame and not moving', 'px')
+    max_gate_px: float = tunable(60.0, 'largest gate radius', 'px')
+    speed_gate_factor: float = tunable(
+        0.5, "the gate grows by this share of the joint's predicted image motion over the frame "
+        "(the prediction's error grows with speed)")
+    unseen_gate_px_per_s: float = tunable(
+        60.0, 'the gate grows this much per second the joint went unseen')
+    lk_cost_factor: float = tunable(
+        0.2, "cost of a blob the view's LK tracker followed as the joint, at the edge of the "
+        "joint's normal gate (in units of a gate-edge blob's cost)")
+    lk_gate_px: float = tunable(80.0, 'such a blob may lie this far from the prediction', 'px')
+    null_cost: float = tunable(
+        1.0, "cost of declaring a joint's marker hidden in a view (1 = a blob on the gate's edge)")
+    occluded_null_cost: float = tunable(
+        0.05, "the same for a joint the body's capsules are predicted to hide in that view: a "
+        "hidden joint's prediction often lies on a visible marker in front of it (an arm behind "
+        'the body), which it must not take')
+    epipolar_tolerance_px: float = tunable(
+        3.0, "largest symmetric epipolar distance of a joint's two blobs")
 
     def __post_init__(self):
         for name in ('min_gate_px', 'max_gate_px', 'lk_cost_factor', 'lk_gate_px',

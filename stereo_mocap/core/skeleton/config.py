@@ -17,6 +17,7 @@ from stereo_mocap.core.skeleton.offsets import OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonCalibrationConfig
 from stereo_mocap.core.skeleton.reacquire import ReacquireConfig
 from stereo_mocap.core.skeleton.search import SearchConfig
+from stereo_mocap.core.tunables import tunable
 
 
 @dataclass(frozen=True)
@@ -49,15 +50,27 @@ class SkeletonTrackerConfig:
     hypotheses: HypothesesConfig = field(default_factory=HypothesesConfig)
     offsets: OffsetConfig = field(default_factory=OffsetConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
-    body_height_m: float = 1.75
-    max_residual_px: float = 8.0
-    seed_below_px: float = 1.0
-    predicted_timeout_s: float = 1.0
-    unexplained_timeout_s: float = 0.0
-    lost_min_joints: int = 5
-    lost_after_frames: int = 8
-    restart_gap_s: float = 0.3
-    start_prior_factor: float = 4.0
+    body_height_m: float = tunable(
+        1.75, 'prior body height before labelling measures the person', 'm')
+    max_residual_px: float = tunable(
+        8.0, 'a marker farther than this from its fitted joint is an outlier')
+    seed_below_px: float = tunable(
+        1.0, 'the fit from the triangulated seed is tried only when the fit from the prediction '
+        'leaves a marker farther than this from its joint', 'px')
+    predicted_timeout_s: float = tunable(
+        1.0, 'a joint the body hides in both views is LOST after this long')
+    unexplained_timeout_s: float = tunable(
+        0.0, 'a joint unseen in both views that the body does not hide (the model lost its '
+        'marker) is LOST after this long (0: at once)')
+    lost_min_joints: int = tunable(
+        5, 'tracking is lost when fewer joints than this have a marker ...')
+    lost_after_frames: int = tunable(
+        8, '... for this many consecutive frames (then re-initialise)')
+    restart_gap_s: float = tunable(
+        0.3, 'a pair this long after the previous one starts afresh (labelling, or the last pose '
+        'without velocity when the pose cannot be labelled)', 's')
+    start_prior_factor: float = tunable(
+        4.0, "the prior's sigmas are this much wider on the first frame")
 
     def __post_init__(self):
         if not self.max_residual_px > 0 or not self.predicted_timeout_s > 0:

@@ -33,6 +33,7 @@ from stereo_mocap.core.skeleton.kinematics import (
     rotation_from_vector,
     rotation_vector,
 )
+from stereo_mocap.core.tunables import tunable
 
 
 @dataclass(frozen=True)
@@ -49,12 +50,16 @@ class FitConfig:
         min_depth_m: a joint closer to a camera than this is not used in that view, metres.
     """
 
-    pixel_sigma_px: float = 1.0
-    robust_scale_px: float = 4.0
-    iterations: int = 10
-    tolerance: float = 1e-3
-    damping: float = 1e-3
-    min_depth_m: float = 0.2
+    pixel_sigma_px: float = tunable(1.0, 'standard deviation of a marker centroid', 'px')
+    robust_scale_px: float = tunable(
+        4.0, 'Cauchy scale: a residual this large gets half the weight', 'px')
+    iterations: int = tunable(10, 'most accepted Levenberg-Marquardt steps per fit')
+    tolerance: float = tunable(
+        1e-3, 'the fit stops when a step lowers the cost by less than this share')
+    damping: float = tunable(
+        1e-3, "initial Levenberg-Marquardt damping, relative to the normal matrix's diagonal")
+    min_depth_m: float = tunable(
+        0.2, 'a joint closer to a camera than this is not used in that view', 'm')
 
     def __post_init__(self):
         for name in ('pixel_sigma_px', 'robust_scale_px', 'min_depth_m'):

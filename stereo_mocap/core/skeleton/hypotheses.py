@@ -37,6 +37,7 @@ import numpy as np
 
 from stereo_mocap.core.body.skeleton import JOINT_INDEX
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.tunables import tunable
 
 
 @dataclass(frozen=True)
@@ -95,11 +96,16 @@ class HypothesesConfig:
             evidence for the fold, metres.
     """
 
-    sigma_m: float = 0.02
-    decay: float = 0.8
-    threshold: float = 8.0
-    fold_sigma_m: float = 0.012
-    fold_gate_m: float = 0.02
+    sigma_m: float = tunable(0.02, 'expected error of a measured root bone', 'm')
+    decay: float = tunable(0.8, 'share of the accumulated evidence kept per frame (0-1)')
+    threshold: float = tunable(
+        8.0, 'accumulated evidence (in sigmas) at which the swapped labels win')
+    fold_sigma_m: float = tunable(
+        0.012, "the same unit for a folded limb's evidence (its bones are all triangulated: "
+        'measured in both views, not predicted)', 'm')
+    fold_gate_m: float = tunable(
+        0.02, 'a folded hypothesis whose root bone is off by more than this is not evidence '
+        'for the fold', 'm')
 
     def __post_init__(self):
         if not (self.sigma_m > 0 and self.fold_sigma_m > 0 and self.fold_gate_m > 0

@@ -22,6 +22,7 @@ from stereo_mocap.core.geometry.triangulation import triangulate
 from stereo_mocap.core.labelling import label_candidates
 from stereo_mocap.core.skeleton.fit import BodyPose
 from stereo_mocap.core.states import TrackState
+from stereo_mocap.core.tunables import tunable
 
 
 @dataclass(frozen=True)
@@ -36,12 +37,15 @@ class InitialiseConfig:
         min_pairs: fewer matched pairs than this is not enough to label.
     """
 
-    epipolar_tolerance_px: float = 2.0
-    max_reprojection_px: float = 2.0
-    body_depth_m: float = 0.8
-    min_depth_m: float = 0.5
-    max_depth_m: float = 15.0
-    min_pairs: int = 10
+    epipolar_tolerance_px: float = tunable(
+        2.0, 'largest symmetric epipolar distance of a pair', 'px')
+    max_reprojection_px: float = tunable(
+        2.0, 'largest reprojection error of a triangulated pair', 'px')
+    body_depth_m: float = tunable(
+        0.8, 'a pair this far in depth from the median is no candidate', 'm')
+    min_depth_m: float = tunable(0.5, 'accepted depth range', 'm')
+    max_depth_m: float = tunable(15.0, 'accepted depth range', 'm')
+    min_pairs: int = tunable(10, 'fewer matched pairs than this is not enough to label')
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from stereo_mocap.core.body.joint_angles import DOF_INDEX, DOF_NAMES, NUM_DOFS
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.skeleton.fit import BodyPose
 from stereo_mocap.core.skeleton.kinematics import DOFS, NUM_PARAMS, ROOT_POS, ROOT_ROT
+from stereo_mocap.core.tunables import tunable
 
 # Anatomical ranges, radians, generous (the fit must follow a dancer): the hinges are what
 # matters, they bend one way only (a forearm bending backwards is the mirror solution).
@@ -59,13 +60,19 @@ class MotionConfig:
             jumped is not a motion to extrapolate.
     """
 
-    velocity_smoothing: float = 0.7
-    hidden_velocity_decay: float = 0.6
-    position_sigma_m: float = 0.15
-    rotation_sigma_rad: float = 0.5
-    angle_sigma_rad: float = 1.0
-    nominal_dt_s: float = 1.0 / 30.0
-    max_speed: tuple[float, float] = (6.0, 25.0)
+    velocity_smoothing: float = tunable(0.7, 'weight of the newest velocity estimate (0-1]')
+    hidden_velocity_decay: float = tunable(
+        0.6, 'share of its velocity an unobserved parameter keeps per frame')
+    position_sigma_m: float = tunable(
+        0.15, 'prior standard deviation of the root position per frame (at ``nominal_dt_s``)', 'm')
+    rotation_sigma_rad: float = tunable(0.5, 'the same for the root orientation', 'rad')
+    angle_sigma_rad: float = tunable(1.0, 'the same for every joint angle', 'rad')
+    nominal_dt_s: float = tunable(
+        1.0 / 30.0, 'the frame interval the sigmas are given for; they scale with the square '
+        'root of the actual interval over this (a random-walk acceleration)')
+    max_speed: tuple[float, float] = tunable(
+        (6.0, 25.0), 'cap on the velocity of the root (m/s) and of any angle (rad/s); a fit that '
+        'jumped is not a motion to extrapolate')
 
     def __post_init__(self):
         if not 0.0 < self.velocity_smoothing <= 1.0 or not 0 <= self.hidden_velocity_decay <= 1:

@@ -22,6 +22,7 @@ import numpy as np
 
 from stereo_mocap.core.body.skeleton import NUM_JOINTS, PARENTS
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.tunables import tunable
 
 # Each joint's offset is kept in this joint's frame: the parent's (the root's own).
 _FRAME_OF = np.maximum(np.asarray(PARENTS), 0)
@@ -36,7 +37,9 @@ class OffsetConfig:
             last frame's offset alone).
     """
 
-    smoothing: float = 0.3
+    smoothing: float = tunable(
+        0.3, "weight of a new measurement in the running offset (0-1; 1 keeps the last frame's "
+        'offset alone)')
 
     def __post_init__(self):
         if not 0.0 < self.smoothing <= 1.0:

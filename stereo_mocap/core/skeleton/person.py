@@ -19,6 +19,7 @@ import numpy as np
 
 from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS, Skeleton
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.tunables import tunable
 
 J = JOINT_INDEX
 # Segments whose whole offset vector is calibrated (rigid torso), the rest by length only.
@@ -46,11 +47,21 @@ class PersonCalibrationConfig:
             so a marker hidden through the start pose does not keep the person changing.
     """
 
-    frames: int = 20
-    max_frames: int = 90
-    trim: float = 0.2
-    max_relative_change: float = 0.4
-    max_torso_change_m: float = 0.2
+    frames: int = tunable(20, 'samples per segment before its value is fixed')
+    max_frames: int = tunable(
+        90, 'after this many frames offered the calibration ends whatever it has: a segment with '
+        'fewer samples keeps their trimmed mean (or the prior without any), so a marker hidden '
+        'through the start pose does not keep the person changing')
+    trim: float = tunable(
+        0.2, 'share of the samples cut at each end before averaging (0.2 = 20 %)')
+    max_relative_change: float = tunable(
+        0.4, 'a calibrated limb or head length differing from the prior by more than this share '
+        'is refused (a mislabelled marker, not a person): the prior is kept')
+    max_torso_change_m: float = tunable(
+        0.2, 'the same for a torso offset, as the distance between the calibrated and the prior '
+        'vector, metres. Absolute, because where a marker set puts its torso joints differs by '
+        "more than any share of the short torso segments: the CMU run's pelvis joint is 19 cm "
+        "above its hip joints, twice the default's pelvis-hip offset")
 
     def __post_init__(self):
         if int(self.frames) != self.frames or self.frames < 1:

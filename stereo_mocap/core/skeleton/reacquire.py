@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stereo_mocap.core.body.skeleton import JOINT_INDEX
+from stereo_mocap.core.tunables import tunable
 
 J = JOINT_INDEX
 # (root, middle, end) of each limb.
@@ -37,9 +38,14 @@ class ReacquireConfig:
             by the whole tolerance, metres.
     """
 
-    bone_tolerance: float = 0.1
-    max_root_distance_m: float = 1.2
-    prediction_scale_m: float = 0.3
+    bone_tolerance: float = tunable(
+        0.1, 'largest relative bone-length error of an accepted choice')
+    max_root_distance_m: float = tunable(
+        1.2, 'free points farther than this from every limb root are no candidates (ghosts, '
+        'another person)', 'm')
+    prediction_scale_m: float = tunable(
+        0.3, 'distance from the prediction that costs as much as a bone off by the whole '
+        'tolerance', 'm')
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,7 @@ from stereo_mocap.core.skeleton.kinematics import (
     BodyKinematics,
     rotation_from_vector,
 )
+from stereo_mocap.core.tunables import tunable
 
 
 @dataclass(frozen=True)
@@ -76,22 +77,49 @@ class SearchConfig:
             tries every heading.
     """
 
-    yaw_steps: int = 8
-    rounds: int = 3
-    gate_px: float = 40.0
-    inlier_px: float = 3.0
-    position_sigma_m: float = 0.5
-    rotation_sigma_rad: float = 1.0
-    angle_sigma_rad: float = 1.5
-    min_markers: int = 10
-    rivals: int = 2
-    rival_frames: int = 10
-    heading_cost: float = 1.0
-    min_gain: float = 1.0
-    free_blobs: int = 2
-    free_frames: int = 5
-    cooldown_s: float = 1.0
-    tracked_turn_deg: float = 45.0
+    yaw_steps: int = tunable(
+        8, 'headings tried, evenly spaced over 360 deg (1: only the last heading)')
+    rounds: int = tunable(3, 'assign-and-fit rounds per heading')
+    gate_px: float = tunable(
+        40.0, "a blob farther than this from a joint's projection is not assigned to it, ideal "
+        'pixels')
+    inlier_px: float = tunable(
+        3.0, 'a marker within this of its fitted joint counts as explained', 'px')
+    position_sigma_m: float = tunable(
+        0.5, "the prior's standard deviations about each hypothesis (wide: the hypothesis is a "
+        'guess)')
+    rotation_sigma_rad: float = tunable(
+        1.0, "the prior's standard deviations about each hypothesis (wide: the hypothesis is a "
+        'guess)')
+    angle_sigma_rad: float = tunable(
+        1.5, "the prior's standard deviations about each hypothesis (wide: the hypothesis is a "
+        'guess)')
+    min_markers: int = tunable(
+        10, 'a heading that explains fewer marker-views than this is dropped')
+    rivals: int = tunable(
+        2, 'how many hypotheses (the best first) the tracker follows besides its own pose '
+        '(``rivalry``)')
+    rival_frames: int = tunable(
+        10, 'for how many frames the rivals are followed before the evidence decides')
+    heading_cost: float = tunable(
+        1.0, 'evidence (marker-views per frame) a rival must give per radian of its turn from '
+        'the pose searched about')
+    min_gain: float = tunable(
+        1.0, 'after a search while tracking, a rival replaces the tracked pose only if its '
+        'evidence beats it by more than this many marker-views per frame')
+    free_blobs: int = tunable(
+        2, 'the search runs while tracking when at least ``free_blobs`` blobs (both views '
+        'together) are left to no joint for ``free_frames`` consecutive frames ...')
+    free_frames: int = tunable(
+        5, 'the search runs while tracking when at least ``free_blobs`` blobs (both views '
+        'together) are left to no joint for ``free_frames`` consecutive frames ...')
+    cooldown_s: float = tunable(
+        1.0, '... and the last search is at least this long ago, seconds (doubled for each '
+        'further search in a row that found nothing better, up to 8 times: a reflection no joint '
+        'can take must not cost a search every second)')
+    tracked_turn_deg: float = tunable(
+        45.0, 'that search only tries headings within this of the tracked one, degrees; after '
+        'one that found nothing better, while blobs stay free, the next tries every heading')
 
     def __post_init__(self):
         if min(self.yaw_steps, self.rounds, self.min_markers, self.rival_frames) < 1:

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.tunables import tunable
 
 THRESHOLD_MODES = ('fixed', 'local')
 # Directions at which the surround is sampled around each blob: at a radius of ~7 px this is
@@ -80,17 +81,36 @@ class DetectorConfig:
             Gaussian blur of sigma 1 to 2.5 sigma); larger lets more noise in.
     """
 
-    threshold_mode: str = 'fixed'
-    threshold: float = 150.0
-    local_contrast: float = 60.0
-    local_window_px: int = 31
-    min_area_px: float = 6.0
-    max_area_px: float = 600.0
-    min_roundness: float = 0.86
-    small_area_px: float = 30.0
-    min_roundness_small: float = 0.75
-    pre_blur_sigma_px: float = 0.0
-    centroid_margin_px: float = 2.5
+    threshold_mode: str = tunable(
+        'fixed', 'fixed: pixels brighter than threshold; local: brighter than their local mean '
+        'by local_contrast (uneven lighting)', choices=THRESHOLD_MODES)
+    threshold: float = tunable(150.0, 'grey level a marker pixel exceeds (threshold_mode fixed)',
+                               '', 0.0, 254.0)
+    local_contrast: float = tunable(
+        60.0, 'grey levels a marker pixel exceeds its local mean by (threshold_mode local)', '',
+        1.0, 254.0)
+    local_window_px: int = tunable(
+        31, 'side of the local-mean box (threshold_mode local), much larger than a marker',
+        'px', 3, 1001, step=2)
+    min_area_px: float = tunable(6.0, 'fewest thresholded pixels of a marker (rejects noise)',
+                                 'px', 1.0, 1e6)
+    max_area_px: float = tunable(
+        600.0, 'most thresholded pixels of a marker (rejects lamps, reflections; at least '
+        'min_area_px)', 'px', 1.0, 1e6)
+    min_roundness: float = tunable(
+        0.86, 'smallest minor/major second-moment axis ratio of a marker (1: a disc; refuses '
+        'markers partly hidden by the body)', '', 0.0, 1.0)
+    small_area_px: float = tunable(
+        30.0, 'blobs with fewer thresholded pixels than this are held to min_roundness_small',
+        'px', 0.0, 1e6)
+    min_roundness_small: float = tunable(
+        0.75, 'the roundness threshold of blobs smaller than small_area_px', '', 0.0, 1.0)
+    pre_blur_sigma_px: float = tunable(
+        0.0, 'Gaussian blur before thresholding only (helps at high noise; 0: none)', 'px',
+        0.0, 10.0)
+    centroid_margin_px: float = tunable(
+        2.5, 'centroid window radius beyond the blob (covers its rim and blur)', 'px',
+        0.5, 20.0)
 
     def __post_init__(self):
         if self.threshold_mode not in THRESHOLD_MODES:

@@ -43,6 +43,7 @@ from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.core.tracking.detection import DetectorConfig, check_image, detect_markers
 from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
+from stereo_mocap.core.tunables import tunable
 
 # Without a hint, a PREDICTED joint's extrapolated velocity halves every frame: a marker that
 # vanished usually went behind the body or stopped, and a bounded guess (at most one more
@@ -104,17 +105,27 @@ class TrackerConfig:
         detector: marker blob detection settings.
     """
 
-    window_px: int = 15
-    pyramid_levels: int = 4
-    fb_max_error_px: float = 1.0
-    snap_radius_px: float = 3.0
-    search_radius_px: float = 12.0
-    predicted_timeout_frames: int = 15
-    lk_floor: float = 100.0
-    predict_motion: bool = True
-    lk_max_iterations: int = 30
-    lk_epsilon_px: float = 0.01
-    hint_max_age_s: float = 0.1
+    window_px: int = tunable(15, 'LK window side at every pyramid level (odd)', 'px', 5, 101,
+                             step=2)
+    pyramid_levels: int = tunable(4, 'pyramid levels (1 = single-level LK)', '', 1, 8)
+    fb_max_error_px: float = tunable(1.0, 'largest accepted forward-backward LK error', 'px',
+                                     1e-6, 1000.0)
+    snap_radius_px: float = tunable(
+        3.0, 'a tracked joint snaps to the nearest blob within this distance', 'px',
+        1e-6, 1000.0)
+    search_radius_px: float = tunable(12.0, 'radius searched around a hint for a blob', 'px',
+                                      1e-6, 1000.0)
+    predicted_timeout_frames: int = tunable(
+        15, 'frames a joint without marker stays PREDICTED before it is LOST', '',
+        0, 1_000_000)
+    lk_floor: float = tunable(100.0, 'grey level subtracted before LK so it follows the markers',
+                              '', 0.0, 254.0)
+    predict_motion: bool = tunable(True, 'start LK at the constant-velocity prediction')
+    lk_max_iterations: int = tunable(30, 'LK iterations per pyramid level', '', 1, 1000)
+    lk_epsilon_px: float = tunable(0.01, 'LK convergence threshold', 'px', 1e-9, 10.0)
+    hint_max_age_s: float = tunable(
+        0.1, 'use hints at most this much older than the image (their stamp to its); they are '
+        'carried to the image with their velocities', 's', 0.0, 10.0)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
 
     def __post_init__(self):
