@@ -46,11 +46,15 @@ def generate_launch_description():
     from launch_ros.actions import Node
 
     from launch import LaunchDescription
+    from stereo_mocap.core.pipeline import MODELS
+    from stereo_mocap.nodes.triangulator import TriangulatorSettings
 
     params_file = os.path.join(get_package_share_directory('stereo_mocap'), 'config',
                                'stereo_mocap.yaml')
-    actions = [DeclareLaunchArgument('model', default_value='skeleton',
-                                     description='triangulator model: skeleton | points')]
+    # The triangulator's own choices and default (TriangulatorSettings), not a copy of them.
+    actions = [DeclareLaunchArgument('model', default_value=TriangulatorSettings.model,
+                                     choices=list(MODELS),
+                                     description=f'triangulator model: {" | ".join(MODELS)}')]
     for kwargs in node_arguments(params_file):
         if kwargs['executable'] == 'triangulator':
             kwargs['parameters'] = [*kwargs['parameters'],

@@ -56,10 +56,10 @@ class Tunable:
             return ', '.join(self.choices)
         if self.low is None:
             return ''
+        low, high = (str(v) if isinstance(v, int) else f'{v:g}' for v in (self.low, self.high))
         if self.step == 2:
-            kind = 'odd' if self.low % 2 else 'even'
-            return f'{kind} integers {self.low:g} to {self.high:g}'
-        return f'{self.low:g} to {self.high:g}'
+            return f'{"odd" if self.low % 2 else "even"} integers {low} to {high}'
+        return f'{low} to {high}'
 
     def meaning(self) -> str:
         """The description with the unit, e.g. 'LK window side at every pyramid level, px'."""

@@ -37,14 +37,16 @@ gone) images stop waiting until hints come again. An image stamped at or before 
 (late, or delivered twice) is dropped and counted; one more than ``reset_jump_s`` before it
 (a bag or scene starting again) resets the tracker, always logged (``sync.StampOrder``).
 
-Parameters (read once at start-up; ranges checked by ROS, combinations by ``TrackerConfig``):
-``window_px`` (5-101, odd), ``pyramid_levels`` (1-8), ``fb_max_error_px``,
-``snap_radius_px``, ``search_radius_px`` (px, > 0), ``predicted_timeout_frames`` (>= 0),
-``lk_floor`` (0-254), ``predict_motion`` (bool), ``lk_max_iterations`` (1-1000),
-``lk_epsilon_px`` (> 0), ``hint_max_age_s`` (0-10 s, from the hint's stamp to the image's),
-``hint_wait_s`` (0-10 s; 0 = never wait), ``hint_wait_give_up`` (1-1000), ``reset_jump_s`` (s),
-``log_throttle_s`` (s), ``image_transport`` ('raw' | 'compressed'; another value stops the
-node at start-up). Meanings: ``core.tracking.lk_tracker`` and ``core.sync``.
+Parameters (read once at start-up; declared from the configs' tunable metadata by
+``nodes.parameters.declare_config``, ranges checked then, combinations by the configs): the
+tracker's ``TrackerConfig`` fields (``window_px``, ``pyramid_levels``, ``fb_max_error_px``,
+``snap_radius_px``, ``search_radius_px``, ``predicted_timeout_frames``, ``lk_floor``,
+``predict_motion``, ``lk_max_iterations``, ``lk_epsilon_px``, ``hint_max_age_s``) and its
+blob detector's as ``detector.<field>`` (``detector.threshold_mode``, ``detector.threshold``,
+``detector.min_area_px``, ``detector.max_area_px``, ``detector.min_roundness``, ...: real
+cameras need them; ``core.tracking.detection.DetectorConfig``); the ``HintGateConfig``'s
+``hint_wait_s``, ``hint_wait_give_up``, ``reset_jump_s``; ``image_transport`` ('raw' |
+'compressed') and ``log_throttle_s``. Ranges and meanings: the README's lk_tracker table.
 
 Single-threaded: one callback runs at a time, so the tracker state needs no lock.
 """

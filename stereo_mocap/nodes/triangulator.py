@@ -124,10 +124,12 @@ class TriangulatorSettings:
     world_frame: str = tunable('world', 'frame_id of skeleton/points (z up)')
     # No default: unset, the skeleton model derives the world from the person.
     world_from_left_rotation: tuple[float, ...] = tunable(
-        (), 'world-from-left-optical rotation, 9 numbers, row-major (unset: derived from the '
-        'person)', item_type=float)
+        (), 'world-from-left-optical rotation (z up), 9 numbers, row-major; both world_from_'
+        'left_* or neither (calibrate --world writes them; the synthetic graph passes '
+        'config/calibration/synthetic_world.yaml); unset: model skeleton derives the world '
+        'from the person (logged), model points stops at start-up', item_type=float)
     world_from_left_translation: tuple[float, ...] = tunable(
-        (), 'left optical centre in the world frame (unset: derived from the person)', 'm',
+        (), 'left optical centre in the world frame, 3 numbers (unset: as the rotation)', 'm',
         item_type=float)
 
 
