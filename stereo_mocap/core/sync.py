@@ -110,6 +110,10 @@ class StampOrder:
         """Late and duplicate stamps dropped so far."""
         return self.late + self.duplicates
 
+    def counters(self) -> dict[str, int]:
+        """'late', 'duplicate' (both dropped) and 'reset' (new sequences) so far."""
+        return {'late': self.late, 'duplicate': self.duplicates, 'reset': self.restarts}
+
 
 # ------------------------------------------------------------------------------ pairing
 
@@ -191,6 +195,9 @@ class StampPairer:
         self.unpaired = 0    # items given up on
         self.skipped = 0     # stamps missing between consecutive pairs
         self.restarts = 0    # sequences started again (stamps went back)
+        self.silences = dict.fromkeys(SIDES, 0)   # times each camera fell silent
+        #: The camera whose items stopped (one-view pairs are being released), or None.
+        self.silent: str | None = None
         self._orders = {side: StampOrder(reset_jump_s) for side in SIDES}
         self.reset()
 
@@ -198,6 +205,19 @@ class StampPairer:
     def late(self) -> int:
         """Late and duplicate items dropped so far (both sides)."""
         return sum(order.dropped for order in self._orders.values())
+
+    def counters(self) -> dict[str, int]:
+        """Every count so far, by name.
+
+        pairs, one_view (one-view pairs), unpaired, skipped, late, duplicate, reset and, per
+        camera, silent.<side> (times it fell silent).
+        """
+        return {'pairs': self.pairs, 'one_view': self.alone, 'unpaired': self.unpaired,
+                'skipped': self.skipped,
+                'late': sum(order.late for order in self._orders.values()),
+                'duplicate': sum(order.duplicates for order in self._orders.values()),
+                'reset': self.restarts,
+                **{f'silent.{side}': count for side, count in self.silences.items()}}
 
     def reset(self) -> None:
         """Forget the buffered items and the last pair (the counters are kept)."""
@@ -271,6 +291,7 @@ class StampPairer:
         left, right = (item, partner) if side == 'left' else (partner, item)
         skipped = self._skipped(pair_ns)
         pair = StampPair(pair_ns, left, right, self._restart_pending, skipped)
+        self.silent = None
         self._restart_pending = False
         self.pairs += 1
         return PairingResult(pair, tuple(unpaired), restarted)
@@ -296,6 +317,9 @@ class StampPairer:
                                  self._skipped(stamp), missing=other))
             self._restart_pending = False
         self.alone += len(out)
+        if out and self.silent != other:
+            self.silent = other
+            self.silences[other] += 1
         return tuple(out)
 
     def _partner(self, buffer: dict[int, Any], stamp_ns: int) -> int | None:
@@ -316,6 +340,50 @@ class StampPairer:
         missing = max(0, round(gap / self._interval_ns) - 1)
         self.skipped += missing
         return missing
+
+
+class SilenceWatch:
+    """Which streams have sent nothing for a while, by the caller's clock.
+
+    ``StampPairer`` tells a silent camera by the other camera's stamps; when both stop there
+    are no stamps to go by, and only a clock can tell. The triangulator asks this one at
+    each report.
+
+    Args:
+        timeout_s: a stream that sent nothing for longer than this is silent, seconds (> 0).
+        names: the streams ('left', 'right').
+    """
+
+    def __init__(self, timeout_s: float, names: tuple[str, ...] = SIDES):
+        if not float(timeout_s) > 0.0:
+            raise StereoMocapError(f'timeout_s must be > 0 s, got {timeout_s!r}')
+        self.timeout_s = float(timeout_s)
+        self._heard: dict[str, float | None] = dict.fromkeys(names)
+        self.episodes = 0     # times every stream fell silent together
+        self._all_silent = False
+
+    def heard(self, name: str, now_s: float) -> None:
+        """Stream ``name`` sent something at ``now_s`` (seconds, any monotonic clock)."""
+        self._heard[name] = float(now_s)
+
+    def silent(self, now_s: float) -> tuple[str, ...]:
+        """The streams that have sent before but nothing for longer than the timeout.
+
+        A stream that never sent is not silent (it has not started); every stream silent at
+        once counts one more ``episodes`` when it begins.
+        """
+        out = tuple(name for name, heard in self._heard.items()
+                    if heard is not None and now_s - heard > self.timeout_s)
+        everyone = len(out) == len(self._heard)
+        if everyone and not self._all_silent:
+            self.episodes += 1
+        self._all_silent = everyone
+        return out
+
+    def quiet_for(self, name: str, now_s: float) -> float | None:
+        """Seconds since ``name`` last sent, None if it never did."""
+        heard = self._heard[name]
+        return None if heard is None else now_s - heard
 
 
 # ------------------------------------------------------------------------------ hints
@@ -412,6 +480,11 @@ class HintGate:
         self.unknown_hints = 0   # hints for images this gate never released (ignored)
         self.order = StampOrder(self.config.reset_jump_s)   # and its late/duplicate counts
         self.reset()
+
+    def counters(self) -> dict[str, int]:
+        """hint_waits, hint_timeouts, unknown_hints and the images' late, duplicate, reset."""
+        return {'hint_waits': self.waits, 'hint_timeouts': self.timeouts,
+                'unknown_hints': self.unknown_hints, **self.order.counters()}
 
     def reset(self) -> None:
         """Forget the images, hints and stamps (the counters are kept)."""

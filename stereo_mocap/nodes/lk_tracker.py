@@ -63,9 +63,11 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.health import WARN, CauseCounts, Health, HealthWatch
 from stereo_mocap.core.sync import HintGate, HintGateConfig, ReleasedImage
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.diagnostics import NodeDiagnostics, log_event
 from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
@@ -107,7 +109,8 @@ class LkTracker(Node):
         self._hint_max_age_s = self._tracker.config.hint_max_age_s
 
         self._camera_size: tuple[int, int] | None = None
-        self._dropped = 0
+        self._bad_images = CauseCounts('bad_image.')   # dropped images by what was wrong
+        self._bad_hints = 0
         self._stale_hints = 0
         self._processed = 0
         self._decode_s = 0.0   # time in compressed_to_array, for the shutdown summary
@@ -134,13 +137,28 @@ class LkTracker(Node):
             CameraInfo, 'camera_info', self._on_camera_info, qos_profile_sensor_data)
         self._hint_sub = self.create_subscription(
             PointCloud2, 'joints_2d_hint', self._on_hint, reliable)
+        self._health = HealthWatch(warn_on=('late', 'duplicate', 'stale_hints', 'bad_hints'),
+                                   error_on=('bad_image.',))
+        self._diagnostics = NodeDiagnostics(self, self._report)
         self.get_logger().info(
             f'tracking markers in {self._image_sub.topic_name}, publishing '
             f'{self._pub.topic_name}')
 
+    def _report(self) -> Health:
+        """Counters: images tracked, bad images by cause, the gate's and the hints'."""
+        counters = {'images': self._processed, **self._bad_images.counters(),
+                    **self._gate.counters(), 'stale_hints': self._stale_hints,
+                    'bad_hints': self._bad_hints}
+        conditions = []
+        if self._camera_size is None:
+            conditions.append((WARN, f'no camera_info yet on {self._info_sub.topic_name}: '
+                                     f'image sizes are not checked'))
+        return self._health.report(counters, conditions)
+
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
         self._cpu.log(self, self._processed)
+        self._diagnostics.log_summary()
         if self._decoded:
             rclpy.logging.get_logger(f'{self.get_logger().name}.cpu').info(
                 f'decode: {1e3 * self._decode_s / self._decoded:.2f} ms per compressed image '
@@ -164,8 +182,10 @@ class LkTracker(Node):
         try:
             hints = conversions.cloud_to_hints(msg)
         except StereoMocapError as error:
-            self.get_logger().error(f'{self._hint_sub.topic_name}: hint dropped: {error}',
-                                    throttle_duration_sec=self._throttle_s)
+            self._bad_hints += 1
+            log_event(self.get_logger(), 'error', f'{self._hint_sub.topic_name}: hint dropped '
+                      f'({self._bad_hints} so far): {error}', self._bad_hints == 1,
+                      self._throttle_s)
             return
         self._gate.offer(conversions.stamp_to_ns(msg.header.stamp), hints)
 
@@ -179,11 +199,13 @@ class LkTracker(Node):
                 stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
                 last_ns = self._gate.order.last_ns
                 if not self._gate.push(stamp_ns, (msg, image), time.monotonic()):
-                    self.get_logger().warn(
+                    cause = 'duplicate' if stamp_ns == last_ns else 'late'
+                    log_event(
+                        self.get_logger(), 'warn',
                         f'{self._image_sub.topic_name}: image stamped {stamp_ns * 1e-9:.6f} s, '
                         f'not after the last ({last_ns * 1e-9:.6f} s): late or duplicate, '
-                        f'dropped ({self._gate.order.dropped} so far)',
-                        throttle_duration_sec=self._throttle_s)
+                        f'dropped ({self._gate.order.dropped} so far; this one {cause})',
+                        self._gate.order.counters()[cause] == 1, self._throttle_s)
             self._process_released()
 
     def _pixels(self, msg: Image | CompressedImage):
@@ -197,11 +219,12 @@ class LkTracker(Node):
         self._decoded += 1
         return image
 
-    def _drop(self, error: StereoMocapError) -> None:
-        self._dropped += 1
-        self.get_logger().error(
-            f'{self._image_sub.topic_name}: bad image dropped ({self._dropped} so far): '
-            f'{error}', throttle_duration_sec=self._throttle_s)
+    def _drop(self, error: StereoMocapError, cause: str | None = None) -> None:
+        """Count a dropped image by its cause (the conversion's, or ``cause``) and log it."""
+        first = self._bad_images.add(cause or getattr(error, 'cause', 'invalid'))
+        log_event(self.get_logger(), 'error',
+                  f'{self._image_sub.topic_name}: bad image dropped '
+                  f'({self._bad_images.total} so far): {error}', first, self._throttle_s)
 
     def _on_wait_over(self) -> None:
         with self._cpu:
@@ -236,14 +259,14 @@ class LkTracker(Node):
             observation = self._tracker.update(
                 image, released.hints, conversions.stamp_to_seconds(msg.header.stamp))
         except StereoMocapError as error:
-            self._drop(error)
+            self._drop(error, 'tracker')
             return
         if self._tracker.stale_hints > stale:
             self._stale_hints += 1
-            self.get_logger().warn(
-                f'{self._hint_sub.topic_name}: {self._stale_hints} hints older than '
-                f'{self._hint_max_age_s:g} s ignored (the triangulator is late)',
-                throttle_duration_sec=self._throttle_s)
+            log_event(self.get_logger(), 'warn',
+                      f'{self._hint_sub.topic_name}: {self._stale_hints} hints older than '
+                      f'{self._hint_max_age_s:g} s ignored (the triangulator is late)',
+                      self._stale_hints == 1, self._throttle_s)
         self._processed += 1
         self._joints_msg = conversions.observation_to_cloud(
             observation, msg.header.stamp, msg.header.frame_id, out=self._joints_msg)

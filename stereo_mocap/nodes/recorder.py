@@ -101,7 +101,9 @@ from rclpy.qos import (
 from rclpy.task import Future
 
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.health import WARN, Health, HealthWatch
 from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.diagnostics import NodeDiagnostics
 from stereo_mocap.nodes.parameters import declare_config
 from stereo_mocap.nodes.run import check_overrides, init_ros
 from stereo_mocap.ros.bag_io import DEFAULT_QOS, STORAGES, BagWriter, message_class
@@ -243,6 +245,8 @@ class Recorder(Node):
         self._bag = BagWriter(self.output, storage=storage)
         self._bag.open()
         self._closed = False
+        self._health = HealthWatch(error_on=('dropped',))
+        self._diagnostics = NodeDiagnostics(self, self._report)
         try:
             # Steady timers: with use_sim_time and no /clock yet, ROS-time timers never fire.
             steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -276,6 +280,14 @@ class Recorder(Node):
             else:
                 topics.append(resolved)
         return topics
+
+    def _report(self) -> Health:
+        """Counters: messages written per topic (messages.<topic>), messages dropped."""
+        counters = {f'messages.{topic}': count for topic, count in self.counts.items()}
+        counters['dropped'] = self._dropped
+        pending = [t for t in self.topics if t not in self.counts]
+        conditions = [(WARN, f'no publisher yet of {", ".join(pending)}')] if pending else []
+        return self._health.report(counters, conditions)
 
     # -- discovery --
 
@@ -460,9 +472,10 @@ class Recorder(Node):
                                f'while draining ({time.monotonic() - start:.2f} s)')
 
     def destroy_node(self) -> None:
-        """Close the bag, then destroy the node."""
+        """Close the bag, log the counters, then destroy the node."""
         try:
             self.close()
+            self._diagnostics.log_summary()
         finally:
             super().destroy_node()
 

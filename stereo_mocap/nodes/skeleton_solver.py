@@ -55,8 +55,10 @@ from stereo_mocap.core.body.joint_angles import DEFAULT_TWIST_MIN_BEND_RAD, Join
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.health import Health, HealthWatch
 from stereo_mocap.core.sync import RESET_JUMP_S, StampOrder
 from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.diagnostics import NodeDiagnostics, log_event
 from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
@@ -122,6 +124,7 @@ class SkeletonSolver(Node):
         self._urdf_skeleton = None
         self._cpu = CallbackCpu()
         self.frames = 0
+        self._bad_points = self._bad_person = 0
 
         reliable = QoSProfile(depth=10)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -142,6 +145,15 @@ class SkeletonSolver(Node):
         self._person_sub = self.create_subscription(String, 'skeleton/person',
                                                     self._on_person, latched)
         self._publish_urdf(self._default_skeleton)
+        self._health = HealthWatch(warn_on=('late', 'duplicate'),
+                                   error_on=('bad_points', 'bad_person'))
+        self._diagnostics = NodeDiagnostics(self, self._report)
+
+    def _report(self) -> Health:
+        """Counters: frames solved, the points' late, duplicate and reset, what was unreadable."""
+        return self._health.report({'frames': self.frames, **self._stamps.counters(),
+                                    'bad_points': self._bad_points,
+                                    'bad_person': self._bad_person})
 
     def _publish_urdf(self, skeleton) -> None:
         self._urdf_skeleton = skeleton
@@ -152,8 +164,10 @@ class SkeletonSolver(Node):
             try:
                 person = conversions.person_from_msg(msg)
             except StereoMocapError as error:
-                self.get_logger().error(f'{self._person_sub.topic_name}: person dropped: '
-                                        f'{error}', throttle_duration_sec=self._throttle_s)
+                self._bad_person += 1
+                log_event(self.get_logger(), 'error', f'{self._person_sub.topic_name}: person '
+                          f'dropped ({self._bad_person} so far): {error}',
+                          self._bad_person == 1, self._throttle_s)
                 return
             self.person = person
             self._solver.skeleton = person.skeleton
@@ -169,6 +183,7 @@ class SkeletonSolver(Node):
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
         self._cpu.log(self, self.frames)
+        self._diagnostics.log_summary()
         super().destroy_node()
 
     def _on_points(self, msg: PointCloud2) -> None:
@@ -211,10 +226,12 @@ class SkeletonSolver(Node):
             last_ns = self._stamps.last_ns
             order = self._stamps.check(stamp_ns)
             if order == StampOrder.LATE:
-                self.get_logger().warn(
-                    f'{self._sub.topic_name}: points stamped {stamp_ns * 1e-9:.6f} s, not '
-                    f'after the last ({last_ns * 1e-9:.6f} s): late or duplicate, dropped '
-                    f'({self._stamps.dropped} so far)', throttle_duration_sec=self._throttle_s)
+                cause = 'duplicate' if stamp_ns == last_ns else 'late'
+                log_event(self.get_logger(), 'warn',
+                          f'{self._sub.topic_name}: points stamped {stamp_ns * 1e-9:.6f} s, not '
+                          f'after the last ({last_ns * 1e-9:.6f} s): late or duplicate, dropped '
+                          f'({self._stamps.dropped} so far; this one {cause})',
+                          self._stamps.counters()[cause] == 1, self._throttle_s)
                 return
             if order == StampOrder.RESTART:
                 self.get_logger().warn(
@@ -231,8 +248,10 @@ class SkeletonSolver(Node):
                                                     msg.header.stamp, msg.header.frame_id)
                        if self._markers_due(stamp_ns) else None)
         except StereoMocapError as error:
-            self.get_logger().error(f'{self._sub.topic_name}: frame dropped: {error}',
-                                    throttle_duration_sec=self._throttle_s)
+            self._bad_points += 1
+            log_event(self.get_logger(), 'error', f'{self._sub.topic_name}: frame dropped '
+                      f'({self._bad_points} so far): {error}', self._bad_points == 1,
+                      self._throttle_s)
             return
         self.frames += 1
         self._joint_state, self._root_pose = joint_state, root

@@ -142,11 +142,13 @@ from stereo_mocap.core.geometry.camera_info_yaml import (
     stereo_camera_infos,
     stereo_rig_from_infos,
 )
+from stereo_mocap.core.health import WARN, Health, HealthWatch
 from stereo_mocap.core.io import capture
 from stereo_mocap.core.scene.frame_cache import progress_bar, rendered_frames
 from stereo_mocap.core.scene.renderer import RenderOptions
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
+from stereo_mocap.nodes.diagnostics import NodeDiagnostics, log_event
 from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import run_node
 from stereo_mocap.nodes.stereo_source_settings import (
@@ -290,6 +292,8 @@ class StereoSource(Node):
         if p['publish_compressed'] and not self._bag_mode:
             self._compressed_pubs = self._image_publishers(CompressedImage)
         self.frames_published = 0
+        self._size_errors = 0
+        self._capture = None
         self._frame_timer = None
         if self._bag_mode:
             self._init_bag(p)
@@ -304,6 +308,25 @@ class StereoSource(Node):
         self._steady = RosClock(clock_type=ClockType.STEADY_TIME)
         self._wait_timer = self.create_timer(_WAIT_POLL_S, self._wait_for_subscribers,
                                              clock=self._steady)
+        self._health = HealthWatch(
+            warn_on=('camera.unpaired', 'camera.skipped', 'camera.dropped'),
+            error_on=('size_mismatch', 'camera.read_failures'))
+        self._diagnostics = NodeDiagnostics(self, self._report)
+
+    def _report(self) -> Health:
+        """Counters: pairs published, pairs of the wrong size; the cameras' (source:=camera)."""
+        counters = {'pairs_published': self.frames_published,
+                    'size_mismatch': self._size_errors}
+        if self._capture is not None:
+            stats = self._capture.stats()
+            counters.update({'camera.pairs': stats.pairs, 'camera.unpaired': stats.unpaired,
+                             'camera.skipped': stats.skipped, 'camera.dropped': stats.dropped,
+                             'camera.read_failures': sum(stats.read_failures.values())})
+        conditions = []
+        if self._wait_timer is not None and not self._wait_timer.is_canceled():
+            conditions.append((WARN, 'waiting for the start barrier (subscribers and '
+                                     'wait_for_topics)'))
+        return self._health.report(counters, conditions)
 
     def _image_publishers(self, msg_type: type) -> dict:
         """Per side, an image publisher (default QoS, overridable).
@@ -566,8 +589,7 @@ class StereoSource(Node):
         self._stop = threading.Event()
         self._replay_thread: threading.Thread | None = None
         self._images: dict[str, Image | None] = dict.fromkeys(_SIDES)
-        self._size_errors = 0
-        self._capture = self._playback = None
+        self._playback = None
         self._readers = []
         side_by_side = bool(p['side_by_side'])
         try:
@@ -709,11 +731,12 @@ class StereoSource(Node):
         for side in _SIDES:
             if capture.image_size(pixels[side]) != self._camera_infos[side].camera.size:
                 self._size_errors += 1
-                self.get_logger().error(
-                    f'{side} frame of {pixels[side].shape[1]}x{pixels[side].shape[0]} does '
-                    f'not match its camera_info ({self._camera_infos[side].camera.width}x'
-                    f'{self._camera_infos[side].camera.height}): pair dropped '
-                    f'({self._size_errors} so far)', throttle_duration_sec=self._throttle_s)
+                info = self._camera_infos[side].camera
+                log_event(self.get_logger(), 'error',
+                          f'{side} frame of {pixels[side].shape[1]}x{pixels[side].shape[0]} '
+                          f'does not match its camera_info ({info.width}x{info.height}): pair '
+                          f'dropped ({self._size_errors} so far)', self._size_errors == 1,
+                          self._throttle_s)
                 return
         for side in _SIDES:
             # Reusing the previous message's buffer is safe: publish() serialises at once.
@@ -863,6 +886,7 @@ class StereoSource(Node):
         # logger: at shutdown its context may be gone.
         rclpy_logging.get_logger(f'{self.get_logger().name}.summary').info(
             f'{self.frames_published} stereo pairs published')
+        self._diagnostics.log_summary()
         super().destroy_node()
 
 

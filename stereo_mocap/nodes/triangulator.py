@@ -73,6 +73,7 @@ Single-threaded: one callback runs at a time, so the buffers and the reconstruct
 """
 
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +84,7 @@ from std_msgs.msg import String
 
 from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.health import ERROR, WARN, Health, HealthWatch
 from stereo_mocap.core.pipeline import (
     MODELS,
     check_model,
@@ -94,9 +96,17 @@ from stereo_mocap.core.reconstruction import ReconstructionConfig
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker
 from stereo_mocap.core.skeleton.world import describe_world
-from stereo_mocap.core.sync import RESET_JUMP_S, SIDES, PersonWatch, StampPair, StampPairer
+from stereo_mocap.core.sync import (
+    RESET_JUMP_S,
+    SIDES,
+    PersonWatch,
+    SilenceWatch,
+    StampPair,
+    StampPairer,
+)
 from stereo_mocap.core.tracking.observation import ViewObservation
 from stereo_mocap.core.tunables import tunable
+from stereo_mocap.nodes.diagnostics import NodeDiagnostics, log_event
 from stereo_mocap.nodes.parameters import LogSettings, declare_config
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
@@ -195,6 +205,10 @@ class Triangulator(Node):
         self._pairer = StampPairer(round(settings.sync_tolerance_s * 1e9), self._buffer_size,
                                    self._reset_jump_s, settings.camera_timeout_s)
         self._silent: str | None = None     # the camera whose joints_2d stopped, if one did
+        # Both cameras silent leaves no stamps to judge by: the steady clock tells.
+        self._silence = SilenceWatch(settings.camera_timeout_s or 1.0)
+        self._bad_pairs = 0
+        self._drops_seen = {'late': 0, 'duplicate': 0}
         self._world_frame = settings.world_frame
         self._world_from_left = _world_from_left(settings)
         check_world(self._world_from_left, self._model)
@@ -231,6 +245,43 @@ class Triangulator(Node):
             for side in SIDES}
         self._wait_timer = self.create_timer(1.0, self._report_waiting)
         self._report_waiting()
+        self._health = HealthWatch(
+            warn_on=('unpaired', 'skipped', 'late', 'duplicate', 'one_view',
+                     'dropped_no_calibration'), error_on=('bad_pairs',))
+        self._diagnostics = NodeDiagnostics(self, self._report)
+
+    def _report(self) -> Health:
+        """The counters and what is wrong now, for ``/diagnostics``.
+
+        The pairer's counters, the frames dropped before the calibration, the pairs that
+        could not be reconstructed, the times both cameras fell silent.
+        """
+        silent = self._silence.silent(time.monotonic())
+        counters = {**self._pairer.counters(),
+                    'dropped_no_calibration': self.dropped_no_calibration,
+                    'bad_pairs': self._bad_pairs, 'both_silent': self._silence.episodes}
+        return self._health.report(counters, self._conditions(silent))
+
+    def _conditions(self, silent: tuple[str, ...]) -> list[tuple[int, str]]:
+        """What is wrong now: no calibration, one camera silent, or both."""
+        now = time.monotonic()
+        quiet = {side: (f'{self._joint_subs[side].topic_name} for '
+                        f'{self._silence.quiet_for(side, now):.1f} s') for side in silent}
+        out = []
+        if self._reconstructor is None:
+            missing = [self._info_subs[side].topic_name for side in SIDES
+                       if self._camera_info[side] is None]
+            out.append((WARN, f'waiting for camera_info on {" and ".join(missing)}'))
+        if len(silent) == len(SIDES):
+            out.append((ERROR, f'both cameras silent: no joints_2d on {quiet["left"]} and '
+                               f'{quiet["right"]}; no skeleton/points, so no joint_states'))
+            return out
+        for side in set(silent) | ({self._pairer.silent} - {None}):
+            other = 'right' if side == 'left' else 'left'
+            since = f' (no joints_2d on {quiet[side]})' if side in quiet else ''
+            out.append((WARN, f'{side} camera silent{since}: tracking on the {other} view '
+                              f'alone, its joints PREDICTED or LOST'))
+        return out
 
     # The pairer's counters, under the names the node has always had.
 
@@ -302,10 +353,12 @@ class Triangulator(Node):
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
         self._cpu.log(self, self.pairs)
+        self._diagnostics.log_summary()
         super().destroy_node()
 
     def _on_joints(self, side: str, msg: PointCloud2) -> None:
         with self._cpu:
+            self._silence.heard(side, time.monotonic())
             if self._reconstructor is None:
                 self._hold(side, msg)
             else:
@@ -325,11 +378,14 @@ class Triangulator(Node):
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
         outcome = self._pairer.add(side, stamp_ns, msg)
         if outcome.late:
-            self.get_logger().warn(
-                f'{self._joint_subs[side].topic_name}: joints_2d stamped '
-                f'{stamp_ns * 1e-9:.6f} s, not after the last of that side: late or '
-                f'duplicate, dropped ({self._pairer.late} so far)',
-                throttle_duration_sec=self._throttle_s)
+            counts = self._pairer.counters()
+            cause = next(c for c in self._drops_seen if counts[c] > self._drops_seen[c])
+            self._drops_seen = {c: counts[c] for c in self._drops_seen}
+            log_event(self.get_logger(), 'warn',
+                      f'{self._joint_subs[side].topic_name}: joints_2d stamped '
+                      f'{stamp_ns * 1e-9:.6f} s, not after the last of that side: late or '
+                      f'duplicate, dropped ({self._pairer.late} so far; this one {cause})',
+                      counts[cause] == 1, self._throttle_s)
         if outcome.restarted:
             # Every reset is logged (a throttled line once hid a second one).
             self.get_logger().warn(
@@ -337,10 +393,11 @@ class Triangulator(Node):
                 f'{self._reset_jump_s:g} s (a new sequence); pairing and reconstruction start '
                 f'again ({self._pairer.restarts} so far)')
         for count, why in outcome.unpaired:
-            self.get_logger().warn(
-                f'{self.unpaired} joints_2d frames left unpaired so far ({count} now: {why}; '
-                f'tolerance {self._pairer.tolerance_ns * 1e-9:g} s, {self.pairs} pairs)',
-                throttle_duration_sec=self._throttle_s)
+            log_event(self.get_logger(), 'warn',
+                      f'{self.unpaired} joints_2d frames left unpaired so far ({count} now: '
+                      f'{why}; tolerance {self._pairer.tolerance_ns * 1e-9:g} s, {self.pairs} '
+                      f'pairs)', self.unpaired == sum(c for c, _ in outcome.unpaired),
+                      self._throttle_s)
         for pair in outcome.alone + ((outcome.pair,) if outcome.pair is not None else ()):
             self._reconstruct(pair)
 
@@ -352,9 +409,10 @@ class Triangulator(Node):
         if pair.missing != self._silent:
             self._report_silence(pair.missing)
         if pair.skipped:
-            self.get_logger().warn(
-                f'{self.skipped} frames skipped between pairs so far ({pair.skipped} before '
-                f'stamp {pair.stamp_ns * 1e-9:.6f} s)', throttle_duration_sec=self._throttle_s)
+            log_event(self.get_logger(), 'warn',
+                      f'{self.skipped} frames skipped between pairs so far ({pair.skipped} '
+                      f'before stamp {pair.stamp_ns * 1e-9:.6f} s)',
+                      self.skipped == pair.skipped, self._throttle_s)
         if pair.restarted:
             self._reconstructor.reset()
             self._person_watch.reset()
@@ -366,8 +424,9 @@ class Triangulator(Node):
             result = self._reconstructor.update(conversions.stamp_to_seconds(stamp), left,
                                                 right)
         except StereoMocapError as error:
-            self.get_logger().error(f'joints_2d pair dropped: {error}',
-                                    throttle_duration_sec=self._throttle_s)
+            self._bad_pairs += 1
+            log_event(self.get_logger(), 'error', f'joints_2d pair dropped ({self._bad_pairs} '
+                      f'so far): {error}', self._bad_pairs == 1, self._throttle_s)
             return
         for warning in result.warnings:
             self.get_logger().warn(f'reconstruction: {warning}',

@@ -123,7 +123,19 @@ __all__ = [
 
 
 class ImageConversionError(StereoMocapError):
-    """A ``sensor_msgs/Image`` (or an array to publish as one) is malformed or unsupported."""
+    """A ``sensor_msgs/Image`` (or an array to publish as one) is malformed or unsupported.
+
+    Attributes:
+        cause: what is wrong, one word a node counts it under: 'encoding' (unsupported or
+            unexpected), 'size' (zero, or not camera_info's), 'step' (shorter than a row),
+            'truncated' (data shorter or longer than step * height), 'format' (a compressed
+            format other than JPEG/PNG), 'not_image' (no data, or data not of its format),
+            'decode' (the decoder could not read it), 'invalid' (anything else).
+    """
+
+    def __init__(self, message: str, cause: str = 'invalid'):
+        super().__init__(message)
+        self.cause = cause
 
 
 class CloudConversionError(StereoMocapError):
@@ -285,30 +297,32 @@ def image_to_array(msg: Image, expected_encoding: str | Iterable[str] | None = N
     if spec is None:
         raise ImageConversionError(
             f'image encoding {encoding!r} is not supported; expected one of '
-            f'{", ".join(SUPPORTED_ENCODINGS)}')
+            f'{", ".join(SUPPORTED_ENCODINGS)}', cause='encoding')
     if expected_encoding is not None:
         wanted = ((expected_encoding,) if isinstance(expected_encoding, str)
                   else tuple(expected_encoding))
         if spec.canonical not in {_canonical_encoding(name) for name in wanted}:
             raise ImageConversionError(
-                f'image encoding: expected {" or ".join(map(repr, wanted))}, got {encoding!r}')
+                f'image encoding: expected {" or ".join(map(repr, wanted))}, got {encoding!r}',
+                cause='encoding')
     width, height, step = int(msg.width), int(msg.height), int(msg.step)
     if width <= 0 or height <= 0:
         raise ImageConversionError(
-            f'{encoding} image has zero size: width {width}, height {height}')
+            f'{encoding} image has zero size: width {width}, height {height}', cause='size')
     if expected_size is not None and (width, height) != tuple(expected_size):
         raise ImageConversionError(
             f'{encoding} image size: expected {expected_size[0]}x{expected_size[1]} '
-            f'(camera_info), got {width}x{height}')
+            f'(camera_info), got {width}x{height}', cause='size')
     row_bytes = width * spec.channels * spec.bytes_per_channel
     if step < row_bytes:
         raise ImageConversionError(
             f'{encoding} image step: expected at least width * {spec.channels} channels * '
-            f'{spec.bytes_per_channel} bytes = {row_bytes}, got {step}')
+            f'{spec.bytes_per_channel} bytes = {row_bytes}, got {step}', cause='step')
     if len(msg.data) != step * height:
         raise ImageConversionError(
             f'{encoding} image data: expected step * height = {step} * {height} = '
-            f'{step * height} bytes for {width}x{height}, got {len(msg.data)}')
+            f'{step * height} bytes for {width}x{height}, got {len(msg.data)}',
+            cause='truncated')
 
     if spec.bytes_per_channel == 1:
         dtype = np.dtype(np.uint8)
@@ -432,14 +446,14 @@ def compressed_format(fmt: str) -> str:
     if 'compresseddepth' in text:
         raise ImageConversionError(
             f'compressed image format {fmt!r} is the compressedDepth transport (depth '
-            f'images), not a camera image; expected jpeg or png')
+            f'images), not a camera image; expected jpeg or png', cause='format')
     # "<encoding>; <codec> compressed <encoding>": the codec is the first word after ';'.
     words = text.split(';', 1)[-1].split()
     codec = _FORMAT_ALIASES.get(words[0]) if words else None
     if codec is None:
         raise ImageConversionError(
             f'compressed image format {fmt!r} is not supported; expected jpeg or png (e.g. '
-            f'"jpeg", "mono8; jpeg compressed mono8")')
+            f'"jpeg", "mono8; jpeg compressed mono8")', cause='format')
     return codec
 
 
@@ -468,26 +482,27 @@ def compressed_to_array(msg: CompressedImage, *,
     data = np.frombuffer(msg.data, dtype=np.uint8)
     name = f'compressed image (format {msg.format!r})' if msg.format else 'compressed image'
     if data.size == 0:
-        raise ImageConversionError(f'{name} has no data (0 bytes)')
+        raise ImageConversionError(f'{name} has no data (0 bytes)', cause='not_image')
     head = data[:4].tobytes()
     found = next((c for c, magic in _MAGIC.items() if head.startswith(magic)), None)
     if found is None:
         raise ImageConversionError(
             f'{name} data ({data.size} bytes) is neither JPEG nor PNG: it starts with '
-            f'{head.hex(" ")} (JPEG starts ff d8, PNG 89 50 4e 47)')
+            f'{head.hex(" ")} (JPEG starts ff d8, PNG 89 50 4e 47)', cause='not_image')
     if codec and found != codec:
         raise ImageConversionError(
-            f'compressed image format says {codec} ({msg.format!r}) but the data is {found}')
+            f'compressed image format says {codec} ({msg.format!r}) but the data is {found}',
+            cause='not_image')
     image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
     if image is None or image.size == 0:
         raise ImageConversionError(
             f'{found} image data ({data.size} bytes) could not be decoded (corrupt or '
-            f'truncated)')
+            f'truncated)', cause='decode')
     height, width = image.shape[:2]
     if expected_size is not None and (width, height) != tuple(expected_size):
         raise ImageConversionError(
             f'{found} image size: expected {expected_size[0]}x{expected_size[1]} '
-            f'(camera_info), got {width}x{height}')
+            f'(camera_info), got {width}x{height}', cause='size')
     return image
 
 
