@@ -16,6 +16,7 @@ import pytest
 import yaml
 from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
+from test_node_hints_person import _flat
 
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.tracking.lk_tracker import TrackerConfig
@@ -163,18 +164,6 @@ def test_the_readme_tables_are_the_metadata():
         'README.md')
     for name in NODE_CLASSES:
         assert f'#### {name}' in text[start:end]
-
-
-def _flat(tree: dict, prefix: str = '') -> dict:
-    out = {}
-    for key, value in tree.items():
-        if key == 'qos_overrides':
-            continue
-        if isinstance(value, dict):
-            out.update(_flat(value, f'{prefix}{key}.'))
-        else:
-            out[prefix + key] = value
-    return out
 
 
 @pytest.mark.parametrize('node', ['stereo_source', 'lk_tracker', 'triangulator',
