@@ -20,6 +20,8 @@ Topics (relative, so the namespace and remaps place them):
   positions, image velocities, the stamp of the pair they were computed from).
 - ``joints_2d`` (pub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16 joints
   and the unclaimed blobs, with the image's stamp and frame_id.
+- ``/diagnostics`` (pub, ``diagnostic_msgs/DiagnosticArray``, about 1 Hz): this node's
+  counters and OK/WARN/ERROR level (``nodes.diagnostics``; the README lists them).
 
 A bad image (unsupported or unexpected encoding, a size differing from camera_info or from the
 stream, truncated data; compressed: an unsupported format, data that does not decode) is

@@ -13,7 +13,8 @@ Topics
 ------
 Subscribes to every topic in the ``topics`` parameter (names are resolved against the node's
 namespace and remappings; the bag stores the resolved, fully qualified names), with the message
-type the ROS graph reports for it. Publishes nothing.
+type the ROS graph reports for it. Publishes only ``/diagnostics`` (about 1 Hz: messages written
+per topic, dropped; ``nodes.diagnostics``).
 
 Type discovery: a topic is subscribed once ``get_topic_names_and_types()`` reports its type
 and ``get_publishers_info_by_topic()`` at least one publisher (polled every 0.1 s; the topics

@@ -25,6 +25,8 @@ Topics (relative; in the default namespace they are the architecture's names):
   1): the URDF (``core.body.urdf.skeleton_urdf``), sent at start-up (the default skeleton)
   and again for each calibrated person that arrives (not for the provisional skeletons of
   the calibration frames: a URDF costs about 3 ms and 14 KB).
+- ``/diagnostics`` (pub, ``diagnostic_msgs/DiagnosticArray``, about 1 Hz): this node's
+  counters and OK/WARN/ERROR level (``nodes.diagnostics``; the README lists them).
 
 Parameters (read once at start-up): ``body_height_m`` (0.3-3.0 m), ``twist_min_bend_deg``
 (0-89.9), ``robot_name`` (the URDF's robot name), ``publish_markers`` (bool),

@@ -94,6 +94,8 @@ Topics (relative; in the default namespace they are the architecture's names):
   ``DOF_NAMES``).
 - ``/clock`` (pub, ``rosgraph_msgs/Clock``, bag mode only; absolute name, like ROS's time
   source).
+- ``/diagnostics`` (pub, ``diagnostic_msgs/DiagnosticArray``, about 1 Hz): this node's
+  counters and OK/WARN/ERROR level (``nodes.diagnostics``; the README lists them).
 
 Parameters (read once at start-up): ``source`` ('synthetic' | 'bag' | 'camera' | 'video' |
 'images'); synthetic: ``motion``

@@ -33,6 +33,8 @@ Topics (relative; in the default namespace they are the architecture's names):
   Published when the reconstruction is built (the prior) and then whenever it changes,
   before the points of the pair it changed in: every frame of the start-pose calibration
   (about 1.5 KB each), then once more when it is calibrated and held.
+- ``/diagnostics`` (pub, ``diagnostic_msgs/DiagnosticArray``, about 1 Hz): this node's
+  counters and OK/WARN/ERROR level (``nodes.diagnostics``; the README lists them).
 
 Parameters (read once at start-up, ranges checked by ROS, combinations by the core's config
 dataclasses):
@@ -47,7 +49,9 @@ dataclasses):
   this (measured on the other camera's stamps), its pairs are released alone: the
   reconstruction goes on with one view (joints PREDICTED or LOST), the silent camera is
   named in a warning, and both views are used again from its first frame back
-  (``sync.StampPairer``).
+  (``sync.StampPairer``). When both stop for this long (0: 1 s) on the node's steady clock
+  (``sync.SilenceWatch``), ``/diagnostics`` is ERROR naming both; no points, so no joint
+  states, go out.
 - ``reset_jump_s`` (default 1): a frame stamped more than this before its camera's last
   starts a new sequence (the reconstruction resets, always logged); one less far back, or
   equal, is late or a duplicate: dropped and counted (``sync.StampOrder``).
