@@ -11,7 +11,8 @@ Topics (relative; in the default namespace they are the architecture's names):
 
 - ``skeleton/points`` (sub, ``sensor_msgs/PointCloud2``, reliable, keep last 100): the 16
   joints in the world frame (the layout of ``ros.conversions``).
-- ``skeleton/person`` (sub, ``std_msgs/String`` JSON, reliable, transient local, depth 1):
+- ``skeleton/person`` (sub, ``std_msgs/String`` JSON, reliable, transient local, keep last
+  100 on this side, so a burst of calibration frames' persons is not overwritten):
   the person's skeleton (``conversions.person_from_msg``); the latest one is used.
 - ``skeleton/joint_states`` (pub, ``sensor_msgs/JointState``, reliable, keep last 100): the 21
   DOF, names ``DOF_NAMES`` (equal to the URDF's joints), radians, the capture stamp.
@@ -67,6 +68,8 @@ from stereo_mocap.ros import conversions
 
 #: Longest wait of points for their pair's person during the calibration, s.
 PERSON_WAIT_S = 0.1
+#: Persons queued on the subscription (a burst of calibration frames; 1.5 KB each).
+PERSON_QUEUE = 100
 
 
 @dataclass(frozen=True)
@@ -144,8 +147,15 @@ class SkeletonSolver(Node):
         self._root_pose: PoseStamped | None = None
         self._sub = self.create_subscription(PointCloud2, 'skeleton/points', self._on_points,
                                              deep)
+        # Deep on this side: the triangulator publishes a person per calibration frame, and
+        # after a stall it works through its backlog, several persons and points within a few
+        # ms. A reader of depth 1 keeps only the last of such a burst if this node is busy
+        # then, and that pair's points are solved on a later person (the likely cause of the
+        # parity test's calibration frames differing, under load, in runs with /diagnostics).
+        person_qos = QoSProfile(depth=PERSON_QUEUE, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._person_sub = self.create_subscription(String, 'skeleton/person',
-                                                    self._on_person, latched)
+                                                    self._on_person, person_qos)
         self._publish_urdf(self._default_skeleton)
         self._health = HealthWatch(warn_on=('late', 'duplicate'),
                                    error_on=('bad_points', 'bad_person'))
