@@ -131,9 +131,13 @@ def test_diagnostics_count_bad_images_and_name_the_silent_cameras(graph):
     node = graph.node
     statuses: dict[str, object] = {}
 
+    history: list = []       # the triangulator's reports, in order
+
     def on_diagnostics(msg: DiagnosticArray) -> None:
         for status in msg.status:
             statuses[status.name] = status
+            if status.name == '/triangulator':
+                history.append(status)
 
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics,
                              QoSProfile(depth=50))
@@ -192,18 +196,25 @@ def test_diagnostics_count_bad_images_and_name_the_silent_cameras(graph):
     graph.spin_until(lambda: left_tracker(OK), 20.0, 'the left tracker back to OK')
 
     stamp_ns += 100 * MS
+    reports = len(history)
+    # (Both were silent before too, while the bad images were checked.)
+    episodes = int({kv.key: kv.value for kv in statuses['/triangulator'].values}['both_silent'])
     send(('left',), 24)                           # 1.2 s: the right camera silent
 
     def triangulator(level: int, text: str) -> bool:
         status = statuses['/triangulator']
         return status.level == bytes([level]) and text in status.message
 
-    graph.spin_until(lambda: triangulator(WARN, 'right camera silent'), 20.0,
-                     'the triangulator to name the silent right camera')
-    values = {kv.key: kv.value for kv in statuses['/triangulator'].values}
-    assert values['silent.right'] == '1' and int(values['one_view']) > 0, values
-    # (Both were silent before too, while the bad images were checked.)
-    episodes = int(values['both_silent'])
+    def values(status) -> dict[str, str]:
+        return {kv.key: kv.value for kv in status.values}
+
+    # The steady clock may name the right camera before the pairer, which goes by the left
+    # camera's stamps, releases its first one-view pair: wait for both.
+    graph.spin_until(lambda: any(
+        status.level == bytes([WARN]) and 'right camera silent' in status.message
+        for status in history[reports:]) and values(statuses['/triangulator'])[
+            'silent.right'] == '1', 20.0, 'the triangulator to name the silent right camera')
+    assert int(values(statuses['/triangulator'])['one_view']) > 0
     # Now both: nothing reaches the triangulator, nothing leaves the solver.
     graph.spin_until(lambda: triangulator(ERROR, 'both cameras silent'), 20.0,
                      'the triangulator to report both cameras silent')
@@ -213,8 +224,7 @@ def test_diagnostics_count_bad_images_and_name_the_silent_cameras(graph):
     end = silent_since + 1.5
     graph.spin_until(lambda: time.monotonic() > end, 5.0, 'a while of silence')
     assert not [t for t in joint_states if t > silent_since], 'joint states went on'
-    values = {kv.key: kv.value for kv in statuses['/triangulator'].values}
-    assert int(values['both_silent']) == episodes + 1, values
+    assert int(values(statuses['/triangulator'])['both_silent']) == episodes + 1
 
     graph.stop()
     summary = [line for line in graph.log('tracker_left').splitlines()
