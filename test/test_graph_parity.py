@@ -1,4 +1,4 @@
-"""Parity: one realistic bag through the node graph and through StereoPipeline, same result.
+"""Parity: one realistic bag through StereoPipeline and the node graph, on one host or two.
 
 A realistic session (``SceneConfig.realistic`` on the CMU walk, 1.5 s of motion after the 1 s
 A-pose hold and the 0.5 s blend: 90 stereo pairs at 30 fps, the rig fitted to the clip) is
@@ -27,13 +27,28 @@ trackers log every image that went on without its hint (the failure message quot
 1.0 and 0.05 for the graph's defaults at full speed (measured here, the graph saturated:
 86-95 % before the skeleton tracker's hints carried velocities, 100 % in two runs since).
 
-Own ``ROS_DOMAIN_ID``, DDS on localhost, ROS logs in ``tmp_path``, bounded waits; every
-process is stopped (SIGINT, then kill).
+Two hosts. The same bag goes through the graph split across two hosts on this machine (two
+network namespaces joined by a veth pair, ``two_hosts.py``): the source and both trackers on
+``cameras``, the triangulator, the solver and a recorder on ``compute``, with DDS discovering
+across them as it would between machines (``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET``, the
+discovery multicast over the pair). Fast DDS's shared-memory transport is switched off
+(``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``): both namespaces share ``/dev/shm``, and shared memory
+would carry the data past the veth unseen. The recorder records the skeleton's outputs, and
+the images too, as a camera host's recorder would: they cross the pair, so its counters must
+show at least their bytes. Its joint states must be the one-host run's, by the criterion
+above. Skipped, with the reason, where unprivileged user and network namespaces are refused.
+
+Own ``ROS_DOMAIN_ID``, DDS on localhost (on one host), ROS logs in ``tmp_path``, bounded
+waits; every process is stopped (SIGINT, then kill).
 """
 
 import dataclasses
 import os
 import random
+import re
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -45,6 +60,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
 from std_msgs.msg import String
+from two_hosts import NamespacesUnavailableError, TwoHosts
 
 from stereo_mocap.core.body.joint_angles import DOF_NAMES
 from stereo_mocap.core.body.skeleton import JOINT_INDEX, NUM_JOINTS
@@ -53,7 +69,7 @@ from stereo_mocap.core.pipeline import StereoPipeline
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.sync import ns_to_seconds
 from stereo_mocap.ros import conversions
-from stereo_mocap.ros.bag_io import BagWriter
+from stereo_mocap.ros.bag_io import BagReader, BagWriter
 from stereo_mocap.ros.graph import (
     GRAPH_SETTLE_S,
     REPO_ROOT,
@@ -183,20 +199,46 @@ class _Watcher:
         rclpy.try_shutdown(context=self.context)
 
 
-def _graph_specs(session: _Session):
+
+@dataclasses.dataclass
+class _Outputs:
+    """What one graph run delivered, by stamp, and its nodes' logs."""
+
+    joint_states: dict[int, np.ndarray]                 # DOF angles (rad), DOF_NAMES order
+    points: dict[int, tuple[np.ndarray, np.ndarray]]    # (16, 3) world points (m), states
+    logs: dict[str, str]
+    persons: int = 0                                    # /skeleton/person messages seen
+
+
+def _graph_specs(session: _Session, record_topics: tuple[str, ...] = (),
+                 record_output: Path | None = None):
     overrides = {
         'triangulator': {'camera_timeout_s': HINT_WAIT_S},
         'tracker_left': {'hint_wait_s': HINT_WAIT_S},
         'tracker_right': {'hint_wait_s': HINT_WAIT_S},
     }
     specs = stereo_graph({'source': 'bag', 'bag_path': str(session.bag),
-                          'bag_rate': BAG_RATE, 'start_delay_s': GRAPH_SETTLE_S})
+                          'bag_rate': BAG_RATE, 'start_delay_s': GRAPH_SETTLE_S},
+                         record_topics=record_topics,
+                         record_output=None if record_output is None else str(record_output))
     return [dataclasses.replace(spec, parameters={**spec.parameters,
                                                   **overrides.get(spec.label, {})})
             for spec in specs]
 
 
-def _run_graph(session: _Session, log_dir: Path) -> tuple[_Watcher, dict[str, str]]:
+def _replay_s(session: _Session) -> float:
+    return len(session.stamps) / 30.0 / BAG_RATE
+
+
+def _check_exit_codes(codes: dict, logs: dict[str, str]) -> None:
+    assert all(code == 0 for code in codes.values()), (codes, {
+        label: logs[label][-2000:] for label, code in codes.items() if code != 0})
+
+
+@pytest.fixture(scope='module')
+def one_host(session, tmp_path_factory) -> _Outputs:
+    """The graph on this host, its outputs received by a watcher in this process."""
+    log_dir = tmp_path_factory.mktemp('one_host') / 'logs'
     domain = random.randrange(100, 200)
     env = local_ros_environment(log_dir, domain)
     env['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'
@@ -213,16 +255,16 @@ def _run_graph(session: _Session, log_dir: Path) -> tuple[_Watcher, dict[str, st
                 pytest.fail(f'the watcher saw no solver within {STARTUP_TIMEOUT_S:g} s')
             with source:
                 started = time.monotonic()
-                replay_s = len(session.stamps) / 30.0 / BAG_RATE
                 if not watcher.spin_until([graph, source],
                                           lambda: 'replay finished' in source.log('source'),
-                                          STARTUP_TIMEOUT_S + replay_s, 'the replay to end'):
+                                          STARTUP_TIMEOUT_S + _replay_s(session),
+                                          'the replay to end'):
                     pytest.fail('the replay did not finish:\n' + '\n'.join(
                         f'--- {spec.label}\n{graph.log(spec.label)[-2000:]}' for spec in specs
                         if spec.label != 'source'))
                 watcher.spin_until([graph], lambda: len(watcher.joint_states) >= len(
                     session.stamps), 20.0, 'the last joint states')
-                print(f'\ngraph: {len(watcher.joint_states)} joint states in '
+                print(f'\none host: {len(watcher.joint_states)} joint states in '
                       f'{time.monotonic() - started:.1f} s')
                 codes.update(source.stop())
             codes.update(graph.stop())
@@ -230,50 +272,206 @@ def _run_graph(session: _Session, log_dir: Path) -> tuple[_Watcher, dict[str, st
         watcher.close()
     logs = {spec.label: (source if spec.label == 'source' else graph).log(spec.label)
             for spec in specs}
-    assert all(code == 0 for code in codes.values()), (codes, {
-        label: logs[label][-2000:] for label, code in codes.items() if code != 0})
-    return watcher, logs
+    _check_exit_codes(codes, logs)
+    return _Outputs(watcher.joint_states, watcher.points, logs, len(watcher.persons))
 
 
-def test_graph_and_pipeline_give_the_same_joint_states(session, tmp_path):
-    watcher, logs = _run_graph(session, tmp_path / 'logs')
-    frames = len(session.stamps)
-    agree = np.zeros((frames, NUM_JOINTS), dtype=bool)
+def _agreement(reference: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+               outputs: _Outputs, stamps: list[int]) -> tuple[np.ndarray, str]:
+    """Which joint-frames of ``outputs`` agree with ``reference``, and a line saying how well.
+
+    Args:
+        reference: per stamp, the (16, 3) points (m), their (16,) states and the DOF angles
+            (rad) to agree with.
+        outputs: the run compared.
+        stamps: the frames compared; one missing from either side disagrees in every joint.
+
+    Returns:
+        ``(agree, summary)``: (frames, 16) booleans, and the figures as one line.
+    """
+    agree = np.zeros((len(stamps), NUM_JOINTS), dtype=bool)
     worst_position, worst_angle = 0.0, 0.0
     state_mismatches = identical = 0
-    for f, stamp in enumerate(session.stamps):
-        if stamp not in watcher.joint_states or stamp not in watcher.points:
+    for f, stamp in enumerate(stamps):
+        if (stamp not in reference or stamp not in outputs.joint_states
+                or stamp not in outputs.points):
             continue
-        points, states, angles = session.pipeline[stamp]
-        graph_points, graph_states = watcher.points[stamp]
+        points, states, angles = reference[stamp]
+        graph_points, graph_states = outputs.points[stamp]
         same_state = graph_states == states
         state_mismatches += int(np.count_nonzero(~same_state))
         both_nan = np.all(np.isnan(points), axis=1) & np.all(np.isnan(graph_points), axis=1)
         distance = np.linalg.norm(graph_points - points, axis=1)
         close = both_nan | (distance <= POSITION_TOLERANCE_M)
-        angle_error = np.abs(watcher.joint_states[stamp] - angles)
+        angle_error = np.abs(outputs.joint_states[stamp] - angles)
         joint_angle_error = np.zeros(NUM_JOINTS)
         np.maximum.at(joint_angle_error, _DOF_JOINT, angle_error)
         agree[f] = same_state & close & (joint_angle_error <= ANGLE_TOLERANCE_RAD)
         worst_position = max(worst_position, float(np.nanmax(np.where(both_nan, 0.0, distance))))
         worst_angle = max(worst_angle, float(angle_error.max()))
-        identical += int(np.array_equal(watcher.joint_states[stamp], angles))
-    share = agree.mean()
-    waits = [line for label in ('tracker_left', 'tracker_right')
-             for line in logs[label].splitlines() if 'waited for their hint' in line]
-    print(f'parity: {agree.sum()} of {agree.size} joint-frames agree ({share:.2%}); '
-          f'{len(watcher.joint_states)} of {frames} frames delivered; {state_mismatches} '
-          f'state mismatches; largest position difference {worst_position * 1e3:.4f} mm, '
-          f'angle difference {worst_angle:.3g} rad ({identical} frames bit-identical); '
-          f'persons received '
-          f'{len(watcher.persons)}, versions in-process {session.person_versions}')
-    print('\n'.join(waits))
+        identical += int(np.array_equal(outputs.joint_states[stamp], angles))
+    summary = (f'{agree.sum()} of {agree.size} joint-frames agree ({agree.mean():.2%}); '
+               f'{len(outputs.joint_states)} of {len(stamps)} frames delivered; '
+               f'{state_mismatches} state mismatches; largest position difference '
+               f'{worst_position * 1e3:.4f} mm, angle difference {worst_angle:.3g} rad '
+               f'({identical} frames bit-identical)')
+    return agree, summary
+
+
+def _hint_waits(outputs: _Outputs) -> list[str]:
+    return [line for label in ('tracker_left', 'tracker_right')
+            for line in outputs.logs[label].splitlines() if 'waited for their hint' in line]
+
+
+def _assert_agree(agree: np.ndarray, what: str, outputs: _Outputs) -> None:
     first_bad = np.flatnonzero(~agree.all(axis=1))
     # Both derived the world from the person (no world pose given to either): the points
     # agreeing in the world frame is the check that they derived the same one.
-    assert 'world frame derived from the person\'s start pose' in logs['triangulator'], \
-        logs['triangulator'][-3000:]
-    assert share >= MIN_AGREEMENT, (
-        f'only {share:.2%} of the joint-frames agree (frames differing from index '
-        f'{first_bad[:10].tolist()}); trackers: {waits}\n'
-        + logs['triangulator'][-3000:])
+    assert 'world frame derived from the person\'s start pose' in outputs.logs['triangulator'], \
+        outputs.logs['triangulator'][-3000:]
+    assert agree.mean() >= MIN_AGREEMENT, (
+        f'{what}: only {agree.mean():.2%} of the joint-frames agree (frames differing from '
+        f'index {first_bad[:10].tolist()}); trackers: {_hint_waits(outputs)}\n'
+        + outputs.logs['triangulator'][-3000:])
+
+
+def test_graph_and_pipeline_give_the_same_joint_states(session, one_host):
+    agree, summary = _agreement(session.pipeline, one_host, session.stamps)
+    print(f'parity: {summary}; persons received {one_host.persons}, versions in-process '
+          f'{session.person_versions}')
+    print('\n'.join(_hint_waits(one_host)))
+    _assert_agree(agree, 'one host against the pipeline', one_host)
+
+
+#: The compute host's recorder: the skeleton's outputs, compared with the one host's, and the
+#: images, which reach it only across the veth pair (the proof that the pair carried the data).
+TWO_HOST_RECORD = ('/skeleton/joint_states', '/skeleton/points',
+                   '/stereo/left/image_raw', '/stereo/right/image_raw')
+CAMERA_HOST_NODES = ('source', 'tracker_left', 'tracker_right')
+COUNTER = Path(__file__).with_name('joint_state_counter.py')
+#: Between stopping the camera host, the compute host's nodes and its recorder, s (as the
+#: demo stops its graph: what the earlier ones sent is processed meanwhile).
+STOP_SETTLE_S = 0.3
+
+
+@pytest.fixture
+def two_hosts():
+    """The ``cameras`` and ``compute`` hosts (``two_hosts.TwoHosts``); skipped where refused."""
+    try:
+        with TwoHosts() as hosts:
+            yield hosts
+    except NamespacesUnavailableError as why:
+        pytest.skip(f'two hosts need network namespaces of their own: {why}')
+
+
+def _two_host_environment(log_dir: Path, domain: int) -> dict:
+    """The graph's environment with discovery across hosts and UDP only (no shared memory)."""
+    env = local_ros_environment(log_dir, domain)
+    env['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+    env['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
+    env.pop('ROS_STATIC_PEERS', None)
+    return env
+
+
+def _wait_until(done, timeout_s: float, graphs, what: str) -> None:
+    """Poll ``done()`` until True; fail after ``timeout_s`` or when a node exits."""
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        for graph in graphs:
+            if graph.exited():
+                pytest.fail(f'{graph.exited()} exited while waiting for {what}:\n'
+                            + '\n'.join(graph.log(k)[-3000:] for k in graph.exited()))
+        if time.monotonic() > deadline:
+            pytest.fail(f'no {what} within {timeout_s:g} s:\n' + '\n'.join(
+                f'--- {label}\n{graph.log(label)[-1500:]}' for graph in graphs
+                for label in graph.processes))
+        time.sleep(0.05)
+
+
+def _recorded(bag: Path) -> tuple[_Outputs, dict[str, int], int]:
+    """The recorded run: its outputs, the count per topic and the images' bytes."""
+    joint_states, points, image_bytes = {}, {}, 0
+    with BagReader(bag) as reader:
+        counts = reader.message_counts()
+        for _topic, _, data in reader.raw_messages([t for t in TWO_HOST_RECORD
+                                                   if 'image' in t]):
+            image_bytes += len(data)
+        for topic, _, msg in reader.messages(['/skeleton/joint_states', '/skeleton/points']):
+            stamp = conversions.stamp_to_ns(msg.header.stamp)
+            if topic == '/skeleton/joint_states':
+                joint_states[stamp] = np.array(msg.position)
+            else:
+                cloud = conversions.cloud_to_joints(msg)
+                points[stamp] = (cloud.points, cloud.states)
+    return _Outputs(joint_states, points, {}), counts, image_bytes
+
+
+def test_two_hosts_give_the_one_host_joint_states(session, one_host, two_hosts, tmp_path):
+    log_dir = tmp_path / 'logs'
+    bag = tmp_path / 'bag'
+    env = _two_host_environment(log_dir, random.randrange(100, 200))
+    specs = _graph_specs(session, TWO_HOST_RECORD, bag)
+    cameras = GraphProcesses([s for s in specs if s.label in CAMERA_HOST_NODES], log_dir, env,
+                             command_prefix=two_hosts.command_prefix('cameras'))
+    compute = GraphProcesses([s for s in specs if s.label not in CAMERA_HOST_NODES], log_dir,
+                             env, command_prefix=two_hosts.command_prefix('compute'))
+    frames = len(session.stamps)
+    counter_log = log_dir / 'counter.log'
+    codes = {}
+    with compute:
+        with open(counter_log, 'wb') as out:
+            counter = subprocess.Popen(
+                two_hosts.command_prefix('compute') + [sys.executable, str(COUNTER)],
+                env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+        def counted() -> int:
+            found = re.findall(r'joint states: (\d+)', counter_log.read_text())
+            return int(found[-1]) if found else 0
+
+        try:
+            # The counter subscribes before the source can start: the barrier waits for the
+            # compute host, and the cameras host is started after it.
+            _wait_until(lambda: 'publishers: 1' in counter_log.read_text(), STARTUP_TIMEOUT_S,
+                        [compute], 'solver matched by the counter')
+            with cameras:
+                for graph, host in ((cameras, 'cameras'), (compute, 'compute')):
+                    for label, process in graph.processes.items():
+                        assert (str(Path(f'/proc/{process.pid}/ns/net').readlink())
+                                == two_hosts.net_namespace(host)), f'{label} is not on {host}'
+                _wait_until(lambda: 'replay finished' in cameras.log('source'),
+                            STARTUP_TIMEOUT_S + _replay_s(session), [cameras, compute],
+                            'end of the replay')
+                _wait_until(lambda: counted() >= frames, 20.0, [cameras, compute],
+                            f'{frames} joint states')
+                codes.update(cameras.stop(first=('source',)))
+            time.sleep(STOP_SETTLE_S)
+            codes.update(compute.stop(last=('recorder',), settle_s=STOP_SETTLE_S))
+        finally:
+            if counter.poll() is None:
+                counter.send_signal(signal.SIGINT)
+            try:
+                counter.wait(timeout=15.0)
+            except subprocess.TimeoutExpired:
+                counter.kill()
+                counter.wait(timeout=15.0)
+    received, sent = two_hosts.interface_bytes('compute')
+    logs = {label: graph.log(label) for graph in (cameras, compute)
+            for label in graph.processes}
+    _check_exit_codes(codes, logs)
+    outputs, counts, image_bytes = _recorded(bag)
+    outputs.logs = logs
+    reference = {stamp: (*one_host.points[stamp], angles)
+                 for stamp, angles in one_host.joint_states.items() if stamp in one_host.points}
+    agree, summary = _agreement(reference, outputs, session.stamps)
+    _, against_pipeline = _agreement(session.pipeline, outputs, session.stamps)
+    print(f'\ntwo hosts against one host: {summary}\nagainst the pipeline: '
+          f'{against_pipeline}\nrecorded {counts}; compute host veth: {received} bytes in, '
+          f'{sent} out; the recorded images {image_bytes} bytes')
+    print('\n'.join(_hint_waits(outputs)))
+    assert counts == {topic: frames for topic in TWO_HOST_RECORD}, counts
+    # Only what crossed the pair reached the compute host: at least the images' bytes (the
+    # rest is the trackers' joints and DDS's own traffic). Over shared memory the pair would
+    # have carried a few kilobytes of discovery only.
+    assert received >= image_bytes, (received, image_bytes)
+    _assert_agree(agree, 'two hosts against one host', outputs)

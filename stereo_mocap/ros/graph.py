@@ -206,14 +206,18 @@ class GraphProcesses:
         log_dir: each node's output goes to ``<log_dir>/<label>.log``.
         env: the processes' environment (see ``local_ros_environment``).
         params_file: the parameters file every node gets.
+        command_prefix: words put before every node's command, e.g. an ``nsenter`` that runs
+            the nodes in another network namespace (a second host); it must execute the
+            command itself, so that the process started is the node and gets its signals.
     """
 
     def __init__(self, specs, log_dir: Path, env: dict,
-                 params_file: Path = DEFAULT_PARAMS_FILE):
+                 params_file: Path = DEFAULT_PARAMS_FILE, command_prefix: tuple = ()):
         self.specs = tuple(specs)
         self.log_dir = Path(log_dir)
         self.env = env
         self.params_file = params_file
+        self.command_prefix = list(command_prefix)
         self.processes: dict[str, subprocess.Popen] = {}
 
     def __enter__(self) -> 'GraphProcesses':
@@ -233,8 +237,8 @@ class GraphProcesses:
             # recorder last); sent to all at once, the recorder stopped with the source and
             # the run's last messages were lost.
             self.processes[spec.label] = subprocess.Popen(
-                node_command(spec, self.params_file), cwd=REPO_ROOT, env=self.env,
-                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                self.command_prefix + node_command(spec, self.params_file), cwd=REPO_ROOT,
+                env=self.env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 process_group=0)
 
     def kill(self, label: str) -> int:
