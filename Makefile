@@ -7,8 +7,8 @@ STAMP := $(VENV)/.installed
 # Keep DDS traffic on this machine unless the user already chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: demo preview calibrate example-videos test lint venv clean bench-accuracy bench-graph bench-pose2sim \
-	bench-calibration bench-compressed bench-demo-loop
+.PHONY: demo preview calibrate example-videos test lint venv clean bench-accuracy bench-graph \
+	bench-pose2sim bench-calibration bench-compressed bench-demo-loop bench-soak
 
 venv: $(STAMP)
 
@@ -55,3 +55,6 @@ bench-compressed: $(STAMP)
 
 bench-demo-loop: $(STAMP)
 	$(PY) -m stereo_mocap.cli.bench_demo_loop $(ARGS)
+
+bench-soak: $(STAMP)
+	$(PY) -m stereo_mocap.cli.bench_soak $(ARGS)
