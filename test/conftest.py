@@ -4,6 +4,7 @@ import array
 import os
 import random
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -54,3 +55,21 @@ def context():
         yield context
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def wait_for_graph(done, timeout_s: float, graphs, what: str, step) -> bool:
+    """Call ``step()`` until ``done()`` (True) or ``timeout_s`` (False).
+
+    Fails the test, with the node's log, as soon as a process of ``graphs``
+    (``GraphProcesses``) has exited: waiting longer would only hide that.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        for graph in graphs:
+            if graph.exited():
+                pytest.fail(f'{graph.exited()} exited while waiting for {what}:\n'
+                            + '\n'.join(graph.log(k)[-3000:] for k in graph.exited()))
+        if time.monotonic() > deadline:
+            return False
+        step()
+    return True

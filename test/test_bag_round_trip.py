@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+from conftest import wait_for_graph
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -86,16 +87,8 @@ class _Collector:
     def spin_until(self, graphs: list[GraphProcesses], done, timeout_s: float,
                    what: str) -> bool:
         """Spin until ``done()`` (True) or ``timeout_s`` (False); fail if a node exits."""
-        deadline = time.monotonic() + timeout_s
-        while not done():
-            for graph in graphs:
-                if graph.exited():
-                    pytest.fail(f'{graph.exited()} exited while waiting for {what}:\n'
-                                + '\n'.join(graph.log(k)[-3000:] for k in graph.exited()))
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.05)
-        return True
+        return wait_for_graph(done, timeout_s, graphs, what,
+                              lambda: self.executor.spin_once(timeout_sec=0.05))
 
     def close(self) -> None:
         self.executor.shutdown()

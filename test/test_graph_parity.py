@@ -55,6 +55,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+from conftest import wait_for_graph
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -182,16 +183,8 @@ class _Watcher:
 
     def spin_until(self, graphs, done, timeout_s: float, what: str) -> bool:
         """Spin until ``done()`` (True) or ``timeout_s`` (False); fail if a node exits."""
-        deadline = time.monotonic() + timeout_s
-        while not done():
-            for graph in graphs:
-                if graph.exited():
-                    pytest.fail(f'{graph.exited()} exited while waiting for {what}:\n'
-                                + '\n'.join(graph.log(k)[-3000:] for k in graph.exited()))
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.05)
-        return True
+        return wait_for_graph(done, timeout_s, graphs, what,
+                              lambda: self.executor.spin_once(timeout_sec=0.05))
 
     def close(self) -> None:
         self.executor.shutdown()
@@ -376,17 +369,10 @@ def _two_host_environment(log_dir: Path, domain: int) -> dict:
 
 def _wait_until(done, timeout_s: float, graphs, what: str) -> None:
     """Poll ``done()`` until True; fail after ``timeout_s`` or when a node exits."""
-    deadline = time.monotonic() + timeout_s
-    while not done():
-        for graph in graphs:
-            if graph.exited():
-                pytest.fail(f'{graph.exited()} exited while waiting for {what}:\n'
-                            + '\n'.join(graph.log(k)[-3000:] for k in graph.exited()))
-        if time.monotonic() > deadline:
-            pytest.fail(f'no {what} within {timeout_s:g} s:\n' + '\n'.join(
-                f'--- {label}\n{graph.log(label)[-1500:]}' for graph in graphs
-                for label in graph.processes))
-        time.sleep(0.05)
+    if not wait_for_graph(done, timeout_s, graphs, what, lambda: time.sleep(0.05)):
+        pytest.fail(f'no {what} within {timeout_s:g} s:\n' + '\n'.join(
+            f'--- {label}\n{graph.log(label)[-1500:]}' for graph in graphs
+            for label in graph.processes))
 
 
 def _recorded(bag: Path) -> tuple[_Outputs, dict[str, int], int]:

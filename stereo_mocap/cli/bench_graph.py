@@ -74,6 +74,16 @@ def _machine_cpu_seconds() -> float:
     return busy / _TICKS
 
 
+def write_results(path: Path, text: str, kept: str = '\n## Reading it') -> None:
+    """Write a results file, keeping the hand-written part of the old one from ``kept`` on."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        old = path.read_text()
+        if kept in old:
+            text += old[old.index(kept):]
+    path.write_text(text)
+
+
 def write_bag(path: Path, scene: SyntheticStereoScene, frames: list, fps: float,
               duration_s: float) -> int:
     """Write the stereo pairs of one rate to a bag; returns the number of pairs.
@@ -384,13 +394,7 @@ def main(argv=None) -> int:
         'losses logged, frames missing |',
         '|---|---|---|---|---|---|---|---|---|---|---|---|',
         *rows, ''])
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    if args.out.exists():
-        old = args.out.read_text()
-        marker = '\n## Reading it'
-        if marker in old:
-            text += old[old.index(marker):]
-    args.out.write_text(text)
+    write_results(args.out, text)
     print(f'written to {args.out}')
     return 0
 

@@ -44,7 +44,12 @@ from pathlib import Path
 import numpy as np
 
 from stereo_mocap.cli.bench_accuracy import _commit
-from stereo_mocap.cli.bench_graph import _cpu_seconds, _machine_cpu_seconds, write_bag
+from stereo_mocap.cli.bench_graph import (
+    _cpu_seconds,
+    _machine_cpu_seconds,
+    write_bag,
+    write_results,
+)
 from stereo_mocap.core.body.skeleton import NUM_JOINTS
 from stereo_mocap.core.evaluation import render_frames
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
@@ -78,17 +83,13 @@ TOTALS = (
 )
 #: The counters the nodes log as they go ("... so far"), the last value of each: (label,
 #: name, pattern). A count that never appears in the log is 0.
-COUNTERS = (
-    ('tracker_left', 'bad images', r'bad image dropped \((\d+) so far'),
-    ('tracker_left', 'late or duplicate images', r'late or duplicate, dropped \((\d+) so far'),
-    ('tracker_left', 'resets', r'tracker reset \((\d+) so far'),
-    ('tracker_left', 'hints too old', r'(\d+) hints older than'),
-    ('tracker_left', 'images without their hint', r'(\d+) went on without'),
-    ('tracker_right', 'bad images', r'bad image dropped \((\d+) so far'),
-    ('tracker_right', 'late or duplicate images', r'late or duplicate, dropped \((\d+) so far'),
-    ('tracker_right', 'resets', r'tracker reset \((\d+) so far'),
-    ('tracker_right', 'hints too old', r'(\d+) hints older than'),
-    ('tracker_right', 'images without their hint', r'(\d+) went on without'),
+COUNTERS = tuple(
+    (f'tracker_{side}', name, pattern) for side in ('left', 'right') for name, pattern in (
+        ('bad images', r'bad image dropped \((\d+) so far'),
+        ('late or duplicate images', r'late or duplicate, dropped \((\d+) so far'),
+        ('resets', r'tracker reset \((\d+) so far'),
+        ('hints too old', r'(\d+) hints older than'),
+        ('images without their hint', r'(\d+) went on without'))) + (
     ('triangulator', 'joints_2d left unpaired', r'(\d+) joints_2d frames left unpaired'),
     ('triangulator', 'frames skipped between pairs', r'(\d+) frames skipped between pairs'),
     ('triangulator', 'late or duplicate joints_2d', r'late or duplicate, dropped \((\d+) so'),
@@ -508,13 +509,7 @@ def main(argv=None) -> int:
         shutil.rmtree(bag, ignore_errors=True)
         shutil.rmtree(work_dir / 'bag', ignore_errors=True)   # its counts are in the log
     text = report(result, args, count)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    if args.out.exists():
-        old = args.out.read_text()
-        marker = '\n## Reading it'
-        if marker in old:
-            text += old[old.index(marker):]
-    args.out.write_text(text)
+    write_results(args.out, text)
     print(text.split('## Every')[0])
     print(f'written to {args.out}; logs in {work_dir / "logs"}')
     return 0
