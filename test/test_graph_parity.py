@@ -441,9 +441,11 @@ def test_two_hosts_give_the_one_host_joint_states(session, one_host, two_hosts, 
             except subprocess.TimeoutExpired:
                 counter.kill()
                 counter.wait(timeout=15.0)
+            codes['counter'] = counter.returncode
     received, sent = two_hosts.interface_bytes('compute')
     logs = {label: graph.log(label) for graph in (cameras, compute)
             for label in graph.processes}
+    logs['counter'] = counter_log.read_text()
     _check_exit_codes(codes, logs)
     outputs, counts, image_bytes = _recorded(bag)
     outputs.logs = logs
