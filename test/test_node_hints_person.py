@@ -46,6 +46,19 @@ def _spin(executor, done, timeout_s: float) -> bool:
 # ------------------------------------------------------------------------------ the tracker
 
 
+def _tracker_image(k: int):
+    """The left tracker's k-th image: a blank 640 x 480 mono8 frame, STEP apart."""
+    return conversions.array_to_image(np.full((480, 640), 16, np.uint8), 'mono8',
+                                      STAMP0 + k * STEP, 'left_optical')
+
+
+def _tracker_hint(k: int):
+    """The hint computed from the k-th image's pair: every joint PREDICTED at (100, 100)."""
+    hints = MarkerHints(np.full((NUM_JOINTS, 2), 100.0),
+                        np.full(NUM_JOINTS, TrackState.PREDICTED, np.uint8))
+    return conversions.hints_to_cloud(hints, STAMP0 + k * STEP, 'left_optical')
+
+
 def test_tracker_node_waits_for_the_hint_of_the_previous_image(context):
     from stereo_mocap.nodes.lk_tracker import LkTracker
 
@@ -55,16 +68,7 @@ def test_tracker_node_waits_for_the_hint_of_the_previous_image(context):
     executor.add_node(node)
     published: list[int] = []
     node._pub.publish = lambda msg: published.append(conversions.stamp_to_ns(msg.header.stamp))
-    image = np.full((480, 640), 16, np.uint8)
-
-    def image_msg(k: int):
-        return conversions.array_to_image(image, 'mono8', STAMP0 + k * STEP, 'left_optical')
-
-    def hint_msg(k: int):
-        hints = MarkerHints(np.full((NUM_JOINTS, 2), 100.0),
-                            np.full(NUM_JOINTS, TrackState.PREDICTED, np.uint8))
-        return conversions.hints_to_cloud(hints, STAMP0 + k * STEP, 'left_optical')
-
+    image_msg, hint_msg = _tracker_image, _tracker_hint
     try:
         node._on_image(image_msg(0))
         assert published == [STAMP0]                       # the first image: no hint to wait for
@@ -86,6 +90,30 @@ def test_tracker_node_waits_for_the_hint_of_the_previous_image(context):
         assert published[-1] == STAMP0 - 30 * STEP
     finally:
         executor.shutdown()
+        node.destroy_node()
+
+
+def test_tracker_node_waits_with_one_timer_however_many_images(context):
+    # A timer created and destroyed per wait stayed in rclpy's callback group (a weak
+    # reference each, never dropped): the trackers grew 11-12 MB in make bench-soak's 30
+    # minutes at 60 fps. Every image here waits for the previous one's hint.
+    from stereo_mocap.nodes.lk_tracker import LkTracker
+
+    node = LkTracker(context=context, namespace='/stereo/left',
+                     parameter_overrides=[Parameter('hint_wait_s', value=0.3)])
+    published: list[int] = []
+    node._pub.publish = lambda msg: published.append(conversions.stamp_to_ns(msg.header.stamp))
+    try:
+        node._on_image(_tracker_image(0))
+        entities = len(node.default_callback_group.entities)
+        timers = len(list(node.timers))
+        for k in range(1, 300):
+            node._on_image(_tracker_image(k))       # waits for hint k - 1: the timer is armed
+            node._on_hint(_tracker_hint(k - 1))     # ... and goes with it
+        assert len(published) == 300 and node._gate.waits == 299
+        assert len(list(node.timers)) == timers
+        assert len(node.default_callback_group.entities) == entities
+    finally:
         node.destroy_node()
 
 

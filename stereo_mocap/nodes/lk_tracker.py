@@ -153,8 +153,14 @@ class LkTracker(Node):
         self._decode_s = 0.0   # time in compressed_to_array, for the shutdown summary
         self._decoded = 0
         self._cpu = CallbackCpu()
-        self._timer = None   # releases a waiting image when its wait ends
+        # Releases a waiting image when its wait ends: one timer, re-armed for each wait
+        # (steady clock, not the node's: use_sim_time must not stretch a wait). A timer
+        # created and destroyed per wait leaked: Jazzy's rclpy keeps a weak reference to
+        # every timer a callback group ever had, and the trackers grew 11-12 MB in
+        # make bench-soak's 30 minutes at 60 fps (about 90 000 waits each).
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = self.create_timer(1.0, self._on_wait_over, clock=self._steady_clock,
+                                        autostart=False)
 
         reliable = QoSProfile(depth=10)
         # Deep enough (~0.8 s at 120 fps) that a triangulator stalled by a re-initialisation
@@ -252,14 +258,12 @@ class LkTracker(Node):
         for released in self._gate.release(time.monotonic()):
             self._track(released)
         deadline = self._gate.deadline()
-        if self._timer is not None:
-            self.destroy_timer(self._timer)
-            self._timer = None
-        if deadline is not None:
-            # A one-shot wake-up at the end of the head image's wait (steady clock, not the
-            # node's clock: use_sim_time must not stretch a wait).
-            self._timer = self.create_timer(max(1e-4, deadline - time.monotonic()),
-                                            self._on_wait_over, clock=self._steady_clock)
+        if deadline is None:
+            self._timer.cancel()
+        else:
+            # A one-shot wake-up at the end of the head image's wait.
+            self._timer.timer_period_ns = round(max(1e-4, deadline - time.monotonic()) * 1e9)
+            self._timer.reset()
 
     def _track(self, released: ReleasedImage) -> None:
         msg, image = released.item
