@@ -421,13 +421,15 @@ def test_two_hosts_give_the_one_host_joint_states(session, one_host, two_hosts, 
             _wait_until(lambda: 'publishers: 1' in counter_log.read_text(), STARTUP_TIMEOUT_S,
                         [compute], 'solver matched by the counter')
             with cameras:
+                _wait_until(lambda: 'replay finished' in cameras.log('source'),
+                            STARTUP_TIMEOUT_S + _replay_s(session), [cameras, compute],
+                            'end of the replay')
+                # Checked while they run, long after nsenter moved them (at their start, a
+                # process can still be nsenter in this host's namespace).
                 for graph, host in ((cameras, 'cameras'), (compute, 'compute')):
                     for label, process in graph.processes.items():
                         assert (str(Path(f'/proc/{process.pid}/ns/net').readlink())
                                 == two_hosts.net_namespace(host)), f'{label} is not on {host}'
-                _wait_until(lambda: 'replay finished' in cameras.log('source'),
-                            STARTUP_TIMEOUT_S + _replay_s(session), [cameras, compute],
-                            'end of the replay')
                 _wait_until(lambda: counted() >= frames, 20.0, [cameras, compute],
                             f'{frames} joint states')
                 codes.update(cameras.stop(first=('source',)))
