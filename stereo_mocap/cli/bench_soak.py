@@ -55,6 +55,7 @@ from stereo_mocap.core.evaluation import render_frames
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.ros.graph import (
+    SYNTHETIC_WORLD_FILE,
     GraphProcesses,
     local_ros_environment,
     stereo_graph,
@@ -237,9 +238,10 @@ def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
 
     from stereo_mocap.nodes.run import make_executor
 
+    # The bag is the synthetic scene: its rig's world pose is known, as for source:=synthetic.
     specs = stereo_graph({'source': 'bag', 'bag_path': str(bag), 'loop': True},
                          record_topics=RECORD_TOPICS if record else (),
-                         record_output=str(work_dir / 'bag'))
+                         record_output=str(work_dir / 'bag'), world_file=SYNTHETIC_WORLD_FILE)
     # Above the 100-199 the tests draw from, so a test running meanwhile cannot cross-talk.
     domain = random.randrange(200, 233)
     env = local_ros_environment(work_dir / 'logs', domain)
