@@ -332,16 +332,19 @@ def _camera_info_msg(**changes):
     return msg
 
 
-def test_camera_info_round_trip_distorted():
-    camera = _distorted_camera()
+@pytest.mark.parametrize('model, distortion', [
+    ('plumb_bob', (-0.25, 0.08, 1e-3, -5e-4, 0.0)),
+    ('rational_polynomial', (0.9, -0.3, 1e-3, -5e-4, 0.02, 1.2, -0.1, 0.05))])
+def test_camera_info_round_trip_distorted(model, distortion):
+    camera = _distorted_camera(distortion=distortion)
     r = axis_rotation('x', 0.01) @ axis_rotation('y', -0.02)
     p = np.array([[500.0, 0.0, 320.5, 0.0], [0.0, 500.0, 240.5, 0.0], [0.0, 0.0, 1.0, 0.0]])
     info = CameraInfo(camera, r, p)
     msg = conv.camera_info_to_msg(info, STAMP, 'left_optical')
     assert msg.header.stamp == STAMP and msg.header.frame_id == 'left_optical'
     assert (msg.width, msg.height) == (640, 480)
-    assert msg.distortion_model == 'plumb_bob'
-    assert (len(msg.d), len(msg.k), len(msg.r), len(msg.p)) == (5, 9, 9, 12)
+    assert msg.distortion_model == model
+    assert (len(msg.d), len(msg.k), len(msg.r), len(msg.p)) == (len(distortion), 9, 9, 12)
     back = conv.camera_info_from_msg(deserialize_message(serialize_message(msg), CameraInfoMsg))
     assert back.camera.size == (640, 480)
     assert back.camera.name == 'left_optical'
@@ -385,10 +388,12 @@ def _non_rotation():
     ({'d': [0.1] * 8}, r'd: expected 5 plumb_bob .* got 8'),
     ({'d': [0.1, math.nan, 0.0, 0.0, 0.0]}, r'd: expected finite numbers, got nan at index 1'),
     ({'distortion_model': 'equidistant', 'd': [0.1] * 4},
-     r"distortion_model: expected 'plumb_bob', got 'equidistant'"),
-    ({'distortion_model': 'rational_polynomial', 'd': [0.1] * 8},
-     r"distortion_model: .*got 'rational_polynomial' with 8"),
-    ({'distortion_model': ''}, r"distortion_model: expected 'plumb_bob', got ''"),
+     r"distortion_model: expected 'plumb_bob' or 'rational_polynomial', got 'equidistant'"),
+    ({'distortion_model': 'rational_polynomial'},
+     r'd: expected 8 rational_polynomial coefficients \(k1, .*, k6\), got 5'),
+    ({'distortion_model': 'rational_polynomial', 'd': []},
+     r'd: expected 8 rational_polynomial .* got 0'),
+    ({'distortion_model': ''}, r"distortion_model: expected 'plumb_bob' or .*, got ''"),
     ({'k': np.zeros(9)}, r'k: expected \[fx, s, cx.* \(uncalibrated camera\?\)'),
     ({'k': np.array([512.0, 0, 320, 0, 508, 240, 0, 0, math.inf])},
      r'k: expected finite numbers, got inf at index 8'),

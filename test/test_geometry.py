@@ -31,11 +31,16 @@ NORMALISED_TOL = 1e-9     # dimensionless, normalised image coordinates and epip
 ROUND_TRIP_TOL = 1e-9     # K, D, R, P, R and T (m) through a YAML file
 
 DISTORTION = np.array([-0.25, 0.08, 1e-3, -5e-4, 0.0])
+# rational_polynomial (k1, k2, p1, p2, k3, k4, k5, k6): a barrel lens (radial factor 0.75 at
+# the image corners) whose r_d(r) stays monotonic past them, so undistortion is unique.
+RATIONAL = np.array([0.2, 0.01, 8e-4, -6e-4, 0.002, 0.45, 0.06, 0.003])
+MODELS = {'plumb_bob': DISTORTION, 'rational_polynomial': RATIONAL}
 
 
-def distorted_camera(name='distorted', fx=512.0, fy=508.0, cx=322.7, cy=236.1):
+def distorted_camera(name='distorted', fx=512.0, fy=508.0, cx=322.7, cy=236.1,
+                     distortion=DISTORTION):
     k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return PinholeCamera(640, 480, k, DISTORTION, name=name)
+    return PinholeCamera(640, 480, k, distortion, name=name)
 
 
 def tilted_rig():
@@ -80,8 +85,10 @@ def test_distortion_is_monotonic_over_the_image():
     assert slope.min() > 0.1
 
 
-def test_project_undistort_reproject_round_trip():
-    camera = distorted_camera()
+@pytest.mark.parametrize('model', MODELS)
+def test_project_undistort_reproject_round_trip(model):
+    camera = distorted_camera(distortion=MODELS[model])
+    assert camera.distortion_model == model
     rng = np.random.default_rng(1)
     points = points_seen_by(camera, rng, 20000)
     assert len(points) > 5000
@@ -96,13 +103,23 @@ def test_project_undistort_reproject_round_trip():
     np.testing.assert_allclose(camera.project(rays * 3.7), pixels, rtol=0, atol=PIXEL_TOL)
 
 
-def test_undistort_project_round_trip_at_image_corners_and_edges():
-    camera = distorted_camera()
+@pytest.mark.parametrize('model', MODELS)
+def test_undistort_project_round_trip_at_image_corners_and_edges(model):
+    camera = distorted_camera(distortion=MODELS[model])
     u, v = np.meshgrid(np.linspace(-0.5, 639.5, 33), np.linspace(-0.5, 479.5, 25))
     pixels = np.stack([u.ravel(), v.ravel()], axis=1)
     normalised = camera.undistort_pixels(pixels)
     np.testing.assert_allclose(camera.distort_normalized(normalised), pixels, rtol=0,
                                atol=PIXEL_TOL)
+
+
+def test_distortion_coefficient_counts_name_the_two_models():
+    k = distorted_camera().camera_matrix
+    assert PinholeCamera(640, 480, k, []).distortion_model == 'plumb_bob'
+    for count in (4, 6, 14):
+        with pytest.raises(CalibrationError, match=rf'expected 5 .*\(plumb_bob: .* or 8 '
+                                                   rf'\(rational_polynomial: .*got {count}$'):
+            PinholeCamera(640, 480, k, np.zeros(count))
 
 
 def test_undistort_with_skewed_camera_matrix():
@@ -114,8 +131,9 @@ def test_undistort_with_skewed_camera_matrix():
                                pixels, rtol=0, atol=PIXEL_TOL)
 
 
-def test_project_matches_opencv():
-    camera = distorted_camera()
+@pytest.mark.parametrize('model', MODELS)
+def test_project_matches_opencv(model):
+    camera = distorted_camera(distortion=MODELS[model])
     rng = np.random.default_rng(3)
     points = np.hstack([rng.uniform(-2.0, 2.0, (1000, 2)), rng.uniform(0.5, 10.0, (1000, 1))])
     expected, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.camera_matrix,
@@ -259,8 +277,9 @@ def assert_info_equal(actual, expected):
                                atol=ROUND_TRIP_TOL)
 
 
-def test_single_camera_round_trip_with_distortion(tmp_path):
-    camera = distorted_camera('front_cam')
+@pytest.mark.parametrize('model', MODELS)
+def test_single_camera_round_trip_with_distortion(tmp_path, model):
+    camera = distorted_camera('front_cam', distortion=MODELS[model])
     rectification = axis_rotation('x', 0.02) @ axis_rotation('y', -0.01)
     projection = np.array([[498.25, 0.0, 321.5, 0.0], [0.0, 498.25, 240.25, 0.0],
                            [0.0, 0.0, 1.0, 0.0]])
@@ -279,15 +298,18 @@ def test_monocular_camera_info_round_trip(tmp_path):
     assert_info_equal(read_camera_info(path), info)
 
 
-def test_written_file_has_the_camera_calibration_layout(tmp_path):
+@pytest.mark.parametrize('model', MODELS)
+def test_written_file_has_the_camera_calibration_layout(tmp_path, model):
     path = tmp_path / 'cam.yaml'
-    write_camera_info(path, CameraInfo.monocular(distorted_camera('cam')))
+    write_camera_info(path, CameraInfo.monocular(distorted_camera('cam',
+                                                                  distortion=MODELS[model])))
     doc = yaml.safe_load(path.read_text())
     assert list(doc) == ['image_width', 'image_height', 'camera_name', 'camera_matrix',
                          'distortion_model', 'distortion_coefficients', 'rectification_matrix',
                          'projection_matrix']
-    assert doc['distortion_model'] == 'plumb_bob'
-    for key, shape in [('camera_matrix', (3, 3)), ('distortion_coefficients', (1, 5)),
+    assert doc['distortion_model'] == model
+    coefficients = MODELS[model].size
+    for key, shape in [('camera_matrix', (3, 3)), ('distortion_coefficients', (1, coefficients)),
                        ('rectification_matrix', (3, 3)), ('projection_matrix', (3, 4))]:
         assert (doc[key]['rows'], doc[key]['cols']) == shape
         assert len(doc[key]['data']) == shape[0] * shape[1]
@@ -545,10 +567,11 @@ BAD_DOCS = [
     ('width-fraction', set_entry('image_width', 640.5), 'image_width', '640.5'),
     ('width-text', set_entry('image_width', '640'), 'image_width', "'640'"),
     ('width-bool', set_entry('image_width', True), 'image_width', 'True'),
-    ('model-rational', set_entry('distortion_model', 'rational_polynomial'),
-     'distortion_model', "got 'rational_polynomial'"),
+    ('model-rational-with-5', set_entry('distortion_model', 'rational_polynomial'),
+     'distortion_coefficients', 'cols: 8 with 8 numbers (distortion_model rational_polynomial '
+     'has 8), got rows: 1, cols: 5'),
     ('model-equidistant', set_entry('distortion_model', 'equidistant'), 'distortion_model',
-     "expected 'plumb_bob'"),
+     "expected 'plumb_bob' or 'rational_polynomial', got 'equidistant'"),
     ('name-mapping', set_entry('camera_name', {'a': 1}), 'camera_name', 'expected a string'),
 ]
 

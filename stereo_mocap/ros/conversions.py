@@ -8,7 +8,8 @@ helpers, and fixes the wire layout of every ``sensor_msgs/PointCloud2`` in the g
   bgr8, rgb8 and mono16 (alias 16UC1), honouring ``step`` (row padding) and ``is_bigendian``;
   ``sensor_msgs/CompressedImage`` (JPEG or PNG, as ``image_transport``'s ``compressed``
   transport carries them) decoded to mono8 and encoded from mono8 or bgr8.
-- **Calibration**: ``sensor_msgs/CameraInfo`` <-> :class:`CameraInfo` (plumb_bob), and a
+- **Calibration**: ``sensor_msgs/CameraInfo`` <-> :class:`CameraInfo` (plumb_bob or
+  rational_polynomial), and a
   :class:`StereoRig` from the two camera_info messages of a stereo pair.
 - **Marker clouds**: the per-camera 2D joints and hints, and the triangulated 3D joints.
 - **The person**: the person model's skeleton as ``std_msgs/String`` JSON (``/skeleton/person``).
@@ -100,7 +101,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 from stereo_mocap.core.body.joint_angles import DOF_NAMES, SkeletonPose
 from stereo_mocap.core.body.skeleton import JOINT_NAMES, NUM_JOINTS, SEGMENTS, Skeleton
 from stereo_mocap.core.errors import CalibrationError, StereoMocapError
-from stereo_mocap.core.geometry.camera import PLUMB_BOB, PinholeCamera
+from stereo_mocap.core.geometry.camera import (
+    DISTORTION_MODELS,
+    DISTORTION_NAMES,
+    PLUMB_BOB,
+    PinholeCamera,
+)
 from stereo_mocap.core.geometry.camera_info_yaml import CameraInfo, stereo_rig_from_infos
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.states import TrackState
@@ -556,7 +562,7 @@ _ROTATION_ATOL = 1e-5
 
 
 def camera_info_to_msg(info: CameraInfo, stamp: Time | int, frame_id: str) -> CameraInfoMsg:
-    """A ``sensor_msgs/CameraInfo`` (plumb_bob, no binning, full-image ROI).
+    """A ``sensor_msgs/CameraInfo`` (no binning, full-image ROI).
 
     Args:
         info: the camera (K, D, size) and its rectification R (3, 3) and projection P (3, 4).
@@ -564,14 +570,15 @@ def camera_info_to_msg(info: CameraInfo, stamp: Time | int, frame_id: str) -> Ca
         frame_id: the camera's optical frame.
 
     Returns:
-        The message with ``width``, ``height``, ``distortion_model`` 'plumb_bob', ``d`` (5),
-        ``k`` (9), ``r`` (9) and ``p`` (12), row-major.
+        The message with ``width``, ``height``, the camera's ``distortion_model``
+        ('plumb_bob', ``d`` (5), or 'rational_polynomial', ``d`` (8)), ``k`` (9), ``r`` (9)
+        and ``p`` (12), row-major.
     """
     camera = info.camera
     msg = CameraInfoMsg()
     msg.header = make_header(stamp, frame_id)
     msg.width, msg.height = camera.width, camera.height
-    msg.distortion_model = PLUMB_BOB
+    msg.distortion_model = camera.distortion_model
     msg.d = [float(value) for value in camera.distortion]
     msg.k = np.asarray(camera.camera_matrix, dtype=np.float64).reshape(9)
     msg.r = np.asarray(info.rectification, dtype=np.float64).reshape(9)
@@ -583,12 +590,14 @@ def camera_info_from_msg(msg: CameraInfoMsg, name: str | None = None) -> CameraI
     """Validate a ``sensor_msgs/CameraInfo`` and turn it into the core's :class:`CameraInfo`.
 
     Args:
-        msg: the message; ``distortion_model`` 'plumb_bob' with 5 (or 0) coefficients, or ''
-            with all-zero (or no) coefficients. No binning (0 or 1) and no ROI cropping.
+        msg: the message; ``distortion_model`` 'plumb_bob' with 5 (or 0) coefficients,
+            'rational_polynomial' with 8, or '' with all-zero (or no) coefficients. No
+            binning (0 or 1) and no ROI cropping.
         name: the camera name; by default the message's ``frame_id`` (or 'camera').
 
     Returns:
-        The camera (K (3, 3), D (5,), pixels), R (3, 3) snapped to the nearest rotation, and
+        The camera (K (3, 3), D (5,) or (8,), pixels), R (3, 3) snapped to the nearest
+        rotation, and
         P (3, 4).
 
     Raises:
@@ -603,17 +612,19 @@ def camera_info_from_msg(msg: CameraInfoMsg, name: str | None = None) -> CameraI
             f'{where}: width, height: expected a positive image size, got {width}x{height}')
     d = _msg_vector(msg.d, 'd', None, where)
     model = msg.distortion_model
-    if model == PLUMB_BOB:
-        if d.size not in (0, 5):
+    if model in DISTORTION_MODELS:
+        # An uncalibrated driver may send plumb_bob with no coefficients: no distortion.
+        if d.size != DISTORTION_MODELS[model] and not (model == PLUMB_BOB and d.size == 0):
             raise CalibrationError(
-                f'{where}: d: expected 5 plumb_bob coefficients (k1, k2, p1, p2, k3), '
-                f'got {d.size}')
+                f'{where}: d: expected {DISTORTION_MODELS[model]} {model} coefficients '
+                f'({", ".join(DISTORTION_NAMES[model])}), got {d.size}')
     elif model == '' and not np.any(d):
         d = np.zeros(0)
     else:
         raise CalibrationError(
-            f'{where}: distortion_model: expected {PLUMB_BOB!r}, got {model!r} with {d.size} '
-            f'coefficients (only plumb_bob is supported)')
+            f'{where}: distortion_model: expected '
+            f'{" or ".join(map(repr, DISTORTION_MODELS))}, got {model!r} with {d.size} '
+            f'coefficients (fisheye / equidistant lenses are not supported)')
     k = _msg_vector(msg.k, 'k', 9, where).reshape(3, 3)
     r = _msg_vector(msg.r, 'r', 9, where).reshape(3, 3)
     p = _msg_vector(msg.p, 'p', 12, where).reshape(3, 4)

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from stereo_mocap.core.calibration.stereo_calibration import StereoCalibration
+from stereo_mocap.core.geometry.camera import DISTORTION_NAMES
 
 _FIT = (90, 210, 90)        # BGR
 _HELD_OUT = (40, 150, 250)
@@ -54,7 +55,8 @@ def summary_rows(calibration: StereoCalibration) -> list[tuple[str, str]]:
         k, d = camera.camera_matrix, camera.distortion
         rows.append((f'{camera.name}: fx, fy, cx, cy',
                      f'{k[0, 0]:.2f}, {k[1, 1]:.2f}, {k[0, 2]:.2f}, {k[1, 2]:.2f} px'))
-        rows.append((f'{camera.name}: k1, k2, p1, p2, k3',
+        rows.append((f'{camera.name}: {camera.distortion_model} '
+                     f'{", ".join(DISTORTION_NAMES[camera.distortion_model])}',
                      ', '.join(f'{value:.5f}' for value in d)))
     angle = np.degrees(np.arccos(np.clip((np.trace(rig.rotation) - 1) / 2, -1.0, 1.0)))
     rows.append(('rotation between the cameras', f'{angle:.3f} deg'))

@@ -3,9 +3,10 @@
 Steps: detect the board in every pair (``detect_views``), keep a diverse subset
 (``views.select_views``), calibrate each camera alone on its own corners of the fitted views
 (``cv2.calibrateCamera``), refine both cameras and their pose jointly on the corners both
-found (``cv2.stereoCalibrate``, plumb_bob), and check the result on the held-out views'
-epipolar error. Rectification is ``StereoRig.rectification`` (``cv2.stereoRectify``), the
-one the camera_info writer uses, so the right camera's P carries ``Tx = -fx' * B``.
+found (``cv2.stereoCalibrate``; plumb_bob, or rational_polynomial with OpenCV's
+``CALIB_RATIONAL_MODEL``), and check the result on the held-out views' epipolar error.
+Rectification is ``StereoRig.rectification`` (``cv2.stereoRectify``), the one the
+camera_info writer uses, so the right camera's P carries ``Tx = -fx' * B``.
 
 Frames: ``x_r = R @ x_l + T`` (metres, optical frames, as ``StereoRig``); pixels are raw.
 """
@@ -31,7 +32,12 @@ from stereo_mocap.core.calibration.views import (
     view_features,
 )
 from stereo_mocap.core.errors import CalibrationError
-from stereo_mocap.core.geometry.camera import PinholeCamera
+from stereo_mocap.core.geometry.camera import (
+    DISTORTION_MODELS,
+    PLUMB_BOB,
+    RATIONAL_POLYNOMIAL,
+    PinholeCamera,
+)
 from stereo_mocap.core.geometry.camera_info_yaml import (
     CameraInfo,
     stereo_camera_infos,
@@ -53,8 +59,12 @@ class StereoCalibrationConfig:
     Attributes:
         min_views: fewest views (board found in both cameras) the fit accepts; with fewer,
             focal length and distortion trade off against the board poses.
+        distortion_model: 'plumb_bob' (k1, k2, p1, p2, k3) or 'rational_polynomial' (also
+            k4, k5, k6 in the radial factor's denominator, all six radial terms fitted: for
+            wide lenses whose distortion plumb_bob's polynomial cannot follow).
         radial_coefficients: plumb_bob radial terms fitted: 2 (k1, k2; k3 = 0, as ROS's
-            camera_calibration does by default) or 3 (also k3, for wide lenses).
+            camera_calibration does by default) or 3 (also k3, for wide lenses); not used
+            by rational_polynomial.
         fix_tangential: keep p1 = p2 = 0.
         max_iterations: Levenberg-Marquardt iterations (mono and stereo).
         epsilon: Levenberg-Marquardt stop on the parameter change.
@@ -64,6 +74,7 @@ class StereoCalibrationConfig:
     """
 
     min_views: int = 8
+    distortion_model: str = PLUMB_BOB
     radial_coefficients: int = 2
     fix_tangential: bool = False
     max_iterations: int = 100
@@ -74,6 +85,10 @@ class StereoCalibrationConfig:
     selection: ViewSelectionConfig = field(default_factory=ViewSelectionConfig)
 
     def __post_init__(self):
+        if self.distortion_model not in DISTORTION_MODELS:
+            raise CalibrationError(
+                f'distortion model {self.distortion_model!r}: expected '
+                f'{" or ".join(map(repr, DISTORTION_MODELS))}')
         if self.radial_coefficients not in (2, 3):
             raise CalibrationError(
                 f'radial coefficients {self.radial_coefficients!r}: expected 2 (k1, k2) or '
@@ -83,13 +98,25 @@ class StereoCalibrationConfig:
 
     @property
     def flags(self) -> int:
-        """OpenCV calibration flags for this model (plumb_bob: k1, k2, [k3], p1, p2)."""
-        flags = 0
+        """OpenCV calibration flags of the model fitted.
+
+        plumb_bob: k1, k2, [k3], p1, p2; rational_polynomial: k1-k6, p1, p2.
+        """
+        if self.distortion_model == RATIONAL_POLYNOMIAL:
+            return cv2.CALIB_RATIONAL_MODEL | self._tangential_flags
+        return self.plumb_bob_flags
+
+    @property
+    def plumb_bob_flags(self) -> int:
+        """OpenCV calibration flags of the plumb_bob fit (the rational model starts from it)."""
+        flags = self._tangential_flags
         if self.radial_coefficients == 2:
             flags |= cv2.CALIB_FIX_K3
-        if self.fix_tangential:
-            flags |= cv2.CALIB_ZERO_TANGENT_DIST
         return flags
+
+    @property
+    def _tangential_flags(self) -> int:
+        return cv2.CALIB_ZERO_TANGENT_DIST if self.fix_tangential else 0
 
     @property
     def criteria(self) -> tuple[int, int, float]:
@@ -125,7 +152,8 @@ class StereoCalibration:
     """A calibrated rig and how well it fits.
 
     Attributes:
-        rig: the cameras (K, plumb_bob D, pixels) and ``x_r = R @ x_l + T`` (metres).
+        rig: the cameras (K, D of the configured model, pixels) and ``x_r = R @ x_l + T``
+            (metres).
         board: the board used.
         views: every pair's detections.
         selection: indices into ``views.both`` of the fitted and held-out views.
@@ -251,9 +279,7 @@ def calibrate_stereo(views: DetectedViews, board: Board,
     for detections in (views.left, views.right):
         object_points = [objects[detections[i].ids] for i in fit]
         image_points = [detections[i].image_points.astype(np.float32) for i in fit]
-        rms, k, d, _, _ = cv2.calibrateCamera(object_points, image_points, size, None, None,
-                                              flags=config.flags, criteria=config.criteria)
-        mono.append((rms, k, d))
+        mono.append(_calibrate_camera(object_points, image_points, size, config))
 
     object_points, left_points, right_points = [], [], []
     for i in fit:
@@ -271,9 +297,11 @@ def calibrate_stereo(views: DetectedViews, board: Board,
     counts = np.array([len(p) for p in object_points], dtype=np.float64)
     rms_cameras = np.sqrt((counts[:, None] * per_view ** 2).sum(axis=0) / counts.sum())
 
-    left = PinholeCamera(size[0], size[1], k1, np.asarray(d1).reshape(-1)[:5],
+    # OpenCV returns at least the model's coefficients (more, zero, after a mono fit).
+    count = DISTORTION_MODELS[config.distortion_model]
+    left = PinholeCamera(size[0], size[1], k1, np.asarray(d1).reshape(-1)[:count],
                          name=config.left_name)
-    right = PinholeCamera(size[0], size[1], k2, np.asarray(d2).reshape(-1)[:5],
+    right = PinholeCamera(size[0], size[1], k2, np.asarray(d2).reshape(-1)[:count],
                           name=config.right_name)
     rig = StereoRig(left, right, _orthonormal(rotation), np.asarray(translation).reshape(3))
     _check_horizontal(rig)
@@ -289,6 +317,29 @@ def calibrate_stereo(views: DetectedViews, board: Board,
         rms_left=float(rms_cameras[0]), rms_right=float(rms_cameras[1]),
         rms_stereo=float(rms_stereo), per_view_error=per_view,
         held_out_epipolar_px=epipolar)
+
+
+def _calibrate_camera(object_points: list[np.ndarray], image_points: list[np.ndarray],
+                      size: tuple[int, int], config: StereoCalibrationConfig
+                      ) -> tuple[float, np.ndarray, np.ndarray]:
+    """One camera alone: (RMS reprojection px, K (3, 3), D as OpenCV returns it).
+
+    The rational model is fitted from the plumb_bob fit (k4 = k5 = k6 = 0 to start): from
+    OpenCV's own start its six radial terms can settle in a poor minimum (seen on a
+    rendered wide lens: 1.3 px RMS and f 14 % off, where plumb_bob gave 0.4 px), and
+    from plumb_bob's optimum, a point of the rational family, it can only improve on it.
+    """
+    rms, k, d, _, _ = cv2.calibrateCamera(object_points, image_points, size, None, None,
+                                          flags=config.plumb_bob_flags,
+                                          criteria=config.criteria)
+    if config.distortion_model == PLUMB_BOB:
+        return rms, k, d
+    start = np.zeros(DISTORTION_MODELS[RATIONAL_POLYNOMIAL])
+    start[:5] = np.asarray(d).reshape(-1)[:5]
+    rms, k, d, _, _ = cv2.calibrateCamera(object_points, image_points, size, k, start,
+                                          flags=config.flags | cv2.CALIB_USE_INTRINSIC_GUESS,
+                                          criteria=config.criteria)
+    return rms, k, d
 
 
 def _check_found(views: DetectedViews, board: Board, config: StereoCalibrationConfig) -> None:

@@ -119,14 +119,15 @@ class BoardRenderer:
 
 def distorted_rig(rig: StereoRig, focal_px: float, principal_offset_px: tuple[float, float],
                   left_distortion, right_distortion) -> StereoRig:
-    """A copy of ``rig`` with new focal length, principal points and plumb_bob distortion.
+    """A copy of ``rig`` with new focal length, principal points and distortion.
 
     Args:
         rig: the geometry (R, T) and image size to keep.
         focal_px: fx = fy of both cameras, pixels.
         principal_offset_px: (du, dv) added to the image centre, pixels (right camera: -du).
-        left_distortion: (5,) plumb_bob (k1, k2, p1, p2, k3) of the left camera.
-        right_distortion: (5,) plumb_bob of the right camera.
+        left_distortion: (5,) plumb_bob (k1, k2, p1, p2, k3) or (8,) rational_polynomial
+            (k1, k2, p1, p2, k3, k4, k5, k6) of the left camera.
+        right_distortion: the same for the right camera.
     """
     cameras = []
     for camera, distortion, sign in ((rig.left, left_distortion, 1.0),

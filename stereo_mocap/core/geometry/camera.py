@@ -1,4 +1,10 @@
-"""A single calibrated camera: pinhole intrinsics with plumb_bob (Brown-Conrady) distortion.
+"""A single calibrated camera: pinhole intrinsics with plumb_bob or rational_polynomial distortion.
+
+The two distortion models of ROS camera_info that OpenCV's pinhole functions take as they are:
+``plumb_bob`` (Brown-Conrady, 5 coefficients k1, k2, p1, p2, k3) and ``rational_polynomial``
+(8 coefficients k1, k2, p1, p2, k3, k4, k5, k6: the radial factor is a ratio of two cubics in
+r^2, OpenCV's ``CALIB_RATIONAL_MODEL``, for wide lenses). The model is told by the number of
+coefficients, as in OpenCV's distortion vector.
 
 Frames and units: points are in the camera's optical frame (REP 103: z forward, x right,
 y down), metres; pixels are (u, v) with (0, 0) the centre of the top-left pixel, as in OpenCV
@@ -13,12 +19,20 @@ import numpy as np
 from stereo_mocap.core.errors import CalibrationError
 
 PLUMB_BOB = 'plumb_bob'
+RATIONAL_POLYNOMIAL = 'rational_polynomial'
+#: The distortion models and their number of coefficients (camera_info ``distortion_model``).
+DISTORTION_MODELS = {PLUMB_BOB: 5, RATIONAL_POLYNOMIAL: 8}
+#: Each model's coefficient names, in OpenCV's (and camera_info's ``D``) order.
+DISTORTION_NAMES = {PLUMB_BOB: ('k1', 'k2', 'p1', 'p2', 'k3'),
+                    RATIONAL_POLYNOMIAL: ('k1', 'k2', 'p1', 'p2', 'k3', 'k4', 'k5', 'k6')}
 # With K = I, OpenCV's EPS test is on the normalised reprojection error: 1e-12 is ~1e-9 px.
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
 def _undistort_normalized(distorted: np.ndarray, distortion: np.ndarray) -> np.ndarray:
-    """Invert plumb_bob distortion on (N, 2) distorted normalised coordinates (K = I).
+    """Invert the distortion on (N, 2) distorted normalised coordinates (K = I).
+
+    ``distortion`` is OpenCV's vector: 5 coefficients (plumb_bob) or 8 (rational_polynomial).
 
     OpenCV 4 (ROS's python3-opencv) iterates to convergence in ``undistortPointsIter``;
     OpenCV 5 dropped that function and takes the criteria in ``undistortPoints`` instead.
@@ -40,7 +54,8 @@ class PinholeCamera:
     Attributes:
         width, height: image size in pixels.
         camera_matrix: (3, 3) K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels.
-        distortion: (5,) plumb_bob coefficients (k1, k2, p1, p2, k3).
+        distortion: (5,) plumb_bob coefficients (k1, k2, p1, p2, k3), or (8,)
+            rational_polynomial (k1, k2, p1, p2, k3, k4, k5, k6); none given means (5,) zeros.
         name: camera name (camera_info ``camera_name``).
     """
 
@@ -61,10 +76,11 @@ class PinholeCamera:
                 f'camera {self.name!r}: camera_matrix must be a finite 3x3 K with fx, fy > 0')
         if d.size == 0:
             d = np.zeros(5)
-        if d.shape != (5,) or not np.all(np.isfinite(d)):
+        if d.size not in DISTORTION_MODELS.values() or not np.all(np.isfinite(d)):
             raise CalibrationError(
-                f'camera {self.name!r}: plumb_bob needs 5 finite distortion coefficients '
-                f'(k1, k2, p1, p2, k3), got {d.size}')
+                f'camera {self.name!r}: expected 5 finite distortion coefficients (plumb_bob: '
+                f'k1, k2, p1, p2, k3) or 8 (rational_polynomial: k1, k2, p1, p2, k3, k4, k5, '
+                f'k6), got {d.size}{"" if np.all(np.isfinite(d)) else " (not all finite)"}')
         k.setflags(write=False)
         d.setflags(write=False)
         object.__setattr__(self, 'camera_matrix', k)
@@ -87,12 +103,21 @@ class PinholeCamera:
         return self.width, self.height
 
     @property
+    def distortion_model(self) -> str:
+        """``'plumb_bob'`` (5 coefficients) or ``'rational_polynomial'`` (8)."""
+        return PLUMB_BOB if self.distortion.size == 5 else RATIONAL_POLYNOMIAL
+
+    @property
     def has_distortion(self) -> bool:
         """Whether any distortion coefficient is non-zero."""
         return bool(np.any(self.distortion != 0.0))
 
     def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
-        """Apply plumb_bob distortion and K to normalised coordinates.
+        """Apply the distortion and K to normalised coordinates.
+
+        Radial factor ``(1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6)``
+        (plumb_bob: k4 = k5 = k6 = 0), then the tangential terms, as OpenCV's
+        ``projectPoints``.
 
         Args:
             xy: (N, 2) ideal normalised image coordinates (x/z, y/z).
@@ -101,10 +126,10 @@ class PinholeCamera:
             (N, 2) pixel coordinates.
         """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        k1, k2, p1, p2, k3 = self.distortion
+        k1, k2, p1, p2, k3, k4, k5, k6 = np.concatenate([self.distortion, np.zeros(3)])[:8]
         x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
         xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
         yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
         k = self.camera_matrix

@@ -12,6 +12,10 @@ This is the layout that ``camera_calibration_parsers`` reads and writes and that
     rectification_matrix: {rows: 3, cols: 3, data: [...]}
     projection_matrix: {rows: 3, cols: 4, data: [fx', 0, cx', Tx, 0, fy', cy', Ty, 0, 0, 1, 0]}
 
+``distortion_model: rational_polynomial`` carries 8 coefficients instead
+(``{rows: 1, cols: 8, data: [k1, k2, p1, p2, k3, k4, k5, k6]}``), as camera_calibration_parsers
+writes it.
+
 Frames and units follow sensor_msgs/CameraInfo: K maps the camera's optical frame to its
 (distorted) pixels; the rectification matrix R rotates the optical frame into the rectified
 frame; P projects the rectified frame to rectified pixels. For the right camera of a
@@ -33,7 +37,7 @@ import numpy as np
 import yaml
 
 from stereo_mocap.core.errors import CalibrationError
-from stereo_mocap.core.geometry.camera import PLUMB_BOB, PinholeCamera
+from stereo_mocap.core.geometry.camera import DISTORTION_MODELS, PinholeCamera
 from stereo_mocap.core.geometry.stereo import StereoRig
 
 SYNTHETIC_LEFT_NAME = 'synthetic_left'
@@ -61,7 +65,7 @@ class CameraInfo:
     """One camera_info file: intrinsics plus the rectification data.
 
     Attributes:
-        camera: intrinsics, size and name of the camera (K, plumb_bob D, pixels).
+        camera: intrinsics, size and name of the camera (K, D of 5 or 8, pixels).
         rectification: (3, 3) R, rotation from the camera's optical frame to its rectified
             frame (identity for a monocular camera).
         projection: (3, 4) P, rectified frame (metres) to rectified pixels; for the right
@@ -109,7 +113,7 @@ def stereo_camera_infos(rig: StereoRig) -> tuple[CameraInfo, CameraInfo]:
 
 
 def read_camera_info(path) -> CameraInfo:
-    """Read one camera_info YAML file (plumb_bob distortion only).
+    """Read one camera_info YAML file (plumb_bob or rational_polynomial distortion).
 
     ``camera_name`` may be absent, as ``camera_calibration_parsers`` allows; the file's stem
     is used instead. Every other key is required.
@@ -132,13 +136,16 @@ def read_camera_info(path) -> CameraInfo:
     name = doc.get('camera_name', Path(source).stem)
     if name is None or isinstance(name, (dict, list)):
         raise CalibrationError(f'{source}: camera_name: expected a string, got {name!r}')
-    model = _require(doc, 'distortion_model', source, f'{PLUMB_BOB!r}')
-    if model != PLUMB_BOB:
+    models = ' or '.join(map(repr, DISTORTION_MODELS))
+    model = _require(doc, 'distortion_model', source, models)
+    if model not in DISTORTION_MODELS:
         raise CalibrationError(
-            f'{source}: distortion_model: expected {PLUMB_BOB!r}, got {model!r} '
-            f'(only plumb_bob is supported for now)')
+            f'{source}: distortion_model: expected {models}, got {model!r} '
+            f'(fisheye / equidistant lenses are not supported)')
     k = _read_matrix(doc, 'camera_matrix', 3, 3, source)
-    d = _read_matrix(doc, 'distortion_coefficients', 1, 5, source).reshape(5)
+    count = DISTORTION_MODELS[model]
+    d = _read_matrix(doc, 'distortion_coefficients', 1, count, source,
+                     f'distortion_model {model} has {count}').reshape(count)
     r = _read_matrix(doc, 'rectification_matrix', 3, 3, source)
     p = _read_matrix(doc, 'projection_matrix', 3, 4, source)
     _check_intrinsics(k, k, 'camera_matrix', "[fx, s, cx, 0, fy, cy, 0, 0, 1]", source)
@@ -175,8 +182,8 @@ def write_camera_info(path, info: CameraInfo) -> None:
         'image_height': camera.height,
         'camera_name': camera.name,
         'camera_matrix': _matrix_entry(camera.camera_matrix, 3, 3),
-        'distortion_model': PLUMB_BOB,
-        'distortion_coefficients': _matrix_entry(camera.distortion, 1, 5),
+        'distortion_model': camera.distortion_model,
+        'distortion_coefficients': _matrix_entry(camera.distortion, 1, camera.distortion.size),
         'rectification_matrix': _matrix_entry(info.rectification, 3, 3),
         'projection_matrix': _matrix_entry(info.projection, 3, 4),
     }
@@ -353,8 +360,11 @@ def _read_number(value, key: str, index: int, source: str) -> float:
     return number
 
 
-def _read_matrix(doc: dict, key: str, rows: int, cols: int, source: str) -> np.ndarray:
+def _read_matrix(doc: dict, key: str, rows: int, cols: int, source: str,
+                 why: str = '') -> np.ndarray:
     expected = f'rows: {rows}, cols: {cols} with {rows * cols} numbers'
+    if why:
+        expected += f' ({why})'
     entry = _require(doc, key, source, f'a mapping with {expected}')
     if not isinstance(entry, dict):
         raise CalibrationError(
