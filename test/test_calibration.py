@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT
 
+from stereo_mocap.cli import calibrate
 from stereo_mocap.core.calibration.board import Board
 from stereo_mocap.core.calibration.stereo_calibration import (
     StereoCalibrationConfig,
@@ -210,3 +211,111 @@ def test_cli_reads_two_videos_with_step(parallel_chessboard, tmp_path):
                       str(tmp_path / 'right.avi'), '--cols', '9', '--rows', '6',
                       '--square', '0.04')
     assert result.returncode == 2 and 'cannot be opened' in result.stderr
+
+
+# ------------------------------------------------------------------------------ bag input
+
+BAG_START_NS = 1_700_000_000_000_000_000
+BAG_PERIOD_NS = 100_000_000
+RIGHT_LATE_NS = 400_000     # the right camera's stamps 0.4 ms after the left's: not synced
+
+
+def _write_bag(path, images, colour_right=False, extra_topics=()):
+    """A bag of the pairs on /stereo/{left,right}/image_raw (right bgr8 if ``colour_right``)
+    and their PNGs on .../image_raw/compressed, the right stamps RIGHT_LATE_NS late, with a
+    left image before the first pair that has no partner; ``extra_topics``: (topic, message)
+    written once each."""
+    from stereo_mocap.ros import conversions
+    from stereo_mocap.ros.bag_io import BagWriter
+
+    with BagWriter(path) as bag:
+        for side in ('left', 'right'):
+            bag.add_topic(f'/stereo/{side}/image_raw', 'sensor_msgs/msg/Image')
+            bag.add_topic(f'/stereo/{side}/image_raw/compressed',
+                          'sensor_msgs/msg/CompressedImage')
+        for topic, message in extra_topics:
+            bag.add_topic(topic, type(message))
+            bag.write(topic, message, BAG_START_NS)
+        lone = conversions.array_to_image(images[0][0], 'mono8', BAG_START_NS, 'left')
+        bag.write('/stereo/left/image_raw', lone, BAG_START_NS)
+        for i, pair in enumerate(images):
+            for side, pixels, late in (('left', pair[0], 0), ('right', pair[1], RIGHT_LATE_NS)):
+                stamp = BAG_START_NS + (i + 1) * BAG_PERIOD_NS + late
+                if side == 'right' and colour_right:
+                    raw = conversions.array_to_image(cv2.cvtColor(pixels, cv2.COLOR_GRAY2BGR),
+                                                     'bgr8', stamp, side)
+                else:
+                    raw = conversions.array_to_image(pixels, 'mono8', stamp, side)
+                bag.write(f'/stereo/{side}/image_raw', raw, stamp)
+                bag.write(f'/stereo/{side}/image_raw/compressed',
+                          conversions.array_to_compressed(pixels, 'png', stamp, side), stamp)
+    return path
+
+
+def test_cli_calibrates_from_a_bags_raw_or_compressed_topics(parallel_chessboard, tmp_path,
+                                                             capsys):
+    rig, images = parallel_chessboard
+    bag = _write_bag(tmp_path / 'bag', images, colour_right=True)
+    board = ['--cols', '9', '--rows', '6', '--square', '0.04']
+    for suffix in ('', '/compressed'):
+        out = tmp_path / f'out{suffix.replace("/", "_")}'
+        code = calibrate.main(['--bag', str(bag), '--left-topic',
+                               f'/stereo/left/image_raw{suffix}', '--right-topic',
+                               f'/stereo/right/image_raw{suffix}', *board, '--out', str(out)])
+        captured = capsys.readouterr()
+        assert code == 0, captured.err
+        lone = 0 if suffix else 1     # the lone left image is raw only
+        assert (f'{len(images)} pairs from bag {bag} (/stereo/left/image_raw{suffix}, '
+                f'/stereo/right/image_raw{suffix}); unpaired images: {lone} left, 0 right'
+                in captured.err)
+        loaded = read_stereo_calibration(out / 'left.yaml', out / 'right.yaml')
+        for truth, found in ((rig.left, loaded.left), (rig.right, loaded.right)):
+            for i in (0, 1):
+                assert abs(found.camera_matrix[i, i] / truth.camera_matrix[i, i] - 1) < 0.005
+        assert abs(loaded.baseline_m / BASELINE_M - 1) < 0.01
+        assert f'image pairs read: {len(images)}' in captured.out
+    # --step 3 takes every third pair: too few views then, the usual exit 2.
+    code = calibrate.main(['--bag', str(bag), '--step', '3', *board, '--out', str(out)])
+    assert code == 2 and 'too few views' in capsys.readouterr().err
+
+
+def test_bag_input_errors_name_the_problem(parallel_chessboard, tmp_path, capsys):
+    from sensor_msgs.msg import CameraInfo
+
+    from stereo_mocap.ros import conversions
+    from stereo_mocap.ros.bag_image_pairs import BagImagePairs
+
+    small = [(cv2.resize(a, (64, 48)), cv2.resize(b, (64, 48)))
+             for a, b in parallel_chessboard[1][:3]]
+    depth = conversions.array_to_image(np.zeros((48, 64), np.uint16), 'mono16', BAG_START_NS,
+                                       'depth')
+    bag = _write_bag(tmp_path / 'bag', small, extra_topics=[
+        ('/depth/image_raw', depth), ('/stereo/left/camera_info', CameraInfo())])
+    with pytest.raises(CalibrationError, match=r'has no topic /cam/left; its image topics: '
+                                               r'/depth/image_raw \(Image, 1 msgs\), '
+                                               r'/stereo/left/image_raw \(Image, 4 msgs\), '
+                                               r'/stereo/left/image_raw/compressed '
+                                               r'\(CompressedImage, 3 msgs\), .*--left-topic'):
+        BagImagePairs.open(bag, '/cam/left', '/stereo/right/image_raw')
+    with pytest.raises(CalibrationError, match=r'camera_info holds sensor_msgs/msg/CameraInfo, '
+                                               r'not images'):
+        BagImagePairs.open(bag, '/stereo/left/camera_info', '/stereo/right/image_raw')
+    with pytest.raises(CalibrationError, match=r"/depth/image_raw, image stamped "
+                                               r"1700000000.000000000 s: image encoding: "
+                                               r"expected .*got 'mono16'; calibrate reads "
+                                               r"mono8 / bgr8 / rgb8 images, or JPEG / PNG"):
+        BagImagePairs.open(bag, '/depth/image_raw', '/stereo/right/image_raw')
+    code = calibrate.main(['--bag', str(bag), '--tolerance', '0.0001', '--cols', '9',
+                           '--rows', '6', '--square', '0.04'])
+    error = capsys.readouterr().err
+    assert code == 2 and 'Traceback' not in error
+    assert ('no left/right pair within the tolerance of 0.1 ms: 4 images on '
+            '/stereo/left/image_raw, 3 on /stereo/right/image_raw, the closest stamps 0.400 ms '
+            'apart; raise --tolerance') in error
+    pairs = BagImagePairs.open(bag, '/stereo/left/image_raw', '/stereo/right/image_raw')
+    assert pairs.stamps == tuple((BAG_START_NS + i * BAG_PERIOD_NS,
+                                  BAG_START_NS + i * BAG_PERIOD_NS + RIGHT_LATE_NS)
+                                 for i in (1, 2, 3))
+    labels = [label for label, left, right in pairs]
+    assert labels == ['1700000000.100000000 s', '1700000000.200000000 s',
+                      '1700000000.300000000 s']

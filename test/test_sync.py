@@ -14,6 +14,7 @@ from stereo_mocap.core.sync import (
     StampOrder,
     StampPairer,
     ns_to_seconds,
+    pair_recorded_stamps,
     seconds_to_ns,
 )
 from stereo_mocap.core.tracking.observation import MarkerHints
@@ -135,6 +136,26 @@ def test_pairer_refuses_bad_arguments():
 
 
 # ------------------------------------------------------------------------------ the hint gate
+
+
+def test_recorded_stamps_pair_in_recording_order_with_a_stream_behind():
+    # The right stream is recorded three frames behind the left, 2 ms late, and misses frame 4;
+    # left frame 6 is recorded twice.
+    left = [BASE + i * STEP for i in range(8)]
+    order = []
+    for i in range(8 + 3):
+        if i < 8:
+            order += [('left', left[i])] * (2 if i == 6 else 1)
+        if 0 <= i - 3 != 4:
+            order.append(('right', left[i - 3] + 2_000_000))
+    recorded = pair_recorded_stamps(order, tolerance_ns=3_000_000)
+    assert sorted(recorded.pairs) == [(a, a + 2_000_000) for a in left if a != left[4]]
+    assert recorded.counts == {'left': 9, 'right': 7}
+    assert (recorded.unpaired('left'), recorded.unpaired('right')) == (2, 0)
+    assert recorded.closest_gap_ns == 2_000_000
+    nothing = pair_recorded_stamps(order, tolerance_ns=1_000_000)
+    assert nothing.pairs == () and nothing.closest_gap_ns == 2_000_000
+    assert pair_recorded_stamps([('left', BASE)], 0).closest_gap_ns is None
 
 
 def test_gate_releases_each_image_with_the_previous_images_hint():

@@ -121,21 +121,33 @@ def test_calibrate_world_writes_the_triangulators_params_file(tmp_path, capsys):
     world, board = _tilted_rig_pose(30.0, 3.0, 1.8), Board('chessboard', 9, 6, 0.08)
     write_stereo_calibration(rig, tmp_path / 'left.yaml', tmp_path / 'right.yaml')
     import cv2
+
+    from stereo_mocap.ros.bag_io import BagWriter
+    from stereo_mocap.ros.conversions import array_to_image
     for side in ('left', 'right'):
         (tmp_path / side).mkdir()
-    for k, (left, right) in enumerate(render_stereo_views(
-            rig, board, [floor_board_pose(board, world)] * 2)):
-        cv2.imwrite(str(tmp_path / 'left' / f'{k}.png'), left)
-        cv2.imwrite(str(tmp_path / 'right' / f'{k}.png'), right)
-    code = calibrate.main(['--world', '--left', str(tmp_path / 'left'), '--right',
-                           str(tmp_path / 'right'), '--cols', '9', '--rows', '6', '--square',
-                           '0.08', '--calibration', str(tmp_path)])
-    out = capsys.readouterr().out
-    assert code == 0, out
-    assert 'in 2 of 2 pairs' in out and '1.80 m above the floor, 30.0 deg down' in out, out
-    rotation, position = read_world_pose(tmp_path / calibrate.WORLD_FILE)
-    assert _angle_deg(rotation, world[0]) < ANGLE_TOLERANCE_DEG
-    assert np.linalg.norm(position - world[1]) < POSITION_TOLERANCE_M
+    with BagWriter(tmp_path / 'floor_bag') as bag:
+        for side in ('left', 'right'):
+            bag.add_topic(f'/stereo/{side}/image_raw', 'sensor_msgs/msg/Image')
+        for k, pair in enumerate(render_stereo_views(
+                rig, board, [floor_board_pose(board, world)] * 2)):
+            for side, image in zip(('left', 'right'), pair, strict=True):
+                cv2.imwrite(str(tmp_path / side / f'{k}.png'), image)
+                stamp = (k + 1) * 100_000_000
+                bag.write(f'/stereo/{side}/image_raw',
+                          array_to_image(image, 'mono8', stamp, side), stamp)
+    # The same two pairs as image folders and as a bag's image topics.
+    for source in (['--left', str(tmp_path / 'left'), '--right', str(tmp_path / 'right')],
+                   ['--bag', str(tmp_path / 'floor_bag')]):
+        code = calibrate.main(['--world', *source, '--cols', '9', '--rows', '6', '--square',
+                               '0.08', '--calibration', str(tmp_path)])
+        out = capsys.readouterr().out
+        assert code == 0, out
+        assert 'in 2 of 2 pairs' in out and '1.80 m above the floor, 30.0 deg down' in out, out
+        rotation, position = read_world_pose(tmp_path / calibrate.WORLD_FILE)
+        assert _angle_deg(rotation, world[0]) < ANGLE_TOLERANCE_DEG
+        assert np.linalg.norm(position - world[1]) < POSITION_TOLERANCE_M
+        (tmp_path / calibrate.WORLD_FILE).unlink()
     # No calibration there: one message naming the file and how to make it, exit 2.
     code = calibrate.main(['--world', '--left', str(tmp_path / 'left'), '--right',
                            str(tmp_path / 'right'), '--cols', '9', '--rows', '6', '--square',

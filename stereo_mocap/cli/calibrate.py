@@ -1,8 +1,10 @@
 """`make calibrate`: calibrate a stereo rig from views of a chessboard or ChArUco board.
 
-Reads two image folders (or glob patterns) or two videos, detects the board, keeps a diverse
-subset of views, fits both cameras and their pose, and writes ``left.yaml`` / ``right.yaml``
-(camera_info, camera_calibration format, the right P with ``Tx = -fx' * B``), ``report.md``,
+Reads two image folders (or glob patterns), two videos, or a bag's two image topics (paired
+by header stamp, ``ros.bag_image_pairs``), detects the board, keeps a diverse subset of
+views, fits both cameras (plumb_bob, or rational_polynomial with ``--distortion``) and their
+pose, and writes ``left.yaml`` / ``right.yaml`` (camera_info, camera_calibration format, the
+right P with ``Tx = -fx' * B``), ``report.md``,
 ``coverage.png`` and ``per_view_error.png`` into the output folder. Bad input ends with a
 message naming the problem and exit status 2.
 
@@ -32,12 +34,17 @@ from stereo_mocap.core.calibration.stereo_calibration import (
 from stereo_mocap.core.calibration.views import ViewSelectionConfig
 from stereo_mocap.core.calibration.world import world_from_floor_board
 from stereo_mocap.core.errors import CalibrationError, StereoMocapError
+from stereo_mocap.core.geometry.camera import DISTORTION_MODELS, PLUMB_BOB
 from stereo_mocap.core.geometry.camera_info_yaml import read_stereo_calibration
 from stereo_mocap.core.geometry.world_pose_yaml import write_world_pose
 from stereo_mocap.core.skeleton.world import describe_world
 
 #: The world pose file ``--world`` writes into the output folder.
 WORLD_FILE = 'world.yaml'
+#: ``--bag``'s image topics unless told (stereo_source's and the recorder's).
+BAG_TOPICS = ('/stereo/left/image_raw', '/stereo/right/image_raw')
+#: ``--bag``'s pairing tolerance unless told, seconds (the triangulator's sync_tolerance_s).
+BAG_TOLERANCE_S = 0.001
 
 _BAR_WIDTH = 30
 
@@ -72,12 +79,23 @@ def _parse_args(argv):
     parser = argparse.ArgumentParser(
         prog='stereo_mocap calibrate',
         description='Calibrate a stereo rig from image pairs of a chessboard or ChArUco board.')
-    source = parser.add_argument_group('input (two folders/globs, or two videos)')
+    source = parser.add_argument_group('input (two folders/globs, two videos, or a bag)')
     source.add_argument('--left', help='left images: a folder or a glob pattern')
     source.add_argument('--right', help='right images: a folder or a glob pattern')
     source.add_argument('--left-video', help='left video file')
     source.add_argument('--right-video', help='right video file')
-    source.add_argument('--step', type=int, default=1, help='videos: use every Nth frame')
+    source.add_argument('--bag', type=Path,
+                        help='a rosbag2 bag (folder, or .mcap / .db3) with both cameras\' '
+                             'images (sensor_msgs/Image or CompressedImage)')
+    source.add_argument('--left-topic', help=f'--bag: the left image topic (default '
+                                             f'{BAG_TOPICS[0]}; .../compressed for JPEG/PNG)')
+    source.add_argument('--right-topic', help=f'--bag: the right image topic (default '
+                                              f'{BAG_TOPICS[1]})')
+    source.add_argument('--tolerance', type=float,
+                        help=f'--bag: largest left/right header stamp difference of a pair, '
+                             f's (default {BAG_TOLERANCE_S:g})')
+    source.add_argument('--step', type=int, default=1,
+                        help='videos: use every Nth frame; bag: every Nth pair')
     board = parser.add_argument_group('board')
     board.add_argument('--board', choices=BOARD_KINDS, default='chessboard')
     board.add_argument('--cols', type=int, required=True,
@@ -96,8 +114,12 @@ def _parse_args(argv):
                      help='fewest fitted views accepted (default 8)')
     fit.add_argument('--holdout', type=float, default=0.2,
                      help='share of the kept views held out for the epipolar check (0.2)')
+    fit.add_argument('--distortion', choices=tuple(DISTORTION_MODELS), default=PLUMB_BOB,
+                     help='lens model: plumb_bob (k1, k2, [k3], p1, p2; default) or '
+                          'rational_polynomial (k1-k6, p1, p2; for wide lenses)')
     fit.add_argument('--radial', type=int, choices=(2, 3), default=2,
-                     help='plumb_bob radial terms: 2 (k1, k2) or 3 (k1, k2, k3)')
+                     help='plumb_bob radial terms: 2 (k1, k2) or 3 (k1, k2, k3); with '
+                          'rational_polynomial, those of the plumb_bob fit it starts from')
     fit.add_argument('--no-tangential', action='store_true', help='fix p1 = p2 = 0')
     world = parser.add_argument_group('world pose (--world)')
     world.add_argument('--world', action='store_true',
@@ -115,10 +137,15 @@ def _parse_args(argv):
     args = parser.parse_args(argv)
     folders = args.left is not None or args.right is not None
     videos = args.left_video is not None or args.right_video is not None
-    if folders == videos or (folders and None in (args.left, args.right)) or (
+    bag = args.bag is not None
+    if folders + videos + bag != 1 or (folders and None in (args.left, args.right)) or (
             videos and None in (args.left_video, args.right_video)):
-        parser.error('give either --left and --right (folders or globs) or --left-video and '
-                     '--right-video')
+        parser.error('give one input: --left and --right (folders or globs), --left-video and '
+                     '--right-video, or --bag (with --left-topic and --right-topic)')
+    bag_only = [name for name in ('left_topic', 'right_topic', 'tolerance')
+                if getattr(args, name) is not None]
+    if bag_only and not bag:
+        parser.error(f'--{bag_only[0].replace("_", "-")} goes with --bag')
     if args.board == CHARUCO and args.marker <= 0:
         parser.error('--board charuco needs --marker (the marker side, metres)')
     if args.world and args.calibration is None:
@@ -137,7 +164,8 @@ def main(argv=None) -> int:
         board = Board(args.board, args.cols, args.rows, args.square, args.marker,
                       args.dictionary)
         config = StereoCalibrationConfig(
-            min_views=args.min_views, radial_coefficients=args.radial,
+            min_views=args.min_views, distortion_model=args.distortion,
+            radial_coefficients=args.radial,
             fix_tangential=args.no_tangential, left_name=args.left_name,
             right_name=args.right_name,
             selection=ViewSelectionConfig(max_views=args.max_views,
@@ -167,9 +195,19 @@ def main(argv=None) -> int:
 
 
 def _pairs(args):
-    """The input's image pairs: two folders / globs, or two videos."""
+    """The input's image pairs: two folders / globs, two videos, or a bag's two topics."""
     if args.left is not None:
         return FolderPairs.open(args.left, args.right)
+    if args.bag is not None:
+        # Imported here: the bag reader loads rclpy and the message packages, which a
+        # folder or video input does not need (about 2 s on this machine).
+        from stereo_mocap.ros.bag_image_pairs import BagImagePairs
+
+        pairs = BagImagePairs.open(
+            args.bag, args.left_topic or BAG_TOPICS[0], args.right_topic or BAG_TOPICS[1],
+            BAG_TOLERANCE_S if args.tolerance is None else args.tolerance, args.step)
+        print(pairs.describe(), file=sys.stderr)
+        return pairs
     return VideoPairs.open(args.left_video, args.right_video, args.step)
 
 

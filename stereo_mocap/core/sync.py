@@ -14,6 +14,9 @@ waiting is involved, the current time.
   tolerance), from a bounded buffer per side. Frames that can no longer pair, late ones and
   stamps missing between consecutive pairs are counted. On a new sequence the buffers are
   cleared and the pair that follows is marked ``restarted``, so its consumer resets too.
+- ``pair_recorded_stamps``: a recording's two streams of stamps paired by a
+  ``StampPairer`` in recording order, with what it takes to pair them when nothing pairs
+  (the calibration's bag input).
 - ``HintGate``: one tracker's images in, released in order with the hint to use. An image
   waits (at most ``wait_s`` from its arrival) for the hint computed from the image before
   it, so the hint loop closes the same way whatever the timing (the pipeline's rule: hints
@@ -33,6 +36,7 @@ skeleton_solver asks a ``StampOrder``. ``StereoPipeline`` runs the same ones.
 """
 
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -315,6 +319,60 @@ class StampPairer:
         missing = max(0, round(gap / self._interval_ns) - 1)
         self.skipped += missing
         return missing
+
+
+@dataclass(frozen=True)
+class RecordedPairs:
+    """Two recorded streams' stamps paired (``pair_recorded_stamps``).
+
+    Attributes:
+        pairs: (left stamp, right stamp) of each pair, integer nanoseconds, in the order
+            they completed.
+        counts: stamps read per side, {'left': n, 'right': n}.
+        closest_gap_ns: the smallest left-right stamp difference there is, ns (the tolerance
+            it would take to pair anything), None when a side has no stamp.
+    """
+
+    pairs: tuple[tuple[int, int], ...]
+    counts: dict[str, int]
+    closest_gap_ns: int | None
+
+    def unpaired(self, side: str) -> int:
+        """Stamps of ``side`` left out (no partner within the tolerance, late, duplicate)."""
+        return self.counts[side] - len(self.pairs)
+
+
+def pair_recorded_stamps(stamps: Iterable[tuple[str, int]], tolerance_ns: int,
+                         buffer_size: int = 100) -> RecordedPairs:
+    """Pair a recording's left and right stamps as the graph does, with a ``StampPairer``.
+
+    Args:
+        stamps: (side, stamp ns) in recording order, side 'left' or 'right'.
+        tolerance_ns: largest stamp difference of a pair, ns.
+        buffer_size: stamps held per side waiting for a partner: how far (in frames) one
+            stream may be recorded behind the other and still pair. Stamps are small, so
+            it can be far more generous than a live graph's.
+    """
+    pairer = StampPairer(tolerance_ns, buffer_size)
+    pairs = []
+    seen: dict[str, list[int]] = {side: [] for side in SIDES}
+    for side, stamp_ns in stamps:
+        seen[side].append(int(stamp_ns))
+        pair = pairer.add(side, stamp_ns, int(stamp_ns)).pair
+        if pair is not None:
+            pairs.append((pair.left, pair.right))
+    return RecordedPairs(tuple(pairs), {side: len(seen[side]) for side in SIDES},
+                         _closest_gap_ns(seen['left'], seen['right']))
+
+
+def _closest_gap_ns(left: list[int], right: list[int]) -> int | None:
+    if not left or not right:
+        return None
+    others = np.sort(np.asarray(right, dtype=np.int64))
+    ours = np.asarray(left, dtype=np.int64)
+    after = np.clip(np.searchsorted(others, ours), 0, len(others) - 1)
+    before = np.clip(after - 1, 0, len(others) - 1)
+    return int(min(np.abs(others[after] - ours).min(), np.abs(others[before] - ours).min()))
 
 
 # ------------------------------------------------------------------------------ hints

@@ -66,7 +66,6 @@ from stereo_mocap.nodes.parameters import read_only_descriptor as _descriptor
 from stereo_mocap.nodes.run import CallbackCpu, run_node
 from stereo_mocap.ros import conversions
 
-_ENCODINGS = ('mono8', 'bgr8', 'rgb8')
 #: image_transport transports the tracker can subscribe with (the suffix of the topic).
 TRANSPORTS = ('raw', 'compressed')
 
@@ -228,13 +227,11 @@ class LkTracker(Node):
 
     def _pixels(self, msg: Image | CompressedImage):
         """The message's (H, W) uint8 grey image (decoded if compressed), checked."""
-        if not self._compressed:
-            return conversions.image_to_array(msg, _ENCODINGS, to_mono=True,
-                                              expected_size=self._camera_size)
         started = time.perf_counter()
-        image = conversions.compressed_to_array(msg, expected_size=self._camera_size)
-        self._decode_s += time.perf_counter() - started
-        self._decoded += 1
+        image = conversions.grey_image(msg, expected_size=self._camera_size)
+        if self._compressed:
+            self._decode_s += time.perf_counter() - started
+            self._decoded += 1
         return image
 
     def _drop(self, error: StereoMocapError) -> None:

@@ -115,13 +115,13 @@ from stereo_mocap.core.tracking.observation import MarkerHints, ViewObservation
 
 __all__ = [
     'BLOB_JOINT_INDEX', 'COMPRESSED_FORMATS', 'CloudConversionError', 'CloudField',
-    'CloudLayout', 'ImageConversionError', 'JOINTS_2D_HINT_LAYOUT',
+    'CloudLayout', 'GREY_SOURCE_ENCODINGS', 'ImageConversionError', 'JOINTS_2D_HINT_LAYOUT',
     'JOINTS_2D_LAYOUT', 'JOINT_STATE_NAMES', 'JointCloud', 'PersonConversionError',
     'SKELETON_POINTS_LAYOUT', 'SUPPORTED_ENCODINGS',
     'array_to_compressed', 'array_to_image', 'camera_info_from_msg', 'camera_info_to_msg',
     'cloud_to_hints',
     'cloud_to_joints', 'cloud_to_observation', 'compressed_format', 'compressed_to_array',
-    'hints_to_cloud', 'image_to_array',
+    'grey_image', 'hints_to_cloud', 'image_to_array',
     'joints_to_cloud', 'make_header', 'ns_to_stamp', 'observation_to_cloud', 'person_from_msg',
     'person_to_msg', 'pose_to_joint_state', 'pose_to_root_pose', 'seconds_to_stamp',
     'skeleton_markers', 'stamp_to_ns', 'stamp_to_seconds', 'stereo_rig_from_camera_infos',
@@ -334,6 +334,31 @@ def image_to_array(msg: Image, expected_encoding: str | Iterable[str] | None = N
         return np.ascontiguousarray(view)
     view.setflags(write=False)
     return view
+
+
+#: The raw encodings read as grey images: mono8, and colour reduced to its luma.
+GREY_SOURCE_ENCODINGS: tuple[str, ...] = ('mono8', 'bgr8', 'rgb8')
+
+
+def grey_image(msg: Image | CompressedImage,
+               expected_size: tuple[int, int] | None = None) -> np.ndarray:
+    """The (H, W) uint8 grey pixels of a camera image, raw or compressed.
+
+    What the trackers and the calibration take: an ``Image`` in one of
+    :data:`GREY_SOURCE_ENCODINGS` (colour through OpenCV's BT.601 luma), or a JPEG / PNG
+    ``CompressedImage`` decoded to grey.
+
+    Args:
+        msg: the image.
+        expected_size: (width, height) pixels it must have, e.g. its camera_info's.
+
+    Raises:
+        ImageConversionError: another encoding or format, or bad data (see
+            :func:`image_to_array` and :func:`compressed_to_array`).
+    """
+    if isinstance(msg, CompressedImage):
+        return compressed_to_array(msg, expected_size=expected_size)
+    return image_to_array(msg, GREY_SOURCE_ENCODINGS, to_mono=True, expected_size=expected_size)
 
 
 def _canonical_encoding(name: str) -> str:
