@@ -7,20 +7,26 @@ import pytest
 from conftest import REPO_ROOT
 
 from stereo_mocap.cli import calibrate
-from stereo_mocap.core.calibration.board import Board
+from stereo_mocap.core.calibration.board import Board, common_corners
 from stereo_mocap.core.calibration.stereo_calibration import (
     StereoCalibrationConfig,
     calibrate_stereo,
     detect_views,
 )
 from stereo_mocap.core.calibration.synthetic import (
+    BoardRenderConfig,
     distorted_rig,
     random_board_poses,
     render_stereo_views,
 )
 from stereo_mocap.core.errors import CalibrationError
-from stereo_mocap.core.geometry.camera_info_yaml import read_camera_info, read_stereo_calibration
+from stereo_mocap.core.geometry.camera_info_yaml import (
+    read_camera_info,
+    read_stereo_calibration,
+    write_stereo_calibration,
+)
 from stereo_mocap.core.geometry.stereo import StereoRig
+from stereo_mocap.core.geometry.triangulation import triangulate
 
 FOCAL_PX = 600.0
 BASELINE_M = 0.3
@@ -319,3 +325,80 @@ def test_bag_input_errors_name_the_problem(parallel_chessboard, tmp_path, capsys
     labels = [label for label, left, right in pairs]
     assert labels == ['1700000000.100000000 s', '1700000000.200000000 s',
                       '1700000000.300000000 s']
+
+
+# ------------------------------------------------------------------------- rational_polynomial
+
+WIDE_FOCAL_PX = 400.0
+WIDE_BOARD = Board('chessboard', 9, 6, 0.06)
+# A wide barrel lens (radial factor about 0.6 at the image corners) of the rational model:
+# plumb_bob's polynomial in r^2 cannot follow it.
+WIDE_LEFT = [0.8, 0.1, 8e-4, -6e-4, 0.0, 1.6, 0.5, 0.02]
+WIDE_RIGHT = [0.7, 0.08, -5e-4, 7e-4, 0.0, 1.45, 0.42, 0.015]
+
+
+def _triangulation_error_m(rig, calibration, poses):
+    """(K,) distance of every board corner both cameras found, triangulated through ``rig``,
+    from its true place, metres."""
+    errors = []
+    for i in calibration.views.both:
+        ids, left_px, right_px = common_corners(calibration.views.left[i],
+                                                calibration.views.right[i])
+        truth = calibration.board.object_points[ids] @ poses[i].rotation.T + poses[i].translation
+        errors.append(np.linalg.norm(triangulate(rig, left_px, right_px).points - truth, axis=1))
+    return np.concatenate(errors)
+
+
+def test_rational_model_fits_a_wide_lens_plumb_bob_cannot_and_round_trips(tmp_path):
+    from stereo_mocap.ros import conversions
+
+    rig = distorted_rig(StereoRig.converged(640, 480, WIDE_FOCAL_PX, BASELINE_M, 0.0),
+                        WIDE_FOCAL_PX, (3.0, -2.0), WIDE_LEFT, WIDE_RIGHT)
+    poses = random_board_poses(rig, WIDE_BOARD, 12, seed=7, distance_m=(0.6, 1.1))
+    # One sample per pixel: a quarter of the rendering time; the corners alias a little
+    # (0.17 px RMS where 2 x 2 samples give 0.07), the same for both models.
+    images = render_stereo_views(rig, WIDE_BOARD, poses, BoardRenderConfig(supersampling=1))
+    views = detect_views(_pairs(images), WIDE_BOARD)
+    plumb_bob = calibrate_stereo(views, WIDE_BOARD)
+    rational = calibrate_stereo(views, WIDE_BOARD,
+                                StereoCalibrationConfig(distortion_model='rational_polynomial'))
+    assert rational.rig.left.distortion_model == 'rational_polynomial'
+    assert rational.rig.right.distortion.shape == (8,)
+    assert plumb_bob.rig.left.distortion.shape == (5,)
+    # Not worse, camera by camera, alone and jointly; here far better.
+    for name in ('rms_left_mono', 'rms_right_mono', 'rms_left', 'rms_right', 'rms_stereo'):
+        assert getattr(rational, name) <= getattr(plumb_bob, name), name
+    assert rational.rms_stereo < 0.6 * plumb_bob.rms_stereo
+    for truth, found in ((rig.left, rational.rig.left), (rig.right, rational.rig.right)):
+        for i in (0, 1):
+            assert abs(found.camera_matrix[i, i] / truth.camera_matrix[i, i] - 1) < 0.005
+    assert abs(rational.rig.baseline_m / BASELINE_M - 1) < 0.01
+
+    # The camera_info pair carries the model; read back, and relayed as the messages the
+    # triangulator receives, it is the same rig, and it triangulates the corners.
+    left_yaml, right_yaml = tmp_path / 'left.yaml', tmp_path / 'right.yaml'
+    rational.write_camera_infos(left_yaml, right_yaml)
+    assert 'distortion_model: rational_polynomial' in left_yaml.read_text()
+    loaded = read_stereo_calibration(left_yaml, right_yaml)
+    relayed = conversions.stereo_rig_from_camera_infos(*(
+        conversions.camera_info_to_msg(read_camera_info(path), 0, path.stem)
+        for path in (left_yaml, right_yaml)))
+    for rig_read in (loaded, relayed):
+        np.testing.assert_allclose(rig_read.left.distortion, rational.rig.left.distortion,
+                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rig_read.right.distortion, rational.rig.right.distortion,
+                                   rtol=0, atol=1e-12)
+    error_rational = _triangulation_error_m(relayed, rational, poses)
+    error_plumb_bob = _triangulation_error_m(plumb_bob.rig, plumb_bob, poses)
+    assert np.sqrt(np.mean(error_rational ** 2)) < 0.004
+    assert np.sqrt(np.mean(error_rational ** 2)) < 0.2 * np.sqrt(np.mean(error_plumb_bob ** 2))
+
+    # The true rig through its YAML pair: raw pixels undistort to the true rays exactly.
+    write_stereo_calibration(rig, left_yaml, right_yaml)
+    true_read = read_stereo_calibration(left_yaml, right_yaml)
+    corners = WIDE_BOARD.object_points @ poses[0].rotation.T + poses[0].translation
+    for camera, read, points in ((rig.left, true_read.left, corners),
+                                 (rig.right, true_read.right,
+                                  corners @ rig.rotation.T + rig.translation)):
+        np.testing.assert_allclose(read.undistort_pixels(camera.project(points)),
+                                   points[:, :2] / points[:, 2:], rtol=0, atol=1e-9)

@@ -12,6 +12,7 @@ localhost discovery, ROS logs in ``tmp_path``), watch its four topics from a pri
 context, bound every wait and always stop the process.
 """
 
+import dataclasses
 import random
 import subprocess
 import sys
@@ -74,9 +75,14 @@ def write_images(folder: Path, frames: int, base: int = 0) -> Path:
     return folder
 
 
-def write_calibration(folder: Path, width: int = WIDTH, height: int = HEIGHT) -> tuple[Path,
-                                                                                     Path]:
+def write_calibration(folder: Path, width: int = WIDTH, height: int = HEIGHT,
+                      right_distortion=None) -> tuple[Path, Path]:
+    """The YAML pair of a parallel rig; the right camera with ``right_distortion`` if given
+    (5 plumb_bob or 8 rational_polynomial coefficients)."""
     rig = StereoRig.parallel(width, height, 50.0, 0.3)
+    if right_distortion is not None:
+        rig = dataclasses.replace(rig, right=dataclasses.replace(
+            rig.right, distortion=np.asarray(right_distortion, dtype=np.float64)))
     left, right = folder / 'left.yaml', folder / 'right.yaml'
     write_stereo_calibration(rig, left, right)
     return left, right
@@ -352,7 +358,9 @@ def _check_pairs(received: dict, yaml_path: Path, expected: int, encoding: str =
 
 
 def test_node_video_source_publishes_pairs_with_the_yaml_camera_info(tmp_path):
-    left_yaml, right_yaml = write_calibration(tmp_path)
+    # The right camera's YAML is rational_polynomial: its 8 coefficients are published.
+    left_yaml, right_yaml = write_calibration(
+        tmp_path, right_distortion=[0.2, 0.01, 8e-4, -6e-4, 0.002, 0.45, 0.06, 0.003])
     received = _run_source(tmp_path, {
         'source': 'video', 'video_left_path': str(write_video(tmp_path / 'l.avi', 10)),
         'video_right_path': str(write_video(tmp_path / 'r.avi', 10, base=10)),
@@ -368,6 +376,7 @@ def test_node_video_source_publishes_pairs_with_the_yaml_camera_info(tmp_path):
     np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), k_right)
     np.testing.assert_array_equal(np.reshape(info.p, (3, 4)), p_right)
     right = read_camera_info(right_yaml)
+    assert info.distortion_model == right.camera.distortion_model == 'rational_polynomial'
     np.testing.assert_array_equal(info.d, right.camera.distortion)
     np.testing.assert_allclose(np.reshape(info.r, (3, 3)), right.rectification, atol=1e-15)
 
