@@ -263,11 +263,14 @@ def test_cli_calibrates_from_a_bags_raw_or_compressed_topics(parallel_chessboard
     rig, images = parallel_chessboard
     bag = _write_bag(tmp_path / 'bag', images, colour_right=True)
     board = ['--cols', '9', '--rows', '6', '--square', '0.04']
-    for suffix in ('', '/compressed'):
-        out = tmp_path / f'out{suffix.replace("/", "_")}'
+    # Raw and compressed topics; and --distortion reaches the fit and the YAMLs.
+    for suffix, model in (('', 'plumb_bob'), ('/compressed', 'plumb_bob'),
+                          ('', 'rational_polynomial')):
+        out = tmp_path / f'out{suffix.replace("/", "_")}_{model}'
         code = calibrate.main(['--bag', str(bag), '--left-topic',
                                f'/stereo/left/image_raw{suffix}', '--right-topic',
-                               f'/stereo/right/image_raw{suffix}', *board, '--out', str(out)])
+                               f'/stereo/right/image_raw{suffix}', *board, '--distortion',
+                               model, '--out', str(out)])
         captured = capsys.readouterr()
         assert code == 0, captured.err
         lone = 0 if suffix else 1     # the lone left image is raw only
@@ -275,6 +278,7 @@ def test_cli_calibrates_from_a_bags_raw_or_compressed_topics(parallel_chessboard
                 f'/stereo/right/image_raw{suffix}); unpaired images: {lone} left, 0 right'
                 in captured.err)
         loaded = read_stereo_calibration(out / 'left.yaml', out / 'right.yaml')
+        assert loaded.left.distortion_model == loaded.right.distortion_model == model
         for truth, found in ((rig.left, loaded.left), (rig.right, loaded.right)):
             for i in (0, 1):
                 assert abs(found.camera_matrix[i, i] / truth.camera_matrix[i, i] - 1) < 0.005
