@@ -165,27 +165,27 @@ class FrameLabeller:
 
     Args:
         rig: the stereo pair (epipolar pairing of free blobs).
-        cameras: the same cameras in the world frame.
         assignment, pairing, reacquisition: the tunables of each step.
         monitor: the left/right evidence, kept across frames.
         min_depth_m: a joint closer to a camera than this takes no blob in that view, metres.
     """
 
-    def __init__(self, rig: StereoRig, cameras: CameraViews, assignment: AssignmentConfig,
-                 pairing: InitialiseConfig, reacquisition: ReacquireConfig,
-                 monitor: LimbSwapMonitor, min_depth_m: float):
-        self.rig, self.cameras, self.monitor = rig, cameras, monitor
+    def __init__(self, rig: StereoRig, assignment: AssignmentConfig, pairing: InitialiseConfig,
+                 reacquisition: ReacquireConfig, monitor: LimbSwapMonitor, min_depth_m: float):
+        self.rig, self.monitor = rig, monitor
         self._configs = (assignment, pairing, reacquisition)
         self._min_depth_m = min_depth_m
         self.fundamental = rig.fundamental_matrix    # (3, 3) for ideal pixels of both views
 
-    def label(self, stamp_s: float, data: list[ViewCandidates], positions: np.ndarray,
-              fitted_pixels: np.ndarray, visibility: JointVisibility, radii: np.ndarray,
-              bone_lengths: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, list[int]]:
+    def label(self, stamp_s: float, cameras: CameraViews, data: list[ViewCandidates],
+              positions: np.ndarray, fitted_pixels: np.ndarray, visibility: JointVisibility,
+              radii: np.ndarray, bone_lengths: np.ndarray,
+              warnings: list[str]) -> tuple[np.ndarray, list[int]]:
         """Assign and correct one frame's labels.
 
         Args:
             stamp_s: the pair's stamp, seconds.
+            cameras: the rig's cameras in the world frame (the frame ``positions`` is in).
             data: both views' candidates.
             positions: (16, 3) the predicted joints, metres, world frame.
             fitted_pixels: (2, 16, 2) the last fit's joints, ideal pixels (gates grow with
@@ -200,7 +200,7 @@ class FrameLabeller:
             left/right decision moved away from the prediction.
         """
         assignment, pairing, reacquisition = self._configs
-        pixels, depth = self.cameras.project(positions)
+        pixels, depth = cameras.project(positions)
         assigned = np.full((2, NUM_JOINTS), -1, dtype=np.intp)
         costs = np.full((2, NUM_JOINTS), np.inf)
         visibility.start_frame()
@@ -208,14 +208,14 @@ class FrameLabeller:
             motion = np.linalg.norm(pixels[v] - fitted_pixels[v], axis=1)
             gates = gate_radii(motion, stamp_s - visibility.last_seen[v], assignment)
             occluded = visibility.hidden_in_view(
-                v, hidden_by_body(self.cameras.centres[v], positions, radii))
+                v, hidden_by_body(cameras.centres[v], positions, radii))
             result = assign_view(pixels[v], gates, data[v].ideal, data[v].lk_joint,
                                  depth[v] > self._min_depth_m, occluded, assignment)
             assigned[v], costs[v] = result.candidate, result.cost
         check_epipolar(self.fundamental, data, assigned, costs,
                        assignment.epipolar_tolerance_px)
-        changed = reacquire(self.rig, self.cameras, data, assigned, positions, bone_lengths,
+        changed = reacquire(self.rig, cameras, data, assigned, positions, bone_lengths,
                             pairing, reacquisition)
-        changed += decide_left_right(self.monitor, self.cameras, data, assigned, positions,
+        changed += decide_left_right(self.monitor, cameras, data, assigned, positions,
                                      bone_lengths, warnings)
         return assigned, changed

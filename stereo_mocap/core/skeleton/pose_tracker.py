@@ -80,7 +80,7 @@ class PoseTracker:
         self.views = CameraViews.from_stereo(rig, self.world_from_left)
         self.person = PersonModel(Skeleton.from_height(config.body_height_m), config.person)
         self.motion = MotionModel(config.motion)
-        self._labeller = FrameLabeller(rig, self.views, config.assignment, config.initialise,
+        self._labeller = FrameLabeller(rig, config.assignment, config.initialise,
                                        config.reacquire, LimbSwapMonitor(config.hypotheses),
                                        config.fit.min_depth_m)
         self._offsets = MarkerOffsets(config.offsets)
@@ -123,7 +123,6 @@ class PoseTracker:
         shift = position - turn @ old_position
         self.world_from_left = (rotation, position)
         self.views = CameraViews.from_stereo(self._rig, self.world_from_left)
-        self._labeller.cameras = self.views
         if self.pose is not None:
             self.pose = BodyPose(turn @ self.pose.root_position + shift,
                                  turn @ self.pose.root_rotation, self.pose.dofs)
@@ -159,8 +158,8 @@ class PoseTracker:
         positions, _ = self.kinematics.forward(predicted.root_position,
                                                predicted.root_rotation, predicted.dofs)
         assigned, changed = self._labeller.label(
-            stamp_s, data, positions, self.fitted_pixels, self._visibility, self._radii,
-            self.kinematics.skeleton.bone_lengths, warnings)
+            stamp_s, self.views, data, positions, self.fitted_pixels, self._visibility,
+            self._radii, self.kinematics.skeleton.bone_lengths, warnings)
         sigma = self.motion.prior_sigma(dt)
         if changed:
             # A re-acquired limb may be far from its prediction: the angles that move it
