@@ -249,6 +249,7 @@
     #   seed_below_px: 1.0
     #   predicted_timeout_s: 1.0
     #   unexplained_timeout_s: 0.0
+    #   max_predicted_sigma_m: 0.03
     #   lost_min_joints: 5
     #   lost_after_frames: 8
     #   restart_gap_s: 0.3

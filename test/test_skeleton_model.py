@@ -31,6 +31,9 @@ from stereo_mocap.core.skeleton.offsets import MarkerOffsets, OffsetConfig
 from stereo_mocap.core.skeleton.person import PersonModel, trimmed_mean
 from stereo_mocap.core.skeleton.reacquire import BlobPoints, ReacquireConfig, reacquire_limbs
 from stereo_mocap.core.skeleton.search import SearchConfig, search_pose
+from stereo_mocap.core.skeleton.uncertainty import joint_sigmas_m
+from stereo_mocap.core.skeleton.visibility import JointVisibility
+from stereo_mocap.core.states import TrackState
 
 J = JOINT_INDEX
 SKELETON = Skeleton.from_height(1.75)
@@ -422,3 +425,49 @@ def test_search_finds_a_body_turned_while_unseen():
     fitted, _ = kinematics.forward(found[0].fit.pose.root_position,
                                    found[0].fit.pose.root_rotation, found[0].fit.pose.dofs)
     assert np.max(np.linalg.norm(fitted - positions, axis=1)) < 0.01
+
+
+def test_joint_sigmas_grow_as_the_views_fix_a_joint_less():
+    # A standing pose 3 m from the rig, the prior as wide as the tracker's.
+    kinematics = BodyKinematics(SKELETON)
+    views = _views()
+    pose = _pose(scale=0.2, seed=3)
+    sigma = MotionModel().prior_sigma(1.0 / 30.0)
+    every = np.ones((2, NUM_JOINTS), dtype=bool)
+    knee, ankle = J['r_knee'], J['r_ankle']
+
+    def sigmas(used):
+        return joint_sigmas_m(kinematics, views, pose, used, 1.0, sigma)
+
+    everywhere = sigmas(every)
+    assert np.all(everywhere < 0.06)
+    # The knee in the left view only: its hip and ankle are triangulated, so its ray meets
+    # the circle the thigh and shank allow.
+    knee_one_view = every.copy()
+    knee_one_view[1, knee] = False
+    assert sigmas(knee_one_view)[knee] < 2.0 * everywhere[knee]
+    # The ankle in no view: held by the prior alone.
+    unseen = every.copy()
+    unseen[:, ankle] = False
+    assert sigmas(unseen)[ankle] > 3.0 * everywhere[ankle]
+    # Knee and ankle in one view each sit on their rays at the bone lengths from the hip:
+    # fixed, though less well than with both views.
+    leg_one_view = knee_one_view.copy()
+    leg_one_view[1, ankle] = False
+    assert everywhere[ankle] < sigmas(leg_one_view)[ankle] < sigmas(unseen)[ankle]
+
+
+def test_an_estimate_the_frame_does_not_fix_is_lost_and_a_fixed_one_predicted():
+    visibility = JointVisibility(predicted_timeout_s=1.0, unexplained_timeout_s=0.0,
+                                 max_sigma_m=0.03)
+    seen = np.ones((2, NUM_JOINTS), dtype=bool)
+    seen[1, [J['r_knee'], J['l_knee']]] = False          # both knees in one view only
+    sigma = np.full(NUM_JOINTS, 0.01)
+    sigma[J['l_knee']] = 0.2
+    states = visibility.states(0.0, seen, np.ones(NUM_JOINTS, dtype=bool), sigma)
+    assert states[J['r_knee']] == TrackState.PREDICTED
+    assert states[J['l_knee']] == TrackState.LOST
+    # A joint measured in both views is TRACKED whatever the fit's model says of it.
+    sigma[J['pelvis']] = 0.5
+    states = visibility.states(0.1, seen, np.ones(NUM_JOINTS, dtype=bool), sigma)
+    assert states[J['pelvis']] == TrackState.TRACKED

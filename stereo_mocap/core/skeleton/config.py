@@ -34,6 +34,8 @@ class SkeletonTrackerConfig:
         predicted_timeout_s: a joint the body hides in both views is LOST after this long.
         unexplained_timeout_s: a joint unseen in both views that the body does not hide
             (the model lost its marker) is LOST after this long (0: at once).
+        max_predicted_sigma_m: a joint not measured in both views is LOST while the fit fixes
+            its position worse than this (its standard deviation, ``uncertainty``), metres.
         lost_min_joints: tracking is lost when fewer joints than this have a marker ...
         lost_after_frames: ... for this many consecutive frames (then re-initialise).
         restart_gap_s: a pair this long after the previous one starts afresh (labelling,
@@ -62,6 +64,9 @@ class SkeletonTrackerConfig:
     unexplained_timeout_s: float = tunable(
         0.0, 'a joint unseen in both views that the body does not hide (the model lost its '
         'marker) is LOST after this long (0: at once)')
+    max_predicted_sigma_m: float = tunable(
+        0.03, 'a joint not measured in both views is LOST while the fit fixes its position '
+        'worse than this (its standard deviation)', 'm')
     lost_min_joints: int = tunable(
         5, 'tracking is lost when fewer joints than this have a marker ...')
     lost_after_frames: int = tunable(
@@ -73,8 +78,10 @@ class SkeletonTrackerConfig:
         4.0, "the prior's sigmas are this much wider on the first frame")
 
     def __post_init__(self):
-        if not self.max_residual_px > 0 or not self.predicted_timeout_s > 0:
-            raise StereoMocapError('max_residual_px and predicted_timeout_s must be positive')
+        if not (self.max_residual_px > 0 and self.predicted_timeout_s > 0
+                and self.max_predicted_sigma_m > 0):
+            raise StereoMocapError('max_residual_px, predicted_timeout_s and '
+                                   'max_predicted_sigma_m must be positive')
         if not self.unexplained_timeout_s >= 0:
             raise StereoMocapError('unexplained_timeout_s must be >= 0')
         if not 1 <= self.lost_min_joints <= NUM_JOINTS or self.lost_after_frames < 1:

@@ -15,7 +15,8 @@ frame.
    Marquardt, analytic Jacobian, joint limits, the prediction as prior), from the prediction
    and, when that leaves a marker off, from the limbs posed on the triangulated joints
    (``seed``); outliers are dropped and the pose refitted.
-4. **States** from when each joint was last seen and what hides it (``visibility``).
+4. **States** from when each joint was last seen, what hides it (``visibility``) and how well
+   the frame fixes it (``uncertainty``).
 5. **Publish** the triangulated markers where measured and the model, moved by the markers'
    last offsets, elsewhere (``publish``, ``offsets``); hints for the trackers' next images
    (``hints``); the person model's calibration in the first frames (``person``).
@@ -55,6 +56,7 @@ from stereo_mocap.core.skeleton.person import PersonModel
 from stereo_mocap.core.skeleton.publish import frame_result, published_positions
 from stereo_mocap.core.skeleton.search import explained_markers
 from stereo_mocap.core.skeleton.seed import TriangulatedSeed
+from stereo_mocap.core.skeleton.uncertainty import joint_sigmas_m
 from stereo_mocap.core.skeleton.visibility import JointVisibility
 
 
@@ -85,7 +87,8 @@ class PoseTracker:
                                        config.fit.min_depth_m)
         self._offsets = MarkerOffsets(config.offsets)
         self._visibility = JointVisibility(config.predicted_timeout_s,
-                                           config.unexplained_timeout_s)
+                                           config.unexplained_timeout_s,
+                                           config.max_predicted_sigma_m)
         self._seed = TriangulatedSeed()
         self.reset()
 
@@ -188,7 +191,9 @@ class PoseTracker:
                               for v in range(2))
         seen = assigned >= 0
         any_view = np.any(seen, axis=0)
-        states = self._visibility.states(stamp_s, seen, self.person.measured)
+        sigma_m = joint_sigmas_m(self.kinematics, self.views, fit.pose, seen,
+                                 config.fit.pixel_sigma_px, sigma)
+        states = self._visibility.states(stamp_s, seen, self.person.measured, sigma_m)
 
         # Velocity from the fitted poses; parameters no marker moved decay.
         if not first:

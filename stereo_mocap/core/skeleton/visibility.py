@@ -7,6 +7,12 @@ to ``predicted_timeout_s``. A joint unseen in both views that the body does not 
 model lost its marker) is LOST after ``unexplained_timeout_s``, by default at once: measured
 on the CMU sessions such predictions were 9-25 cm off (mean) even in their first two frames,
 so LOST is the honest state for them.
+
+A PREDICTED joint is also LOST while the frame fixes it worse than ``max_sigma_m``
+(``uncertainty``: the fit's standard deviation of its position). A joint seen in one view
+whose depth the chain does not fix (a knee and an ankle both in one view swing about the hip
+in depth) was 40-180 mm off on the CMU sessions; one whose neighbours are triangulated, or one
+hidden for a frame with its limb held, is fixed to a few centimetres and kept.
 """
 
 import numpy as np
@@ -22,10 +28,14 @@ class JointVisibility:
         predicted_timeout_s: a joint the body hides in both views is LOST after this long.
         unexplained_timeout_s: one unseen in both views that the body does not hide, after
             this long (0: at once).
+        max_sigma_m: a joint not TRACKED whose position's standard deviation exceeds this is
+            LOST, metres.
     """
 
-    def __init__(self, predicted_timeout_s: float, unexplained_timeout_s: float):
+    def __init__(self, predicted_timeout_s: float, unexplained_timeout_s: float,
+                 max_sigma_m: float):
         self._timeouts = (predicted_timeout_s, unexplained_timeout_s)
+        self._max_sigma_m = max_sigma_m
         self.reset()
 
     def reset(self) -> None:
@@ -52,8 +62,8 @@ class JointVisibility:
         self._behind_body &= behind
         return behind & (self.last_seen[view] < self._last_fitted)
 
-    def states(self, stamp_s: float, seen: np.ndarray, segment_measured: np.ndarray
-               ) -> np.ndarray:
+    def states(self, stamp_s: float, seen: np.ndarray, segment_measured: np.ndarray,
+               sigma_m: np.ndarray) -> np.ndarray:
         """Record this frame's sightings and return the joints' states.
 
         Args:
@@ -61,6 +71,8 @@ class JointVisibility:
             seen: (2, 16) bool, joints with a marker assigned in each view.
             segment_measured: (16,) bool, joints whose segment the person model has
                 measured (one never measured sits at the prior's length: no estimate).
+            sigma_m: (16,) each joint's position standard deviation after the fit, metres
+                (``uncertainty.joint_sigmas_m``).
 
         Returns:
             (16,) uint8 ``TrackState``.
@@ -73,6 +85,6 @@ class JointVisibility:
         timeout = np.where(self._behind_body, predicted_timeout, unexplained_timeout)
         states = np.full(NUM_JOINTS, TrackState.LOST, dtype=np.uint8)
         states[any_view | (stamp_s - self._last_any <= timeout)] = TrackState.PREDICTED
-        states[~segment_measured] = TrackState.LOST
+        states[~segment_measured | ~(sigma_m <= self._max_sigma_m)] = TrackState.LOST
         states[np.all(seen, axis=0)] = TrackState.TRACKED
         return states
