@@ -224,6 +224,7 @@
     #     threshold: 8.0
     #     fold_sigma_m: 0.012
     #     fold_gate_m: 0.02
+    #     fold_threshold: 2.5
     #   offsets:                  # markers' offsets from the model, for unmeasured joints
     #     smoothing: 0.3
     #   search:                   # the pose searched afresh (after a gap, or when markers

@@ -256,6 +256,20 @@ def test_a_folded_arm_is_unfolded_over_frames_and_a_straight_one_kept():
     assert exchanged_joints('right arm') == [elbow, wrist]
 
 
+def test_an_arm_bent_so_a_fold_fits_as_well_is_not_folded_by_noise():
+    # With the wrist as far from the shoulder as the upper arm is long, the folded labels fit
+    # the bones exactly as well as the right ones (CMU 01_01 holds such a bend for 10
+    # frames): only noise tells them apart, and noise must not fold a correct arm. Correctly
+    # labelled markers' bone lengths spread 8 mm (p99) on the realistic scenes, about 2 mm of
+    # noise per coordinate; 3 mm is half as much again.
+    points, lengths = _arm_reaching(SKELETON.bone_lengths[J['r_elbow']])
+    for noise_m in (0.002, 0.003):
+        monitor = LimbSwapMonitor()
+        for _ in range(2000):
+            noisy = points + RNG.normal(0.0, noise_m, points.shape)
+            assert 'right arm' not in monitor.update(noisy, noisy, lengths)
+
+
 def test_a_limb_wrong_in_another_way_is_not_taken_for_a_fold():
     # The elbow on a marker 10 cm off its bone, the wrist 5 cm too far for a fold: the
     # folded labels beat the own (5 against 10 cm) but do not fit the upper arm either, so

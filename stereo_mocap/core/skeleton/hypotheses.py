@@ -28,7 +28,14 @@ five realistic scenes), while a fold puts the end's marker 1-10 cm off the upper
 length from the root. So for each limb whose root, middle and end are all measured in both
 views the folded hypothesis is scored the same way, in units of ``fold_sigma_m``, and only
 while it is itself consistent (its root bone within ``fold_gate_m``): a limb whose labels are
-wrong in some other way is no evidence for a fold.
+wrong in some other way is no evidence for a fold. A fold decides on less evidence than a
+left/right exchange (``fold_threshold``, 2.5 units against 8): it begins where the elbow and
+wrist overlap in the image (both views' LK trackers slide from one marker onto the other), so
+its evidence comes in the few frames before the arm bends to where both labellings fit
+(wrist as far from the shoulder as the upper arm is long), and each frame of it costs two
+joints 19 cm. On CMU 01_01 and the run, waiting for 8 units left folds of 4-11 frames; from
+1.5 to 3 units the five realistic scenes give the same or better figures, and at 1 a false
+fold on 131_01 loses the body.
 """
 
 from dataclasses import dataclass
@@ -94,6 +101,8 @@ class HypothesesConfig:
             all triangulated: measured in both views, not predicted).
         fold_gate_m: a folded hypothesis whose root bone is off by more than this is not
             evidence for the fold, metres.
+        fold_threshold: accumulated evidence (in ``fold_sigma_m``) at which the folded
+            labels win.
     """
 
     sigma_m: float = tunable(0.02, 'expected error of a measured root bone', 'm')
@@ -106,12 +115,15 @@ class HypothesesConfig:
     fold_gate_m: float = tunable(
         0.02, 'a folded hypothesis whose root bone is off by more than this is not evidence '
         'for the fold', 'm')
+    fold_threshold: float = tunable(
+        2.5, 'accumulated evidence (in fold_sigma_m) at which the folded labels win')
 
     def __post_init__(self):
         if not (self.sigma_m > 0 and self.fold_sigma_m > 0 and self.fold_gate_m > 0
-                and 0 <= self.decay <= 1 and self.threshold > 0):
-            raise StereoMocapError('skeleton.hypotheses: sigma_m, fold_sigma_m, fold_gate_m '
-                                   'and threshold must be positive, decay in [0, 1]')
+                and 0 <= self.decay <= 1 and self.threshold > 0 and self.fold_threshold > 0):
+            raise StereoMocapError('skeleton.hypotheses: sigma_m, fold_sigma_m, fold_gate_m, '
+                                   'threshold and fold_threshold must be positive, decay in '
+                                   '[0, 1]')
 
 
 class LimbSwapMonitor:
@@ -150,7 +162,7 @@ class LimbSwapMonitor:
                 own_error = abs(np.linalg.norm(measured[middle] - roots[own]) - length)
                 other_error = abs(np.linalg.norm(measured[middle] - roots[other]) - length)
                 frame += (own_error - other_error) / config.sigma_m
-            self._accumulate(name, frame, out)
+            self._accumulate(name, frame, config.threshold, out)
         for name, (root, middle, end) in FOLDS.items():
             if not np.all(np.isfinite(measured[[root, middle, end]])):
                 continue
@@ -159,15 +171,14 @@ class LimbSwapMonitor:
             folded_error = abs(np.linalg.norm(measured[end] - measured[root]) - length)
             frame = (own_error - folded_error) / config.fold_sigma_m
             self._accumulate(name, frame if folded_error <= config.fold_gate_m
-                             else min(frame, 0.0), out)
+                             else min(frame, 0.0), config.fold_threshold, out)
         return out
 
-    def _accumulate(self, name: str, frame: float, out: list[str]) -> None:
+    def _accumulate(self, name: str, frame: float, threshold: float, out: list[str]) -> None:
         """Add a frame's evidence for exchanging ``name``; append it to ``out`` if it wins."""
-        config = self.config
-        evidence = config.decay * self.evidence[name] + frame
+        evidence = self.config.decay * self.evidence[name] + frame
         evidence = max(evidence, 0.0)   # evidence for the labels as they are is not kept
-        if evidence >= config.threshold:
+        if evidence >= threshold:
             out.append(name)
             evidence = 0.0
         self.evidence[name] = evidence
