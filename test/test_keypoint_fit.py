@@ -18,11 +18,13 @@ from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.camera import PinholeCamera
 from stereo_mocap.core.geometry.views import CalibratedView
 from stereo_mocap.core.skeleton.keypoint_fit import (
-    UNMEASURED,
     KeypointFitConfig,
     KeypointSequenceFitter,
-    calibrate_skeleton,
     fit_keypoints,
+)
+from stereo_mocap.core.skeleton.keypoint_skeleton import (
+    UNMEASURED,
+    calibrate_skeleton,
     torso_placement,
     triangulate_keypoints,
 )
@@ -123,7 +125,9 @@ def test_calibration_recovers_the_skeleton(synthetic):
     skeleton, views, truth, _, _ = synthetic
     points = truth.copy()
     points[:, list(UNMEASURED)] = np.nan
-    calibrated = calibrate_skeleton(points, KeypointFitConfig())
+    config = KeypointFitConfig()
+    calibrated = calibrate_skeleton(points, config.trim, config.pelvis_above_hips,
+                                    config.chest_along_trunk)
     np.testing.assert_allclose(calibrated.offsets, skeleton.offsets, atol=2e-3)
     pelvis, frame, chest, _ = torso_placement(points, -skeleton.offsets[J['r_hip'], 2],
                                               skeleton.offsets[J['chest'], 2])

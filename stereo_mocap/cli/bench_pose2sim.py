@@ -40,11 +40,8 @@ from stereo_mocap.core.geometry.views import CalibratedView, stereo_rig
 from stereo_mocap.core.io.openpose import read_openpose_folder
 from stereo_mocap.core.io.pose2sim_calibration import read_pose2sim_calibration
 from stereo_mocap.core.io.trc import POSE2SIM_TRC_FRAME_OFFSET, pose2sim_trc_joints, read_trc
-from stereo_mocap.core.skeleton.keypoint_fit import (
-    KeypointFit,
-    KeypointSequenceFitter,
-    triangulate_keypoints,
-)
+from stereo_mocap.core.skeleton.keypoint_fit import KeypointFit, KeypointSequenceFitter
+from stereo_mocap.core.skeleton.keypoint_skeleton import triangulate_keypoints
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DATA_DIR = REPO_ROOT.parent / 'shared' / 'data' / 'real' / 'pose2sim_demo'
