@@ -450,8 +450,15 @@ def test_joint_sigmas_grow_as_the_views_fix_a_joint_less():
     every = np.ones((2, NUM_JOINTS), dtype=bool)
     knee, ankle = J['r_knee'], J['r_ankle']
 
+    positions, _ = kinematics.forward(pose.root_position, pose.root_rotation, pose.dofs)
+    pixels, _ = views.project(positions)
+
     def sigmas(used):
-        return joint_sigmas_m(kinematics, views, pose, used, 1.0, sigma)
+        # The fit of exact markers stays at the pose; its Jacobians give the deviations.
+        fit = fit_pose(kinematics, views, np.where(used[..., None], pixels, np.nan),
+                       used.astype(float), pose, pose, sigma, default_joint_limits(),
+                       FitConfig())
+        return joint_sigmas_m(fit, used, 1.0, sigma)
 
     everywhere = sigmas(every)
     assert np.all(everywhere < 0.06)

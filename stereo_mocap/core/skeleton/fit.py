@@ -112,6 +112,8 @@ class FitResult:
             projection, ideal pixels (NaN where the joint had no marker in that view).
         pixels: (V, 16, 2) the fitted joints' projections, ideal pixels.
         cost: the final robust cost (data + prior), in units of pixel_sigma^2.
+        joint_jacobian: (16, 3, 27) d positions / d parameters at the solution.
+        pixel_jacobian: (V, 16, 2, 27) d pixels / d parameters at the solution.
     """
 
     pose: BodyPose
@@ -120,6 +122,8 @@ class FitResult:
     residuals_px: np.ndarray
     pixels: np.ndarray
     cost: float
+    joint_jacobian: np.ndarray
+    pixel_jacobian: np.ndarray
 
 
 def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarray,
@@ -159,7 +163,7 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
         prior_residual = pose.difference(prior)
         cost = (float(np.sum(w * c2 * np.log1p(squared / c2)))
                 + float(prior_residual ** 2 @ prior_info))
-        return cost, (positions, frames, pixels, pix_jac, residual, squared, w,
+        return cost, (positions, frames, jac, pixels, pix_jac, residual, squared, w,
                       prior_residual)
 
     pose = start
@@ -167,7 +171,7 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
     damping = config.damping
     accepted = 0
     for _ in range(4 * config.iterations):
-        _, _, pixels, pix_jac, residual, squared, w, prior_residual = state
+        _, _, _, pixels, pix_jac, residual, squared, w, prior_residual = state
         # Cauchy IRLS weights at the current point.
         w_robust = np.repeat((w / (1.0 + squared / c2)).reshape(-1), 2)
         flat_jac = pix_jac.reshape(-1, NUM_PARAMS)
@@ -205,9 +209,9 @@ def fit_pose(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarra
             damping *= 10.0
             if damping > 1e3:
                 break
-    positions, frames, pixels, _, _, squared, w, _ = state
+    positions, frames, jac, pixels, pix_jac, _, squared, w, _ = state
     residual_px = np.where(usable & (w > 0), np.sqrt(squared), np.nan)
-    return FitResult(pose, positions, frames, residual_px, pixels, cost)
+    return FitResult(pose, positions, frames, residual_px, pixels, cost, jac, pix_jac)
 
 
 def fit_labelled(kinematics: BodyKinematics, views: CameraViews, measured: np.ndarray,

@@ -191,8 +191,7 @@ class PoseTracker:
                               for v in range(2))
         seen = assigned >= 0
         any_view = np.any(seen, axis=0)
-        sigma_m = joint_sigmas_m(self.kinematics, self.views, fit.pose, seen,
-                                 config.fit.pixel_sigma_px, sigma)
+        sigma_m = joint_sigmas_m(fit, seen, config.fit.pixel_sigma_px, sigma)
         states = self._visibility.states(stamp_s, seen, self.person.measured, sigma_m)
 
         # Velocity from the fitted poses; parameters no marker moved decay.

@@ -14,30 +14,24 @@ them. A joint seen in no view is held by the prior alone.
 
 import numpy as np
 
-from stereo_mocap.core.skeleton.cameras import CameraViews
-from stereo_mocap.core.skeleton.fit import BodyPose
-from stereo_mocap.core.skeleton.kinematics import NUM_PARAMS, BodyKinematics
+from stereo_mocap.core.skeleton.fit import FitResult
+from stereo_mocap.core.skeleton.kinematics import NUM_PARAMS
 
 
-def joint_sigmas_m(kinematics: BodyKinematics, views: CameraViews, pose: BodyPose,
-                   used: np.ndarray, pixel_sigma_px: float, prior_sigma: np.ndarray
-                   ) -> np.ndarray:
+def joint_sigmas_m(fit: FitResult, used: np.ndarray, pixel_sigma_px: float,
+                   prior_sigma: np.ndarray) -> np.ndarray:
     """(16,) each joint's largest position standard deviation after the fit, metres.
 
     Args:
-        kinematics: the person's forward kinematics.
-        views: the cameras.
-        pose: the fitted pose.
-        used: (V, 16) bool, the markers the fit used.
+        fit: the fit (its Jacobians at the solution).
+        used: (V, 16) bool, the markers the fit used (markers behind a camera never are).
         pixel_sigma_px: standard deviation of a marker centroid, pixels.
         prior_sigma: (27,) the prior's standard deviation of each parameter.
     """
-    positions, _, jac = kinematics.forward(pose.root_position, pose.root_rotation, pose.dofs,
-                                           jacobian=True)
-    _, depth, pix_jac = views.project_with_jacobian(positions, jac)
-    rows = pix_jac[used & (depth > 0)].reshape(-1, NUM_PARAMS)        # (2K, 27)
+    rows = fit.pixel_jacobian[used & np.isfinite(fit.residuals_px)].reshape(-1, NUM_PARAMS)
     information = rows.T @ rows / pixel_sigma_px ** 2
     information[np.diag_indices(NUM_PARAMS)] += 1.0 / np.square(prior_sigma)
     covariance = np.linalg.inv(information)
+    jac = fit.joint_jacobian
     joint_cov = np.einsum('jap,pq,jbq->jab', jac, covariance, jac)   # (16, 3, 3)
     return np.sqrt(np.linalg.eigvalsh(joint_cov)[:, -1])
