@@ -191,7 +191,11 @@ class PoseTracker:
                               for v in range(2))
         seen = assigned >= 0
         any_view = np.any(seen, axis=0)
-        sigma_m = joint_sigmas_m(fit, seen, config.fit.pixel_sigma_px, sigma)
+        # With a camera silent (no blob at all in its view) every joint's depth rests on the
+        # body's size in one image, 3-12 cm off: they stay PREDICTED, the degraded output
+        # the triangulator names the camera for, rather than all LOST.
+        sigma_m = (joint_sigmas_m(fit, seen, config.fit.pixel_sigma_px, sigma)
+                   if all(len(view.ideal) for view in data) else np.zeros(NUM_JOINTS))
         states = self._visibility.states(stamp_s, seen, self.person.measured, sigma_m)
 
         # Velocity from the fitted poses; parameters no marker moved decay.
