@@ -199,6 +199,7 @@ def test_diagnostics_count_bad_images_and_name_the_silent_cameras(graph):
     reports = len(history)
     # (Both were silent before too, while the bad images were checked.)
     episodes = int({kv.key: kv.value for kv in statuses['/triangulator'].values}['both_silent'])
+    alone_from = stamp_ns
     send(('left',), 24)                           # 1.2 s: the right camera silent
 
     def triangulator(level: int, text: str) -> bool:
@@ -215,6 +216,19 @@ def test_diagnostics_count_bad_images_and_name_the_silent_cameras(graph):
         for status in history[reports:]) and values(statuses['/triangulator'])[
             'silent.right'] == '1', 20.0, 'the triangulator to name the silent right camera')
     assert int(values(statuses['/triangulator'])['one_view']) > 0
+    # Then the right tracker's backlog: frames the left view already went on alone past.
+    # Stale: dropped and counted, never released back in time.
+    graph.spin_until(lambda: int(values(statuses['/triangulator'])['one_view']) >= 20, 20.0,
+                     'the left frames out alone')
+    for k in range(2, 6):
+        image_pubs['right'].publish(conversions.array_to_image(
+            blank, 'mono8', alone_from + k * 50 * MS, 'right_optical'))
+        end = time.monotonic() + 0.05
+        graph.spin_until(lambda end=end: time.monotonic() > end, 5.0, 'a frame period')
+    graph.spin_until(lambda: values(statuses['/triangulator'])['stale'] == '4', 20.0,
+                     "the right tracker's backlog dropped as stale")
+    assert any('stale since the last report' in status.message
+               and status.level >= bytes([WARN]) for status in history), history[-1].message
     # Now both: nothing reaches the triangulator, nothing leaves the solver.
     graph.spin_until(lambda: triangulator(ERROR, 'both cameras silent'), 20.0,
                      'the triangulator to report both cameras silent')
@@ -230,5 +244,7 @@ def test_diagnostics_count_bad_images_and_name_the_silent_cameras(graph):
     summary = [line for line in graph.log('tracker_left').splitlines()
                if 'lk_tracker.counters' in line]
     assert len(summary) == 1 and 'bad_image.encoding 1, bad_image.size 2' in summary[0], summary
+    log = graph.log('triangulator').splitlines()
     assert any('triangulator.counters' in line and f'both_silent {episodes + 1}' in line
-               for line in graph.log('triangulator').splitlines())
+               and 'stale 4' in line for line in log)
+    assert any('[WARN]' in line and 'stale, dropped (1 so far' in line for line in log), log

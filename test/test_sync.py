@@ -98,9 +98,10 @@ def test_pairer_drops_late_and_duplicate_items_without_restarting():
     for k in range(3):
         pairer.add('left', BASE + k * STEP, k)
         pairer.add('right', BASE + k * STEP, k)
-    for side, stamp in (('left', BASE + 2 * STEP), ('right', BASE + STEP)):   # again, late
-        outcome = pairer.add(side, stamp, 'stale')
-        assert outcome.late and outcome.pair is None and not outcome.restarted
+    for side, stamp, cause in (('left', BASE + 2 * STEP, 'duplicate'),
+                               ('right', BASE + STEP, 'late')):
+        outcome = pairer.add(side, stamp, 'again')
+        assert outcome.dropped == cause and outcome.pair is None and not outcome.restarted
     assert (pairer.late, pairer.restarts, pairer.buffered('left')) == (2, 0, 0)
     pairer.add('left', BASE + 3 * STEP, 3)
     pair = pairer.add('right', BASE + 3 * STEP, 3).pair
@@ -126,6 +127,116 @@ def test_pairer_releases_one_view_pairs_while_a_camera_is_silent():
     pairer.add('right', BASE + 10 * STEP, 'R10')
     pair = pairer.add('left', BASE + 10 * STEP, 'L10').pair
     assert (pair.left, pair.right, pair.missing) == ('L10', 'R10', None)
+
+
+def _released(outcome) -> list:
+    """The pairs one ``add`` released, in the order the triangulator processes them."""
+    return list(outcome.alone) + ([outcome.pair] if outcome.pair is not None else [])
+
+
+def test_a_lagging_cameras_backlog_is_dropped_not_released_back_in_time():
+    # Under load one tracker falls more than camera_timeout_s behind: the pairer goes on
+    # with the other view alone, then the lagging tracker's backlog arrives. Its items
+    # used to be released alone in turn, stamped before the last one-view pair (the soak
+    # saw 0.2-1.1 s back): the reconstruction and the solver reset.
+    pairer = StampPairer(tolerance_ns=1_000_000, buffer_size=10, camera_timeout_s=0.25)
+    released = []
+    for k in range(3):
+        pairer.add('left', BASE + k * STEP, f'L{k}')
+        released += _released(pairer.add('right', BASE + k * STEP, f'R{k}'))
+    for k in range(3, 9):                        # the right tracker falls behind
+        released += _released(pairer.add('left', BASE + k * STEP, f'L{k}'))
+    outcomes = [pairer.add('right', BASE + k * STEP, f'R{k}') for k in range(3, 9)]
+    assert [o.dropped for o in outcomes] == ['stale'] * 6
+    assert not any(_released(o) for o in outcomes)
+    assert [p.stamp_ns for p in released] == [BASE + k * STEP for k in range(9)]
+    assert pairer.counters()['stale'] == 6 and pairer.late == 6
+    # Caught up: its next frame pairs again (its backlog ended the left's run alone).
+    pairer.add('right', BASE + 9 * STEP, 'R9')
+    pair = pairer.add('left', BASE + 9 * STEP, 'L9').pair
+    assert (pair.left, pair.right, pair.missing, pair.skipped) == ('L9', 'R9', None, 0)
+
+
+def test_an_old_frame_left_in_a_buffer_never_goes_out_after_a_newer_pair():
+    # A left frame waits for a right one that was lost; then the left camera stops and the
+    # right goes on alone. When the left comes back alone (the right stopped in turn), its
+    # old frame is older than the right's one-view pairs: given up, not released.
+    pairer = StampPairer(tolerance_ns=1_000_000, buffer_size=10, camera_timeout_s=0.25)
+    pairer.add('left', BASE, 'L0')
+    pairer.add('right', BASE, 'R0')
+    pairer.add('left', BASE + STEP, 'L1')                      # R1 lost
+    released, unpaired = [], []
+    for side, frames in (('right', range(2, 7)), ('left', range(7, 11))):
+        for k in frames:
+            outcome = pairer.add(side, BASE + k * STEP, f'{side[0].upper()}{k}')
+            released += _released(outcome)
+            unpaired += outcome.unpaired
+    stamps = [(p.stamp_ns - BASE) // STEP for p in released]
+    assert stamps == [2, 3, 4, 5, 6, 7, 8, 9, 10]
+    assert (1, 'left frames older than the last pair') in unpaired
+    assert [p.missing for p in released] == ['left'] * 5 + ['right'] * 4
+
+
+def _arrivals(rng: np.random.Generator, frames: int) -> list[tuple[float, str, int, int]]:
+    """Two streams' items as they might reach the triangulator: (arrival, side, stamp, id).
+
+    Each camera sends frame k at about k * STEP, its tracker some frames behind the other
+    one's, with silences (frames lost: a camera stopped), backlogs (frames sent late in a
+    burst: a tracker that fell behind), duplicates, neighbours swapped, right stamps a
+    little off the left's (within the tolerance), and sometimes a new sequence (a bag
+    loop: the stamps start again 5 s back).
+    """
+    out = []
+    loop_at = int(rng.integers(frames // 2, frames)) if rng.random() < 0.3 else frames
+    for side in ('left', 'right'):
+        lag = rng.uniform(0, 3) * STEP
+        for k in range(frames):
+            stamp = BASE + k * STEP if k < loop_at else BASE - 50 * STEP + (k - loop_at) * STEP
+            if side == 'right':
+                stamp += int(rng.integers(0, 500_000))
+            out.append([k * STEP + lag, side, stamp])
+        mine = out[-frames:]
+        for _ in range(int(rng.integers(0, 4))):              # silences and backlogs
+            start, length = int(rng.integers(0, frames)), int(rng.integers(2, 15))
+            lost = rng.random() < 0.5
+            for event in mine[start:start + length]:
+                event[0] = float('inf') if lost else mine[min(start + length, frames - 1)][0]
+        for i in range(frames - 1):
+            if rng.random() < 0.05:                            # neighbours swapped
+                mine[i][0], mine[i + 1][0] = mine[i + 1][0] + 1, mine[i][0]
+        for event in list(mine):
+            if rng.random() < 0.05:                            # sent twice
+                out.append([event[0] + rng.uniform(0, 3) * STEP, side, event[2]])
+    out = [e for e in out if np.isfinite(e[0])]
+    order = sorted(range(len(out)), key=lambda i: (out[i][0], rng.random()))
+    return [(out[i][0], out[i][1], out[i][2], n) for n, i in enumerate(order)]
+
+
+@pytest.mark.parametrize('seed', range(40))
+def test_pairer_releases_strictly_in_stamp_order_and_accounts_for_every_item(seed):
+    rng = np.random.default_rng(seed)
+    pairer = StampPairer(tolerance_ns=1_000_000, buffer_size=int(rng.integers(1, 12)),
+                         camera_timeout_s=float(rng.choice([0.0, 0.25, 0.5])))
+    arrivals = _arrivals(rng, frames=120)
+    released, out_ids, dropped = [], [], {}
+    for _, side, stamp, item in arrivals:
+        outcome = pairer.add(side, stamp, item)
+        if outcome.dropped:
+            dropped[outcome.dropped] = dropped.get(outcome.dropped, 0) + 1
+        for pair in _released(outcome):
+            released.append(pair)
+            out_ids += [i for i in (pair.left, pair.right) if i is not None]
+    for before, after in zip(released, released[1:], strict=False):
+        assert after.stamp_ns > before.stamp_ns or after.restarted, (before, after)
+    assert len(out_ids) == len(set(out_ids))                     # nothing out twice
+    counts = pairer.counters()
+    assert dropped == {cause: counts[cause] for cause in ('late', 'duplicate', 'stale')
+                       if counts[cause]}
+    # Every item went out, was dropped (counted), or still waits in a buffer.
+    waiting = pairer.buffered('left') + pairer.buffered('right')
+    assert len(arrivals) == (len(out_ids) + counts['late'] + counts['duplicate']
+                             + counts['stale'] + counts['unpaired'] + waiting)
+    assert counts['pairs'] * 2 + counts['one_view'] == len(out_ids)
 
 
 def test_pairer_refuses_bad_arguments():

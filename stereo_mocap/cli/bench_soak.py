@@ -94,6 +94,7 @@ COUNTERS = tuple(
     ('triangulator', 'joints_2d left unpaired', r'(\d+) joints_2d frames left unpaired'),
     ('triangulator', 'frames skipped between pairs', r'(\d+) frames skipped between pairs'),
     ('triangulator', 'late or duplicate joints_2d', r'late or duplicate, dropped \((\d+) so'),
+    ('triangulator', 'stale joints_2d', r'stale, dropped \((\d+) so far'),
     ('triangulator', 'resets', r'start again \((\d+) so far'),
     ('triangulator', 'camera silent', r'(camera silent)'),
     ('solver', 'late or duplicate points', r'late or duplicate, dropped \((\d+) so far'),
@@ -355,17 +356,20 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
     tracked = total('tracker_left', 'images tracked') + total('tracker_right', 'images tracked')
     not_paired = tracked - 2 * pairs - one_view
     given_up = counter('triangulator', 'joints_2d left unpaired')
+    late_joints = counter('triangulator', 'late or duplicate joints_2d')
+    stale = counter('triangulator', 'stale joints_2d')
+    unreached = not_paired - given_up - late_joints - stale
     rows.append(f'| triangulator: frames reconstructed | {points} ({pairs} pairs, {one_view} '
                 f'one view) | {published - points} | '
                 f'{counter("triangulator", "frames skipped between pairs")} frames skipped '
                 f'between pairs; of the {tracked} joints_2d tracked, {not_paired} made no pair: '
                 f'{given_up} given up by the pairer (their partner lost at the other tracker), '
-                f'{counter("triangulator", "late or duplicate joints_2d")} late or duplicate, '
-                f'the other {not_paired - given_up} never reached it (its joints_2d queue '
-                f'overflowed while it was behind), were still buffered at the stop (up to 60 '
-                f'a side), or were given up after the last logged count; one-view frames '
-                f'while a camera was silent ({counter("triangulator", "camera silent")} '
-                f'times) |')
+                f'{late_joints} late or duplicate, {stale} stale (a lagging tracker\'s, '
+                f'behind the other view\'s one-view frames), the other {unreached} never '
+                f'reached it (its joints_2d queue overflowed while it was behind), were still '
+                f'buffered at the stop (up to 60 a side), or were given up after the last '
+                f'logged count; one-view frames while a camera was silent '
+                f'({counter("triangulator", "camera silent")} times) |')
     rows.append(f'| solver: frames solved | {solved} | {points - solved} | {late} late or '
                 f'duplicate points dropped |')
     if ('recorder', 'joint states recorded') in totals:

@@ -11,9 +11,13 @@ waiting is involved, the current time.
   sequence, and whatever consumes the stream resets. A late frame used to reset the
   tracker, the reconstruction and the solver's held angles.
 - ``StampPairer``: left and right observations in, pairs out by equal stamp (within a
-  tolerance), from a bounded buffer per side. Frames that can no longer pair, late ones and
-  stamps missing between consecutive pairs are counted. On a new sequence the buffers are
-  cleared and the pair that follows is marked ``restarted``, so its consumer resets too.
+  tolerance), from a bounded buffer per side; while one camera is silent, the other's
+  items go out alone (one-view pairs). Whatever it releases is stamped strictly after
+  whatever it released before: an item at or before that is dropped and counted (late,
+  duplicate, or stale: a lagging camera's backlog after the other went on alone), never
+  released. Frames that can no longer pair and stamps missing between consecutive pairs
+  are counted. On a new sequence the buffers are cleared (counted) and the pair that
+  follows is marked ``restarted``, so its consumer resets too.
 - ``pair_recorded_stamps``: a recording's two streams of stamps paired by a
   ``StampPairer`` in recording order, with what it takes to pair them when nothing pairs
   (the calibration's bag input).
@@ -152,11 +156,12 @@ class PairingResult:
     Attributes:
         pair: the pair completed by the item, or None.
         unpaired: (count, why) for the frames given up on by this call (evicted from a full
-            buffer, or older than the new pair).
+            buffer, older than the pair last released, or left over from the old sequence).
         restarted: the item's stamp went back by more than ``reset_jump_s``: the buffers were
             cleared first.
-        late: the item was at or before its side's last stamp (late or a duplicate): it
-            was dropped.
+        dropped: why the item itself was dropped, or None: 'late' or 'duplicate' (at or
+            before its side's last stamp, ``StampOrder``), 'stale' (at or before the stamp
+            of the pair last released: the other camera went on alone past it).
         alone: one-view pairs released by the call, oldest first (the other camera silent
             past ``camera_timeout_s``).
     """
@@ -164,12 +169,22 @@ class PairingResult:
     pair: StampPair | None = None
     unpaired: tuple[tuple[int, str], ...] = ()
     restarted: bool = False
-    late: bool = False
+    dropped: str | None = None
     alone: tuple[StampPair, ...] = ()
+
+    @property
+    def late(self) -> bool:
+        """The item was dropped on arrival (late, duplicate or stale)."""
+        return self.dropped is not None
 
 
 class StampPairer:
-    """Pairs left and right items by equal stamp.
+    """Pairs left and right items by equal stamp; releases them strictly in stamp order.
+
+    Every pair it releases, two-view or one-view, is stamped after the one before (until a
+    new sequence): an item stamped at or before the last pair released is dropped and
+    counted, on arrival (late, duplicate, stale) or from the buffers (unpaired), so the
+    buffers only ever hold items that can still go out.
 
     Args:
         tolerance_ns: largest stamp difference of a pair, nanoseconds (>= 0).
@@ -197,6 +212,7 @@ class StampPairer:
         self.alone = 0       # one-view pairs released (the other camera silent)
         self.pairs = 0       # pairs made
         self.unpaired = 0    # items given up on
+        self.stale = 0       # items at or before the last pair released (dropped on arrival)
         self.skipped = 0     # stamps missing between consecutive pairs
         self.restarts = 0    # sequences started again (stamps went back)
         self.silences = dict.fromkeys(SIDES, 0)   # times each camera fell silent
@@ -207,19 +223,20 @@ class StampPairer:
 
     @property
     def late(self) -> int:
-        """Late and duplicate items dropped so far (both sides)."""
-        return sum(order.dropped for order in self._orders.values())
+        """Late, duplicate and stale items dropped so far (both sides)."""
+        return sum(order.dropped for order in self._orders.values()) + self.stale
 
     def counters(self) -> dict[str, int]:
         """Every count so far, by name.
 
-        pairs, one_view (one-view pairs), unpaired, skipped, late, duplicate, reset and, per
-        camera, silent.<side> (times it fell silent).
+        pairs, one_view (one-view pairs), unpaired, skipped, late, duplicate, stale, reset
+        and, per camera, silent.<side> (times it fell silent).
         """
         return {'pairs': self.pairs, 'one_view': self.alone, 'unpaired': self.unpaired,
                 'skipped': self.skipped,
                 'late': sum(order.late for order in self._orders.values()),
                 'duplicate': sum(order.duplicates for order in self._orders.values()),
+                'stale': self.stale,
                 'reset': self.restarts,
                 **{f'silent.{side}': count for side, count in self.silences.items()}}
 
@@ -236,7 +253,7 @@ class StampPairer:
 
     @property
     def last_pair_ns(self) -> int | None:
-        """The stamp of the last pair, None before the first (or after a reset)."""
+        """The stamp of the last pair released (two- or one-view); None before the first."""
         return self._last_pair_ns
 
     def buffered(self, side: str) -> int:
@@ -253,60 +270,62 @@ class StampPairer:
             raise StereoMocapError(f"side must be 'left' or 'right', got {side!r}")
         stamp_ns = int(stamp_ns)
         restarted = False
+        unpaired: list[tuple[int, str]] = []
         order = self._orders[side].check(stamp_ns)
         if order == StampOrder.LATE:
-            return PairingResult(late=True)
+            duplicate = stamp_ns == self._orders[side].last_ns
+            return PairingResult(dropped='duplicate' if duplicate else 'late')
         if order == StampOrder.RESTART:
             # A new sequence (a bag or scene starting again): start again; the other side's
             # first item of it is then its next, not another restart.
+            for name in SIDES:
+                self._give_up(name, list(self._buffers[name]),
+                              'frames left over from the old sequence', unpaired)
             self.reset()
             self._orders[side].check(stamp_ns)
             self.restarts += 1
             self._restart_pending = restarted = True
         other = 'right' if side == 'left' else 'left'
+        # This side sends, even a frame too old to use: the other side's run of items alone
+        # ends here. (A lagging camera's backlog must stop the one-view release, or its
+        # current frames would lose the race to the other's, stale one after another.)
+        self._run_start[other] = None
+        if self._last_pair_ns is not None and stamp_ns <= self._last_pair_ns:
+            # The other camera went on alone past this stamp: the item can never go out
+            # without the output stepping back in time. (Nor does it start a run alone.)
+            self.stale += 1
+            return PairingResult(None, tuple(unpaired), restarted, dropped='stale')
         if self._run_start[side] is None:
             self._run_start[side] = stamp_ns
-        self._run_start[other] = None
         match = self._partner(self._buffers[other], stamp_ns)
-        unpaired: list[tuple[int, str]] = []
         if match is None:
             buffer = self._buffers[side]
             buffer[stamp_ns] = item
-            evicted = 0
-            while len(buffer) > self.buffer_size:
-                del buffer[min(buffer)]
-                evicted += 1
-            if evicted:
-                unpaired.append((evicted, f'{side} buffer full'))
-                self.unpaired += evicted
-            return PairingResult(None, tuple(unpaired), restarted,
-                                 alone=self._release_alone(side, stamp_ns))
+            if len(buffer) > self.buffer_size:
+                evicted = sorted(buffer)[:len(buffer) - self.buffer_size]
+                self._give_up(side, evicted, 'buffer full', unpaired)
+            alone = self._release_alone(side, stamp_ns, unpaired)
+            return PairingResult(None, tuple(unpaired), restarted, alone=alone)
         partner = self._buffers[other].pop(match)
         pair_ns = stamp_ns if side == 'left' else match
-        # Everything older than this pair can no longer be paired (each stream is in order).
-        oldest = min(stamp_ns, match)
-        for name in SIDES:
-            stale = [s for s in self._buffers[name] if s < oldest]
-            for s in stale:
-                del self._buffers[name][s]
-            if stale:
-                unpaired.append((len(stale), f'{name} frames older than the last pair'))
-                self.unpaired += len(stale)
         left, right = (item, partner) if side == 'left' else (partner, item)
-        skipped = self._skipped(pair_ns)
-        pair = StampPair(pair_ns, left, right, self._restart_pending, skipped)
+        pair = StampPair(pair_ns, left, right, self._restart_pending, self._skipped(pair_ns))
+        # Everything up to this pair can no longer go out (each stream is in order).
+        self._drop_released(unpaired)
         self.silent = None
         self._restart_pending = False
         self.pairs += 1
         return PairingResult(pair, tuple(unpaired), restarted)
 
-    def _release_alone(self, side: str, stamp_ns: int) -> tuple[StampPair, ...]:
+    def _release_alone(self, side: str, stamp_ns: int,
+                       unpaired: list[tuple[int, str]]) -> tuple[StampPair, ...]:
         """``side``'s buffered items as one-view pairs, if the other side is silent.
 
         Silent: ``side``'s items span more than ``camera_timeout_s`` of stamps with nothing
         from the other side in between. Judged on the items' order and stamps, not a clock,
         so a replay decides alike; a tracker that is behind (a restarted one working
-        through its backlog) still sends, and is waited for.
+        through its backlog) still sends, and is waited for. The other side's buffered
+        items at or before the last one released are given up on (into ``unpaired``).
         """
         other = 'right' if side == 'left' else 'left'
         if not self.camera_timeout_ns or stamp_ns - self._run_start[side] <= \
@@ -314,17 +333,35 @@ class StampPairer:
             return ()
         buffer = self._buffers[side]
         out = []
+        # The buffers hold only items after the last pair released (_drop_released), so
+        # these go out in stamp order after it.
         for stamp in sorted(buffer):
             item = buffer.pop(stamp)
             left, right = (item, None) if side == 'left' else (None, item)
             out.append(StampPair(stamp, left, right, self._restart_pending,
                                  self._skipped(stamp), missing=other))
             self._restart_pending = False
+        self._drop_released(unpaired)
         self.alone += len(out)
         if out and self.silent != other:
             self.silent = other
             self.silences[other] += 1
         return tuple(out)
+
+    def _drop_released(self, unpaired: list[tuple[int, str]]) -> None:
+        """Give up on the buffered items at or before the pair last released."""
+        for name in SIDES:
+            old = [s for s in self._buffers[name] if s <= self._last_pair_ns]
+            self._give_up(name, old, 'frames older than the last pair', unpaired)
+
+    def _give_up(self, side: str, stamps: list[int], why: str,
+                 unpaired: list[tuple[int, str]]) -> None:
+        """Remove ``side``'s items of ``stamps`` from its buffer, counted as unpaired."""
+        for stamp in stamps:
+            del self._buffers[side][stamp]
+        if stamps:
+            unpaired.append((len(stamps), f'{side} {why}'))
+            self.unpaired += len(stamps)
 
     def _partner(self, buffer: dict[int, Any], stamp_ns: int) -> int | None:
         best = None

@@ -49,7 +49,9 @@ dataclasses):
   this (measured on the other camera's stamps), its pairs are released alone: the
   reconstruction goes on with one view (joints PREDICTED or LOST), the silent camera is
   named in a warning, and both views are used again from its first frame back
-  (``sync.StampPairer``). When both stop for this long (0: 1 s) on the node's steady clock
+  (``sync.StampPairer``). A frame of that camera stamped at or before the last pair out (a
+  lagging tracker's backlog) is stale: dropped and counted, never released back in time.
+  When both stop for this long (0: 1 s) on the node's steady clock
   (``sync.SilenceWatch``), ``/diagnostics`` is ERROR naming both; no points, so no joint
   states, go out.
 - ``reset_jump_s`` (default 1): a frame stamped more than this before its camera's last
@@ -88,7 +90,7 @@ from std_msgs.msg import String
 
 from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.health import ERROR, WARN, Health, HealthWatch
+from stereo_mocap.core.health import ERROR, WARN, CauseCounts, Health, HealthWatch
 from stereo_mocap.core.pipeline import (
     MODELS,
     check_model,
@@ -212,7 +214,8 @@ class Triangulator(Node):
         # Both cameras silent leaves no stamps to judge by: the steady clock tells.
         self._silence = SilenceWatch(settings.camera_timeout_s or 1.0)
         self._bad_pairs = 0
-        self._drops_seen = {'late': 0, 'duplicate': 0}
+        # Why frames were left unpaired, so each reason's first line is logged.
+        self._unpaired_causes = CauseCounts()
         self._world_frame = settings.world_frame
         self._world_from_left = _world_from_left(settings)
         check_world(self._world_from_left, self._model)
@@ -250,7 +253,7 @@ class Triangulator(Node):
         self._wait_timer = self.create_timer(1.0, self._report_waiting)
         self._report_waiting()
         self._health = HealthWatch(
-            warn_on=('unpaired', 'skipped', 'late', 'duplicate', 'one_view',
+            warn_on=('unpaired', 'skipped', 'late', 'duplicate', 'stale', 'one_view',
                      'dropped_no_calibration'), error_on=('bad_pairs',))
         self._diagnostics = NodeDiagnostics(self, self._report)
 
@@ -380,16 +383,25 @@ class Triangulator(Node):
 
     def _pair(self, side: str, msg: PointCloud2) -> None:
         stamp_ns = conversions.stamp_to_ns(msg.header.stamp)
+        last_out_ns = self._pairer.last_pair_ns
         outcome = self._pairer.add(side, stamp_ns, msg)
-        if outcome.late:
+        if outcome.dropped == 'stale':
+            other = 'right' if side == 'left' else 'left'
+            log_event(self.get_logger(), 'warn',
+                      f'{self._joint_subs[side].topic_name}: joints_2d stamped '
+                      f'{stamp_ns * 1e-9:.6f} s, not after the last pair out '
+                      f'({last_out_ns * 1e-9:.6f} s, the {other} view went on alone): stale, '
+                      f'dropped ({self._pairer.stale} so far; that tracker is behind, both '
+                      f'views again from its first frame after the last pair)',
+                      self._pairer.stale == 1, self._throttle_s)
+        elif outcome.dropped:
             counts = self._pairer.counters()
-            cause = next(c for c in self._drops_seen if counts[c] > self._drops_seen[c])
-            self._drops_seen = {c: counts[c] for c in self._drops_seen}
+            so_far = counts['late'] + counts['duplicate']
             log_event(self.get_logger(), 'warn',
                       f'{self._joint_subs[side].topic_name}: joints_2d stamped '
                       f'{stamp_ns * 1e-9:.6f} s, not after the last of that side: late or '
-                      f'duplicate, dropped ({self._pairer.late} so far; this one {cause})',
-                      counts[cause] == 1, self._throttle_s)
+                      f'duplicate, dropped ({so_far} so far; this one {outcome.dropped})',
+                      counts[outcome.dropped] == 1, self._throttle_s)
         if outcome.restarted:
             # Every reset is logged (a throttled line once hid a second one).
             self.get_logger().warn(
@@ -400,8 +412,7 @@ class Triangulator(Node):
             log_event(self.get_logger(), 'warn',
                       f'{self.unpaired} joints_2d frames left unpaired so far ({count} now: '
                       f'{why}; tolerance {self._pairer.tolerance_ns * 1e-9:g} s, {self.pairs} '
-                      f'pairs)', self.unpaired == sum(c for c, _ in outcome.unpaired),
-                      self._throttle_s)
+                      f'pairs)', self._unpaired_causes.add(why, count), self._throttle_s)
         for pair in outcome.alone + ((outcome.pair,) if outcome.pair is not None else ()):
             self._reconstruct(pair)
 
