@@ -1,6 +1,8 @@
 """Bag I/O: rclpy messages through rosbag2 MCAP and sqlite3 bags, checked independently."""
 
 
+import subprocess
+
 import numpy as np
 import pytest
 import yaml
@@ -17,6 +19,8 @@ from std_msgs.msg import Header, String
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.ros.bag_io import (
     BAG_VERSION,
+    RESERVE_NAME,
+    BagFullError,
     BagReader,
     BagWriter,
     cdr_header_stamp_ns,
@@ -488,3 +492,61 @@ def test_cdr_with_header_stamp_rewrites_only_the_stamp():
         cdr_with_header_stamp(data, 2**31 * 10**9)
     with pytest.raises(StereoMocapError, match='not plain CDR'):
         cdr_with_header_stamp(b'\x00\x03' + data[2:], T0)
+
+
+# ------------------------------------------------------------------------------------ disk full
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 16 MiB tmpfs of this test's own (root only: mounting is the one way to fill a disk)."""
+    mount = tmp_path / 'disk'
+    mount.mkdir()
+    done = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=16m', 'tmpfs', str(mount)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f'cannot mount a small tmpfs here (needs root): {done.stderr.strip()}')
+    try:
+        yield mount
+    finally:
+        subprocess.run(['umount', '-l', str(mount)], check=True)   # -l: even if still open
+
+
+def _fill(path) -> None:
+    """Write a file until the filesystem refuses (another program filling the disk)."""
+    with open(path, 'wb', buffering=0) as filler:
+        block = bytes(2**16)
+        try:
+            while filler.write(block):
+                pass
+        except OSError:
+            pass
+
+
+@pytest.mark.parametrize('who', ['the bag', 'another program'])
+def test_a_bag_on_a_disk_that_fills_up_is_closed_and_readable(small_disk, storage, who):
+    # The bag itself filling the disk (its images), or another program filling it while
+    # the joint states wait in memory for their chunk: either way the writer stops with
+    # BagFullError, and close() finishes the bag in its reserve with every message written.
+    path = small_disk / 'bag'
+    written = []
+    with BagWriter(path, storage=storage) as bag:
+        assert (path / RESERVE_NAME).is_file()
+        bag.add_topic(IMAGE, Image)
+        bag.add_topic(JOINTS, JointState)
+        with pytest.raises(BagFullError, match=f'bag {path}: disk full'):
+            for i in range(10_000):
+                stamp = T0 + i * FRAME_NS
+                if who == 'the bag':
+                    topic, msg = IMAGE, _image(i % 4, stamp)
+                else:
+                    topic, msg = JOINTS, _joints(i, stamp)
+                    if i == 50:
+                        _fill(small_disk / 'filler')
+                bag.write(topic, msg, stamp)
+                written.append((topic, stamp))
+        with pytest.raises(BagFullError):          # and nothing more after that
+            bag.write(JOINTS, _joints(0, T0), T0)
+    assert len(written) >= 10 and not (path / RESERVE_NAME).exists()
+    with Reader(path) as reader:
+        assert [(c.topic, t) for c, t, _ in reader.messages()] == written

@@ -1,5 +1,6 @@
 """recorder node: topics recorded over real DDS into MCAP and sqlite3 bags, and its errors."""
 
+import errno
 import os
 import random
 import re
@@ -25,10 +26,13 @@ from rclpy.qos import (
     QoSReliabilityPolicy,
     qos_profile_sensor_data,
 )
+from rclpy.serialization import deserialize_message
+from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header
 
 from stereo_mocap.core.errors import StereoMocapError
+from stereo_mocap.core.health import ERROR
 from stereo_mocap.nodes.recorder import (
     QUEUE_DEPTH,
     Recorder,
@@ -36,6 +40,7 @@ from stereo_mocap.nodes.recorder import (
     recordable_qos,
     subscription_qos,
 )
+from stereo_mocap.ros import bag_io
 from stereo_mocap.ros.bag_io import BagReader
 from stereo_mocap.ros.bag_replay import StereoBagReplay
 
@@ -363,6 +368,65 @@ def test_close_names_the_messages_published_before_the_subscription(tmp_path, co
         executor.shutdown()
         node.destroy_node()
         publisher_node.destroy_node()
+
+
+@pytest.mark.parametrize('how', ['ENOSPC', 'low space'])
+def test_disk_full_stops_recording_and_leaves_a_readable_bag(tmp_path, context, capfd,
+                                                             monkeypatch, how):
+    # ENOSPC: the storage's write fails as on a full disk. Low space: the filesystem has
+    # less left than closing the bag needs, so the writer refuses before rosbags can leave
+    # a half-written chunk (what a real full disk did: no metadata.yaml, unreadable).
+    publisher_node = rclpy.create_node('full_publisher', context=context)
+    pub = publisher_node.create_publisher(JointState, '/full', 10)
+    output = tmp_path / 'full'
+    node = Recorder(context=context, parameter_overrides=_params(
+        topics=['/full'], output=str(output)))
+    writes = []
+    if how == 'ENOSPC':
+        storage_write = node._bag._writer.write
+
+        def write(*args):
+            if len(writes) == 4:
+                raise OSError(errno.ENOSPC, 'No space left on device')
+            writes.append(args)
+            storage_write(*args)
+        monkeypatch.setattr(node._bag._writer, 'write', write)
+    else:
+        free = bag_io.free_bytes
+
+        def nearly_full(path):
+            writes.append(path)
+            return free(path) if len(writes) <= 4 else 1_000_000
+        monkeypatch.setattr(bag_io, 'free_bytes', nearly_full)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(publisher_node)
+    try:
+        _wait_for(lambda: pub.get_subscription_count() == 1, 15.0,
+                  'the recorder to subscribe /full', lambda: executor.spin_once(0.05))
+        time.sleep(0.3)                 # the recorder's reader matches our writer too
+        for i in range(8):
+            pub.publish(_joints(i))
+            executor.spin_once(0.05)
+        _wait_for(lambda: node._closed, 15.0, 'the recorder to close the bag',
+                  lambda: executor.spin_once(0.05))
+        health = node._report()
+        assert health.level == ERROR and 'disk full' in health.message
+        assert health.counters['disk_full'] == 1 and health.counters['dropped'] >= 1
+        assert health.counters['messages./full'] == 4 and node.exit_status == 1
+        # The rest of the graph is not disturbed: the recorder is still there.
+        assert not node.finished.done() and pub.get_subscription_count() == 0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        publisher_node.destroy_node()
+    errors = [line for line in capfd.readouterr().err.splitlines() if '[ERROR]' in line]
+    assert len(errors) == 1, errors
+    assert f'bag {output}' in errors[0] and 'disk full' in errors[0], errors
+    # Everything written before is there, readable by rosbags.
+    with Reader(output) as reader:
+        got = [deserialize_message(data, JointState) for _, _, data in reader.messages()]
+    assert [_plain(msg) for msg in got] == [_plain(_joints(i)) for i in range(4)]
 
 
 @pytest.mark.parametrize(('values', 'message'), [

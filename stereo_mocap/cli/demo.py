@@ -14,8 +14,9 @@ from there and stamps each pair when it publishes it, so the scene holds real ti
 latency is the graph's. At the end each recorded topic's count in the bag is checked against
 what was sent, and a short topic is named with its cause (the recorder's publication
 sequence numbers: published before it was matched, lost in between; or sent after its last
-message received); a short topic, or a Python traceback in any node's log, fails the run
-(exit 1). ``run()`` returns all of it as a ``DemoRun`` (``make bench-demo-loop``).
+message received; or the recorder stopped at a full disk); a short topic, a Python traceback
+in any node's log, or a node exiting non-zero (printed with its first ERROR line) fails the
+run (exit 1). ``run()`` returns all of it as a ``DemoRun`` (``make bench-demo-loop``).
 
 ``--record-images`` also records the raw image topics (about 18 MB/s at 30 fps);
 ``--record-images=jpeg`` (or ``png``) makes the source publish compressed copies on
@@ -456,9 +457,16 @@ def run(args) -> DemoRun:
     tracebacks = [label for label in graph.processes if _TRACEBACK in graph.log(label)]
     if tracebacks:
         print(f'Tracebacks in the logs of: {", ".join(tracebacks)}')
+    failed = {label: code for label, code in codes.items() if code != 0}
+    for label, code in failed.items():
+        # Its first error is the cause (a full disk: the recorder's one line naming it).
+        errors = re.findall(r'\[ERROR\] \[[\d.]+\] \[[^]]+\]: (.*)', graph.log(label))
+        print(f'Failed: {label} ' + ('did not stop' if code is None else f'exited {code}')
+              + (f': {errors[0]}' if errors else ''))
     print(f'Bag: {run_dir / "bag"} (opens in ros2 bag, Foxglove, PlotJuggler); logs: '
           f'{run_dir / "logs"}')
-    passed = delivered >= 90.0 and not interrupted and not shortfalls and not tracebacks
+    passed = (delivered >= 90.0 and not interrupted and not shortfalls and not tracebacks
+              and not failed)
     return DemoRun(0 if passed else 1, run_dir, expected_frames, watcher.joint_states,
                    latency, watcher.rate(), recorded, shortfalls, tracebacks,
                    logged_losses(graph), codes, interrupted)
@@ -523,6 +531,7 @@ def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str, recor
     covered = {topic: int(last) for topic, last in
                re.findall(r'(/[\w/]+): \d+ \(sequence \d+-(\d+)\)', recorder_log)}
     missed = dict(re.findall(r'shortfall: (/[\w/]+): (.*)', recorder_log))
+    disk_full = 'recording stopped after' in recorder_log and 'disk full' in recorder_log
     try:
         with BagReader(bag) as reader:
             counts = reader.message_counts()
@@ -538,7 +547,9 @@ def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str, recor
         causes = [missed[topic]] if topic in missed else []
         if expected is not None and got < expected:
             last = covered.get(topic)
-            if got == 0:
+            if disk_full:
+                causes.append('the recorder stopped at a full disk (its ERROR line)')
+            elif got == 0:
                 causes.append('none received (so no sequence number says whether the '
                               'recorder was matched late or lost them all)')
             elif last is not None and last < expected:

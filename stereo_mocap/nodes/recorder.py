@@ -14,7 +14,7 @@ Topics
 Subscribes to every topic in the ``topics`` parameter (names are resolved against the node's
 namespace and remappings; the bag stores the resolved, fully qualified names), with the message
 type the ROS graph reports for it. Publishes only ``/diagnostics`` (about 1 Hz: messages written
-per topic, dropped; ``nodes.diagnostics``).
+per topic, dropped, disk_full; ``nodes.diagnostics``).
 
 Type discovery: a topic is subscribed once ``get_topic_names_and_types()`` reports its type
 and ``get_publishers_info_by_topic()`` at least one publisher (polled every 0.1 s; the topics
@@ -66,6 +66,14 @@ compares the bag with the source's pair count and names those too; see ``ros.del
 A bag that got no message at all is removed (the recorder created its folder; left behind it
 would only block a rerun with the same ``output``).
 
+Disk full: when a write fails with ENOSPC, or would leave the bag's filesystem too little room
+to close the bag (``bag_io.BagWriter`` keeps that room in a reserve file), the recorder stops
+recording (unsubscribes), closes the bag with every message written before, readable, and
+logs one ERROR line naming the bag, "disk full" and what was kept. It keeps running, its
+``/diagnostics`` ERROR ("disk full: ...", ``disk_full`` 1, ``dropped`` the messages it could
+not write), so the rest of the graph is not disturbed, and exits with status 1 when shut
+down.
+
 Run::
 
     python -m stereo_mocap.nodes.recorder --ros-args -p 'topics:=[/stereo/left/image_raw]' \
@@ -102,12 +110,18 @@ from rclpy.qos import (
 from rclpy.task import Future
 
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.health import WARN, Health, HealthWatch
+from stereo_mocap.core.health import ERROR, WARN, Health, HealthWatch
 from stereo_mocap.core.tunables import tunable
 from stereo_mocap.nodes.diagnostics import NodeDiagnostics
 from stereo_mocap.nodes.parameters import declare_config
 from stereo_mocap.nodes.run import check_overrides, init_ros
-from stereo_mocap.ros.bag_io import DEFAULT_QOS, STORAGES, BagWriter, message_class
+from stereo_mocap.ros.bag_io import (
+    DEFAULT_QOS,
+    STORAGES,
+    BagFullError,
+    BagWriter,
+    message_class,
+)
 from stereo_mocap.ros.delivery import DeliveryLedger
 
 #: History depth of every recording subscription.
@@ -237,6 +251,10 @@ class Recorder(Node):
         #: What each topic delivered, by publication sequence number (what it missed).
         self.delivery = DeliveryLedger()
         self._dropped = 0
+        #: Why recording stopped early (the disk is full), or None.
+        self.full: BagFullError | None = None
+        #: 1 once recording failed (disk full, the bag not finished): main's exit status.
+        self.exit_status = 0
         self._subscriptions_by_topic: dict[str, Any] = {}
         self._classes: dict[str, type] = {}
         self._forced: dict[str, set[QoSPolicyKind]] = {}  # policies relaxed per topic
@@ -283,16 +301,25 @@ class Recorder(Node):
         return topics
 
     def _report(self) -> Health:
-        """Counters: messages written per topic (messages.<topic>), messages dropped."""
+        """Counters: messages written per topic (messages.<topic>), dropped, disk_full."""
         counters = {f'messages.{topic}': count for topic, count in self.counts.items()}
         counters['dropped'] = self._dropped
+        counters['disk_full'] = int(self.full is not None)
         pending = [t for t in self.topics if t not in self.counts]
         conditions = [(WARN, f'no publisher yet of {", ".join(pending)}')] if pending else []
+        if self.full is not None:
+            conditions.append((ERROR, f'{self.full}: recording stopped, the bag closed with '
+                                      f'{sum(self.counts.values())} messages'))
         return self._health.report(counters, conditions)
 
     # -- discovery --
 
     def _discover(self) -> None:
+        if self.full is not None:
+            # Disk full: close here, not in the subscription callback that found it (it
+            # destroys the subscriptions).
+            self.close()
+            return
         for topic in sorted(self._resubscribe):
             self._resubscribe_permissive(topic)
         self._resubscribe.clear()
@@ -388,10 +415,18 @@ class Recorder(Node):
     # -- recording --
 
     def _on_message(self, topic: str, data: bytes, info: dict) -> None:
+        if self.full is not None:   # arrived before the subscriptions were removed
+            self._dropped += 1
+            return
         stamp_ns = self.get_clock().now().nanoseconds
         self.delivery.add(topic, info.get('publication_sequence_number'))
         try:
             self._bag.write_serialized(topic, data, stamp_ns)
+        except BagFullError as exc:   # logged once, when the bag is closed
+            self._dropped += 1
+            self.full = exc
+            self.exit_status = 1
+            return
         except StereoMocapError as exc:
             self._dropped += 1
             self.get_logger().error(f'message dropped: {exc}', throttle_duration_sec=1.0)
@@ -434,16 +469,29 @@ class Recorder(Node):
         for subscription in self._subscriptions_by_topic.values():
             self.destroy_subscription(subscription)
         self._subscriptions_by_topic.clear()
-        self._bag.close()
+        logger = (self.get_logger() if alive
+                  else rclpy.logging.get_logger(f'{self.get_name()}_shutdown'))
         total = sum(self.counts.values())
+        try:
+            self._bag.close()
+            unfinished = None
+        except StereoMocapError as exc:
+            self.exit_status = 1
+            unfinished = f'{exc}: the bag has no metadata.yaml and may not be readable'
+        if self.full is not None:
+            # One line: the cause, what is kept, what to do.
+            logger.error(f'{self.full}: recording stopped after {total} messages; ' + (
+                unfinished or 'the bag is closed with them, readable') + '. Free some space, '
+                'then record again into a new output')
+        elif unfinished:
+            logger.error(unfinished)
         per_topic = ', '.join(
             f'{t}: {n} {self.delivery.topics[t].summary()}'.rstrip()
             for t, n in self.counts.items()) or 'no topic'
         dropped = f', {self._dropped} dropped' if self._dropped else ''
-        logger = (self.get_logger() if alive
-                  else rclpy.logging.get_logger(f'{self.get_name()}_shutdown'))
+        stopped = '; recording stopped early: disk full' if self.full is not None else ''
         logger.info(
-            f'bag {self.output} closed: {total} messages ({per_topic}){dropped}')
+            f'bag {self.output} closed: {total} messages ({per_topic}){dropped}{stopped}')
         shortfalls = self.delivery.shortfalls()
         for topic, missed in shortfalls.items():
             logger.warn(f'shortfall: {topic}: {missed}')
@@ -506,7 +554,7 @@ def main(args: list[str] | None = None) -> int:
 
     Returns:
         The exit status: 0 when recording ended normally, 1 on a configuration or discovery
-        error.
+        error, or when recording failed (disk full).
     """
     # Our own SIGINT/SIGTERM handling: rclpy's would shut the context down at once, and the
     # messages still on their way (the last frames of a graph stopped just before) be lost.
@@ -539,6 +587,7 @@ def main(args: list[str] | None = None) -> int:
         _ignore_sigint()
         if node is not None:
             node.destroy_node()
+            status = max(status, node.exit_status)
         rclpy.try_shutdown()
     return status
 

@@ -20,8 +20,12 @@ stamp of the image pair so a replay keeps the original timing.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import importlib
+import os
 import re
+import sqlite3
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from functools import cache
@@ -80,6 +84,16 @@ COMPRESSIONS = (None, 'zstd')
 DEFAULT_QOS = QoSProfile(depth=10)
 
 _STORAGE_PLUGINS = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+#: Room to close a bag, bytes, plus twice the largest message written: closing writes the
+#: pending MCAP chunk (up to 1 MiB and one message), the summary and metadata.yaml. A writer
+#: holds that much in a reserve file in the bag folder (freed to close), and refuses, as disk
+#: full, a write that would leave less free: on a full disk rosbags leaves a half-written
+#: chunk, or nothing at all (the pending chunk is in memory), and no metadata.yaml.
+CLOSE_RESERVE_BYTES = 2 * 2**20
+#: The reserve file's name, in the bag folder while it is written.
+RESERVE_NAME = '.close_reserve'
+#: errno values of a full filesystem (no space; quota exceeded).
+_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
 _MSGTYPE_RE = re.compile(r'^([A-Za-z][A-Za-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$')
 _NS_PER_S = 1_000_000_000
 
@@ -289,6 +303,20 @@ def _to_rclpy_qos(qos: Qos) -> QoSProfile:
 # writing
 
 
+class BagFullError(StereoMocapError):
+    """The bag's filesystem is full (ENOSPC), or too full to close the bag after one more write.
+
+    Nothing more is written; ``BagWriter.close`` still finishes the bag with the messages
+    written before (``CLOSE_RESERVE_BYTES``).
+    """
+
+
+def free_bytes(path: Path) -> int:
+    """Bytes an unprivileged writer may still use on the filesystem holding ``path``."""
+    stats = os.statvfs(path)
+    return stats.f_bavail * stats.f_frsize
+
+
 class BagWriter:
     """Write a new rosbag2 bag (a folder with the storage file and metadata.yaml).
 
@@ -309,6 +337,12 @@ class BagWriter:
             and PlotJuggler read it, metadata.yaml keeps ``compression_mode: ''``). sqlite3
             bags are not compressed: rosbag2 could only compress them per message, which
             Foxglove and PlotJuggler cannot open.
+
+    Disk full: the writer holds ``CLOSE_RESERVE_BYTES`` and twice the largest message in a
+    reserve file in the bag folder (``RESERVE_NAME``; removed at close, so a full disk still
+    leaves room to finish the bag). A write that would leave less than that free, or that
+    fails with ENOSPC, raises ``BagFullError`` and nothing more is written; ``close`` then
+    finishes the bag with what was written before, readable.
 
     Raises:
         StereoMocapError: The path exists, or the storage or compression is unknown.
@@ -337,6 +371,10 @@ class BagWriter:
         self._writer: Writer | None = None
         self._connections: dict[str, tuple[Connection, type]] = {}
         self._closed = False
+        self._largest = 0   # bytes of the largest message written
+        self._reserved = 0  # bytes held in the reserve file
+        #: Why writing stopped (the disk is full), or None.
+        self.full: BagFullError | None = None
 
     # -- lifecycle --
 
@@ -358,21 +396,53 @@ class BagWriter:
         except (WriterError, OSError) as exc:
             raise StereoMocapError(f'cannot create bag {self.path}: {exc}') from None
         self._writer = writer
+        try:
+            self._reserve(CLOSE_RESERVE_BYTES)
+        except BagFullError as exc:
+            self.abort()
+            raise StereoMocapError(f'cannot create bag {self.path}: {exc}') from None
 
     def close(self) -> None:
         """Finish the storage file and write metadata.yaml (done by leaving ``with``)."""
         writer = self._require_open()
         self._writer, self._closed = None, True
+        self._release_reserve()
         try:
             writer.close()
-        except (WriterError, OSError) as exc:
+        except (WriterError, OSError, sqlite3.Error) as exc:
+            with contextlib.suppress(OSError, sqlite3.Error):
+                writer.abort()
             raise StereoMocapError(f'cannot finish bag {self.path}: {exc}') from None
 
     def abort(self) -> None:
         """Stop writing without metadata.yaml (done when ``with`` exits on an exception)."""
         writer, self._writer, self._closed = self._writer, None, True
+        self._release_reserve()
         if writer is not None:
             writer.abort()
+
+    def _reserve(self, size: int) -> None:
+        """Hold ``size`` bytes on the bag's filesystem in the reserve file (grow only)."""
+        if size <= self._reserved:
+            return
+        try:
+            fd = os.open(self.path / RESERVE_NAME, os.O_WRONLY | os.O_CREAT, 0o644)
+            try:
+                os.posix_fallocate(fd, 0, size)
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            if exc.errno not in _FULL_ERRNOS:
+                raise StereoMocapError(f'bag {self.path}: cannot reserve room to close it: '
+                                       f'{exc}') from None
+            raise BagFullError(f'bag {self.path}: disk full ({exc.strerror}): no room for the '
+                               f'{size / 2**20:.1f} MiB kept to close the bag') from None
+        self._reserved = size
+
+    def _release_reserve(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            (self.path / RESERVE_NAME).unlink()
+        self._reserved = 0
 
     def __enter__(self) -> Self:
         self.open()
@@ -456,7 +526,7 @@ class BagWriter:
                 f'topic {topic!r} holds {connection.msgtype}, got a '
                 f'{type(message).__module__}.{type(message).__name__}; write a {cls.__name__}')
         _check_timestamp(topic, timestamp_ns)
-        writer.write(connection, int(timestamp_ns), serialize_message(message))
+        self._append(writer, connection, int(timestamp_ns), serialize_message(message))
 
     def write_serialized(self, topic: str, data: bytes, timestamp_ns: int) -> None:
         """Append one already serialised (CDR) message to a registered topic, as is.
@@ -486,7 +556,38 @@ class BagWriter:
                 f'serialised message for {topic!r} is {len(raw)} bytes, too short for CDR '
                 f'(a 4-byte encapsulation header comes first)')
         _check_timestamp(topic, timestamp_ns)
-        writer.write(connection, int(timestamp_ns), raw)
+        self._append(writer, connection, int(timestamp_ns), raw)
+
+    def _append(self, writer: Writer, connection: Connection, timestamp_ns: int,
+                data: bytes) -> None:
+        """Write one message unless the disk is (nearly) full.
+
+        Raises:
+            BagFullError: the filesystem is full, or would be too full to close the bag.
+        """
+        if self.full is not None:
+            raise self.full
+        self._largest = max(self._largest, len(data))
+        needed = CLOSE_RESERVE_BYTES + 2 * self._largest
+        try:
+            self._reserve(needed)
+            free = free_bytes(self.path)
+            if free < needed:
+                raise BagFullError(
+                    f'bag {self.path}: disk full: {free / 2**20:.1f} MiB left on its '
+                    f'filesystem, less than the {needed / 2**20:.1f} MiB a write may need')
+            writer.write(connection, timestamp_ns, data)
+        except BagFullError as exc:
+            self.full = exc
+            raise
+        except (OSError, sqlite3.Error) as exc:
+            full = (getattr(exc, 'errno', None) in _FULL_ERRNOS
+                    or 'full' in str(exc))      # sqlite: 'database or disk is full'
+            if not full:
+                raise StereoMocapError(f'cannot write to bag {self.path}: {exc}') from None
+            self.full = BagFullError(
+                f'bag {self.path}: disk full ({getattr(exc, "strerror", None) or exc})')
+            raise self.full from None
 
     def _registered(self, topic: str) -> tuple[Connection, type]:
         entry = self._connections.get(topic)
