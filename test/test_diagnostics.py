@@ -238,6 +238,11 @@ def test_diagnostics_count_bad_images_and_name_the_silent_cameras(graph):
     end = silent_since + 1.5
     graph.spin_until(lambda: time.monotonic() > end, 5.0, 'a while of silence')
     assert not [t for t in joint_states if t > silent_since], 'joint states went on'
+    # The solver says why its joint states stopped.
+    graph.spin_until(lambda: statuses['/skeleton_solver'].level == bytes([WARN])
+                     and 'no /skeleton/points for' in statuses['/skeleton_solver'].message
+                     and int(values(statuses['/skeleton_solver'])['points_silent']) >= 1,
+                     5.0, 'the solver to report that no points come')
     assert int(values(statuses['/triangulator'])['both_silent']) == episodes + 1
 
     graph.stop()

@@ -33,16 +33,19 @@ Parameters (read once at start-up): ``body_height_m`` (0.3-3.0 m), ``twist_min_b
 (0-89.9), ``robot_name`` (the URDF's robot name), ``publish_markers`` (bool),
 ``markers_rate_hz`` (0-1000 Hz; 0: every frame), ``reset_jump_s`` (s), ``log_throttle_s`` (s).
 
-A cloud or person message that cannot be read is dropped with a throttled error. Stamps go
-through ``sync.StampOrder``: a cloud stamped at or before the last is late or a duplicate and
-dropped (joint states stay strictly monotonic); a jump back of more than ``reset_jump_s`` (a
-loop) resets the solver's held angles, always logged (it keeps the latest person, which the
-triangulator republishes when it starts again). Single-threaded:
+A cloud or person message that cannot be read is dropped with a throttled error. No
+points for more than ``POINTS_TIMEOUT_S`` (1 s, steady clock: the triangulator killed, or
+both cameras silent) is a WARN on ``/diagnostics`` saying so; ``points_silent`` counts it.
+Stamps go through ``sync.StampOrder``: a cloud stamped at or before the last is late or a
+duplicate and dropped (joint states stay strictly monotonic); a jump back of more than
+``reset_jump_s`` (a loop) resets the solver's held angles, always logged (it keeps the
+latest person, which the triangulator republishes when it starts again). Single-threaded:
 no lock needed.
 """
 
 import math
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,8 +61,8 @@ from stereo_mocap.core.body.joint_angles import DEFAULT_TWIST_MIN_BEND_RAD, Join
 from stereo_mocap.core.body.skeleton import DEFAULT_BODY_HEIGHT_M, Skeleton
 from stereo_mocap.core.body.urdf import skeleton_urdf
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.core.health import Health, HealthWatch
-from stereo_mocap.core.sync import RESET_JUMP_S, StampOrder
+from stereo_mocap.core.health import WARN, Health, HealthWatch
+from stereo_mocap.core.sync import RESET_JUMP_S, SilenceWatch, StampOrder
 from stereo_mocap.core.tunables import tunable
 from stereo_mocap.nodes.diagnostics import NodeDiagnostics, log_event
 from stereo_mocap.nodes.parameters import LogSettings, declare_config
@@ -70,6 +73,8 @@ from stereo_mocap.ros import conversions
 PERSON_WAIT_S = 0.1
 #: Persons queued on the subscription (a burst of calibration frames; 1.5 KB each).
 PERSON_QUEUE = 100
+#: No skeleton/points for longer than this (steady clock) is a WARN on /diagnostics, s.
+POINTS_TIMEOUT_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -122,6 +127,8 @@ class SkeletonSolver(Node):
         self._last_markers_ns: int | None = None
         self._solver = JointAngleSolver(self._default_skeleton, self._twist_rad)
         self._stamps = StampOrder(settings.reset_jump_s)
+        # No points for a while (the triangulator gone, or both cameras): only a clock tells.
+        self._silence = SilenceWatch(POINTS_TIMEOUT_S, names=('points',))
         self.person = None   # the latest PersonSkeleton received
         self._pending: PointCloud2 | None = None   # points held for their pair's person
         self._flush_timer = None
@@ -162,10 +169,22 @@ class SkeletonSolver(Node):
         self._diagnostics = NodeDiagnostics(self, self._report)
 
     def _report(self) -> Health:
-        """Counters: frames solved, the points' late, duplicate and reset, what was unreadable."""
+        """The counters and what is wrong now (no points for a while), for ``/diagnostics``.
+
+        Frames solved, the points' late, duplicate and reset, what was unreadable, and the
+        times the points stopped (``points_silent``).
+        """
+        now = time.monotonic()
+        conditions = []
+        if self._silence.silent(now):
+            conditions.append((WARN, f'no {self._sub.topic_name} for '
+                                     f'{self._silence.quiet_for("points", now):.1f} s, so no '
+                                     f'joint_states: is the triangulator running (and its '
+                                     f'cameras)?'))
         return self._health.report({'frames': self.frames, **self._stamps.counters(),
                                     'bad_points': self._bad_points,
-                                    'bad_person': self._bad_person})
+                                    'bad_person': self._bad_person,
+                                    'points_silent': self._silence.episodes}, conditions)
 
     def _publish_urdf(self, skeleton) -> None:
         self._urdf_skeleton = skeleton
@@ -200,6 +219,7 @@ class SkeletonSolver(Node):
 
     def _on_points(self, msg: PointCloud2) -> None:
         with self._cpu:
+            self._silence.heard('points', time.monotonic())
             # Points held for their person get it from the next points at the latest: a
             # pair whose person did not change has none coming.
             self._solve_pending()
