@@ -130,6 +130,30 @@ def test_a_short_topic_is_named_with_its_cause(tmp_path, capsys):
     assert 'The bag is short: /stereo/left/camera_info: 2 published' in capsys.readouterr().out
 
 
+def test_a_full_disk_is_the_cause_of_the_short_topics_and_fails_the_run(tmp_path, capsys):
+    from sensor_msgs.msg import JointState
+
+    from stereo_mocap.ros.bag_io import BagWriter
+
+    with BagWriter(tmp_path / 'bag') as bag:
+        bag.add_topic('/skeleton/joint_states', JointState)
+        for k in range(3):
+            bag.write('/skeleton/joint_states', JointState(), k + 1)
+    error = (f'bag {tmp_path / "bag"}: disk full (No space left on device): recording stopped '
+             f'after 3 messages; the bag is closed with them, readable. Free some space, then '
+             f'record again into a new output')
+    recorder_log = (f'[ERROR] [1797756532.456137099] [recorder]: {error}\n'
+                    f'[INFO] [1797756532.548153886] [recorder]: bag closed: 3 messages '
+                    f'(/skeleton/joint_states: 3 (sequence 1-3))\n')
+    _, short = demo._report_recording(tmp_path / 'bag', ('/skeleton/joint_states',),
+                                      '[INFO] 10 stereo pairs published', recorder_log, 10)
+    assert short == {'/skeleton/joint_states': 'the recorder stopped at a full disk (its ERROR '
+                                               'line)'}
+    assert demo._failed_nodes({'source': 0, 'recorder': 1, 'solver': None},
+                              {'recorder': recorder_log}) == [
+        f'Failed: recorder exited 1: {error}', 'Failed: solver did not stop']
+
+
 def _scene_bag(path: Path, frames: int = 20, fps: float = 10.0,
                order: list[int] | None = None) -> Path:
     """A bag of the synthetic walk's stereo pairs on the topics the source replays.

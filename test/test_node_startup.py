@@ -25,6 +25,8 @@ def test_a_misspelled_parameter_names_the_nearest_one(tmp_path):
     assert code == 1, output
     assert ("[FATAL]" in output and "no parameter 'pyramid_level' (did you mean "
             "'pyramid_levels'?)" in output), output
+    # The fatal line is the last: no shutdown summaries of a node that never ran.
+    assert output.strip().splitlines()[-1].startswith('[FATAL]'), output
 
 
 def test_a_misspelled_parameter_in_a_params_file_fails_too(tmp_path):

@@ -457,12 +457,9 @@ def run(args) -> DemoRun:
     tracebacks = [label for label in graph.processes if _TRACEBACK in graph.log(label)]
     if tracebacks:
         print(f'Tracebacks in the logs of: {", ".join(tracebacks)}')
-    failed = {label: code for label, code in codes.items() if code != 0}
-    for label, code in failed.items():
-        # Its first error is the cause (a full disk: the recorder's one line naming it).
-        errors = re.findall(r'\[ERROR\] \[[\d.]+\] \[[^]]+\]: (.*)', graph.log(label))
-        print(f'Failed: {label} ' + ('did not stop' if code is None else f'exited {code}')
-              + (f': {errors[0]}' if errors else ''))
+    failed = _failed_nodes(codes, {label: graph.log(label) for label in codes})
+    for line in failed:
+        print(line)
     print(f'Bag: {run_dir / "bag"} (opens in ros2 bag, Foxglove, PlotJuggler); logs: '
           f'{run_dir / "logs"}')
     passed = (delivered >= 90.0 and not interrupted and not shortfalls and not tracebacks
@@ -510,6 +507,24 @@ def _stop(graph) -> dict:
     return graph.stop(first=('source',), last=('recorder',), settle_s=STOP_SETTLE_S)
 
 
+def _failed_nodes(codes: dict, logs: dict) -> list[str]:
+    """'Failed: <node> exited <code>: <its first ERROR line>' for each node that did not exit 0.
+
+    Args:
+        codes: each node's exit code (None: killed after the stop timeout).
+        logs: each node's log text.
+    """
+    out = []
+    for label, code in codes.items():
+        if code == 0:
+            continue
+        # Its first error is the cause (a full disk: the recorder's one line naming it).
+        errors = re.findall(r'\[ERROR\] \[[\d.]+\] \[[^]]+\]: (.*)', logs.get(label, ''))
+        out.append(f'Failed: {label} ' + ('did not stop' if code is None else f'exited {code}')
+                   + (f': {errors[0]}' if errors else ''))
+    return out
+
+
 def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str, recorder_log: str,
                       joint_states: int) -> tuple[dict, dict]:
     """Print what the recorder wrote per topic against what was sent, and why any is short.
@@ -531,7 +546,7 @@ def _report_recording(bag: Path, topics: tuple[str, ...], source_log: str, recor
     covered = {topic: int(last) for topic, last in
                re.findall(r'(/[\w/]+): \d+ \(sequence \d+-(\d+)\)', recorder_log)}
     missed = dict(re.findall(r'shortfall: (/[\w/]+): (.*)', recorder_log))
-    disk_full = 'recording stopped after' in recorder_log and 'disk full' in recorder_log
+    disk_full = re.search(r'disk full.*recording stopped after', recorder_log) is not None
     try:
         with BagReader(bag) as reader:
             counts = reader.message_counts()

@@ -78,6 +78,10 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
     except (ParameterException, StereoMocapError) as error:
         rclpy.logging.get_logger(name).fatal(f'invalid parameters: {error}')
         if node is not None:
+            # The one line says it all: not the shutdown summaries of a node that never ran
+            # (its <name>.counters, .cpu, ... loggers are below its own).
+            rclpy.logging.set_logger_level(node.get_logger().name,
+                                           rclpy.logging.LoggingSeverity.WARN)
             node.destroy_node()
         rclpy.try_shutdown()
         return 1
