@@ -164,9 +164,9 @@ def test_solver_holds_a_pairs_points_until_that_pairs_person_while_calibrating(c
 
 def test_triangulator_goes_on_with_one_view_while_a_camera_is_silent(context):
     # The right tracker stops for 3 s mid-run: after camera_timeout_s (0.5 s) the
-    # triangulator reconstructs from the left view alone, every joint PREDICTED (one view,
-    # depth from the body) or LOST, never TRACKED, the silent camera named; both views again
-    # from the right's first frame back.
+    # triangulator reconstructs from the left view alone, every frame, every joint PREDICTED
+    # (one view, depth from the body) or LOST, never TRACKED, the silent camera named; both
+    # views again from the right's first frame back.
     from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
     from stereo_mocap.core.tracking.lk_tracker import MarkerTracker
     from stereo_mocap.nodes.triangulator import Triangulator
@@ -201,9 +201,11 @@ def test_triangulator_goes_on_with_one_view_while_a_camera_is_silent(context):
     assert any('right camera silent' in text for text in warnings), warnings
     alone = [k for k in silent if k in by_frame]
     assert alone and alone[0] <= 40 + 16 and alone[-1] == silent[-1]   # within 0.5 s on
+    assert alone == list(range(alone[0], silent[-1] + 1))   # the output goes on, every frame
     for k in alone:
+        # One view: PREDICTED where the body fixes the depth, else LOST (since
+        # max_predicted_sigma_m, a whole view gone leaves most joints LOST); never TRACKED.
         assert not np.any(by_frame[k] == TrackState.TRACKED)
-        assert np.count_nonzero(by_frame[k] == TrackState.PREDICTED) >= 12
     back = silent[-1] + 1
     assert np.count_nonzero(by_frame[back + 1] == TrackState.TRACKED) >= 14
     stamps = [stamp for stamp, _ in published]
