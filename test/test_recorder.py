@@ -79,6 +79,14 @@ def _wait_for(condition, timeout_s: float, what: str, spin=None) -> None:
             time.sleep(0.05)
 
 
+def _wait_subscribed(executor, publisher) -> None:
+    """Spin until the recorder subscribed to ``publisher``'s topic, and matched it."""
+    _wait_for(lambda: publisher.get_subscription_count() == 1, 15.0,
+              f'the recorder to subscribe {publisher.topic_name}',
+              lambda: executor.spin_once(0.05))
+    time.sleep(0.3)                 # the recorder's reader matches our writer too
+
+
 @pytest.fixture
 def domain_id():
     return random.SystemRandom().randint(20, 200)
@@ -355,9 +363,7 @@ def test_close_names_the_messages_published_before_the_subscription(tmp_path, co
     executor.add_node(node)
     executor.add_node(publisher_node)
     try:
-        _wait_for(lambda: late.get_subscription_count() == 1, 15.0,
-                  'the recorder to subscribe /late', lambda: executor.spin_once(0.05))
-        time.sleep(0.3)                 # the recorder's reader matches our writer too
+        _wait_subscribed(executor, late)
         for i in range(4, 10):
             late.publish(_joints(i))
         _wait_for(lambda: node.counts.get('/late') == 6, 15.0, 'six messages recorded',
@@ -402,9 +408,7 @@ def test_disk_full_stops_recording_and_leaves_a_readable_bag(tmp_path, context, 
     executor.add_node(node)
     executor.add_node(publisher_node)
     try:
-        _wait_for(lambda: pub.get_subscription_count() == 1, 15.0,
-                  'the recorder to subscribe /full', lambda: executor.spin_once(0.05))
-        time.sleep(0.3)                 # the recorder's reader matches our writer too
+        _wait_subscribed(executor, pub)
         for i in range(8):
             pub.publish(_joints(i))
             executor.spin_once(0.05)
