@@ -550,3 +550,10 @@ def test_a_bag_on_a_disk_that_fills_up_is_closed_and_readable(small_disk, storag
     assert len(written) >= 10 and not (path / RESERVE_NAME).exists()
     with Reader(path) as reader:
         assert [(c.topic, t) for c, t, _ in reader.messages()] == written
+
+
+def test_a_bag_is_not_started_on_a_full_disk_and_leaves_no_folder(small_disk):
+    _fill(small_disk / 'filler')
+    with pytest.raises(StereoMocapError, match='cannot create bag .*disk full'):
+        BagWriter(small_disk / 'bag').open()
+    assert not (small_disk / 'bag').exists()

@@ -172,11 +172,6 @@ class PairingResult:
     dropped: str | None = None
     alone: tuple[StampPair, ...] = ()
 
-    @property
-    def late(self) -> bool:
-        """The item was dropped on arrival (late, duplicate or stale)."""
-        return self.dropped is not None
-
 
 class StampPairer:
     """Pairs left and right items by equal stamp; releases them strictly in stamp order.

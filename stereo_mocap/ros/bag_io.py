@@ -25,6 +25,7 @@ import errno
 import importlib
 import os
 import re
+import shutil
 import sqlite3
 import struct
 from collections.abc import Iterable, Iterator, Sequence
@@ -398,8 +399,10 @@ class BagWriter:
         self._writer = writer
         try:
             self._reserve(CLOSE_RESERVE_BYTES)
-        except BagFullError as exc:
-            self.abort()
+        except StereoMocapError as exc:   # disk full already: leave no folder behind
+            with contextlib.suppress(OSError, sqlite3.Error):   # (its header cannot go)
+                self.abort()
+            shutil.rmtree(self.path, ignore_errors=True)
             raise StereoMocapError(f'cannot create bag {self.path}: {exc}') from None
 
     def close(self) -> None:
