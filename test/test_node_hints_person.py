@@ -203,9 +203,8 @@ def test_triangulator_goes_on_with_one_view_while_a_camera_is_silent(context):
     assert alone and alone[0] <= 40 + 16 and alone[-1] == silent[-1]   # within 0.5 s on
     assert alone == list(range(alone[0], silent[-1] + 1))   # the output goes on, every frame
     for k in alone:
-        # One view: PREDICTED where the body fixes the depth, else LOST (since
-        # max_predicted_sigma_m, a whole view gone leaves most joints LOST); never TRACKED.
         assert not np.any(by_frame[k] == TrackState.TRACKED)
+        assert np.count_nonzero(by_frame[k] == TrackState.PREDICTED) >= 12
     back = silent[-1] + 1
     assert np.count_nonzero(by_frame[back + 1] == TrackState.TRACKED) >= 14
     stamps = [stamp for stamp, _ in published]
