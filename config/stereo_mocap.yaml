@@ -159,7 +159,6 @@
 
 /**/triangulator:
   ros__parameters:
-    model: skeleton              # skeleton (skeleton tracker) | points (per joint, to compare)
     sync_tolerance_s: 0.001      # largest left/right stamp difference of a pair, s
     sync_buffer_size: 60         # unpaired frames kept per camera (0.5 s at 120 fps)
     camera_timeout_s: 0.5        # one camera silent this long: go on with the other view alone
@@ -168,10 +167,10 @@
     # Pose of the left optical frame in the world (z up), world_from_left_rotation (9,
     # row-major) and world_from_left_translation (3, m): not set here. Give a rig's with the
     # params file `make calibrate ARGS="--world ..."` writes (--params-file world.yaml); the
-    # synthetic scene's graph passes config/calibration/synthetic_world.yaml. Unset, model
-    # skeleton derives the world from the person's start pose (logged); model points refuses.
-    # -- model skeleton: every SkeletonTrackerConfig field is a parameter skeleton.<field>, and
-    # every field of its parts skeleton.<part>.<field> (meanings: core/skeleton/*.py
+    # synthetic scene's graph passes config/calibration/synthetic_world.yaml. Unset, the
+    # tracker derives the world from the person's start pose (logged).
+    # The skeleton tracker: every SkeletonTrackerConfig field is a parameter skeleton.<field>,
+    # and every field of its parts skeleton.<part>.<field> (meanings: core/skeleton/*.py
     # docstrings, or the node's parameter descriptions). None is set here, so the graph runs
     # the code's defaults, as StereoPipeline does; they are listed below for reference (as
     # of this file's last edit). Uncomment a line (with its parents) to override one.
@@ -255,27 +254,6 @@
     #   lost_after_frames: 8
     #   restart_gap_s: 0.3
     #   start_prior_factor: 4.0
-    # -- model points: ReconstructionConfig (core/reconstruction.py); body_height_m also
-    # gives the solver's skeleton until the points model has measured the bone lengths.
-    epipolar_tolerance_px: 2.0
-    max_reprojection_px: 2.0
-    bone_tolerance: 0.08
-    torso_bone_tolerance: 0.2
-    max_jump_m: 0.3
-    reacquire_radius_m: 0.3
-    predictor: kalman            # kalman | weighted | none
-    max_extrapolation_s: 0.05
-    predicted_timeout_s: 1.0
-    stale_after_s: 0.3
-    search_radius_px: 20.0
-    body_depth_m: 0.6
-    min_depth_m: 0.5
-    max_depth_m: 15.0
-    reinitialise_below: 6
-    reinitialise_after_frames: 5
-    bone_length_frames: 30
-    body_height_m: 1.75
-    calibration_warning_factor: 4.0
     log_throttle_s: 2.0
 
 /**/skeleton_solver:

@@ -5,6 +5,7 @@ No ROS graph is needed: messages are built, converted and serialised in-process.
 
 import array
 import dataclasses
+import json
 import math
 import time
 
@@ -950,8 +951,7 @@ def _person() -> PersonSkeleton:
     rest = Skeleton.from_height(1.83)
     offsets = np.array(rest.offsets)
     offsets[1:] *= 1.0 + np.linspace(-0.05, 0.05, NUM_JOINTS - 1)[:, None] / 3.0
-    return PersonSkeleton(Skeleton(offsets, rest.pelvis_height * 1.01), 17, True, 'skeleton',
-                          STAMP_NS)
+    return PersonSkeleton(Skeleton(offsets, rest.pelvis_height * 1.01), 17, True, STAMP_NS)
 
 
 def test_person_round_trip_is_exact():
@@ -962,8 +962,9 @@ def test_person_round_trip_is_exact():
     # Float64 through JSON's shortest round-trip repr: bit for bit.
     assert np.array_equal(back.skeleton.offsets, person.skeleton.offsets)
     assert back.skeleton.pelvis_height == person.skeleton.pelvis_height
-    assert (back.version, back.calibrated, back.model, back.stamp_ns) == (17, True, 'skeleton',
-                                                                         STAMP_NS)
+    assert (back.version, back.calibrated, back.stamp_ns) == (17, True, STAMP_NS)
+    # The layout of earlier recordings: the owner's model is still named (one model now).
+    assert json.loads(msg.data)['model'] == conv.PERSON_MODEL == 'skeleton'
     unstamped = conv.person_from_msg(conv.person_to_msg(dataclasses.replace(
         person, stamp_ns=None, calibrated=False)))
     assert unstamped.stamp_ns is None and not unstamped.calibrated
@@ -980,8 +981,6 @@ def test_person_from_msg_rejects_what_is_not_a_person(text, match):
 
 
 def test_person_from_msg_rejects_wrong_names_shapes_and_types():
-    import json
-
     good = json.loads(conv.person_to_msg(_person()).data)
     for change, match in ((dict(joint_names=list(reversed(JOINT_NAMES))), 'differ from'),
                           (dict(offsets=[[0.0, 0.0, 0.0]] * 3), 'offsets must be a finite'),

@@ -1,5 +1,6 @@
 """The nodes' share of the one code path, in process: the tracker's hint gate, the person
-topic from the triangulator to the solver, the triangulator's model, and the parameters file.
+topic from the triangulator to the solver, the triangulator's tracker parameters and the
+parameters file.
 
 The nodes run on a private rclpy context (no other process); messages are handed to their
 callbacks, or travel inside the process through the executor the nodes spin in.
@@ -213,18 +214,12 @@ def test_triangulator_goes_on_with_one_view_while_a_camera_is_silent(context):
 # ------------------------------------------------------------------------------ the person
 
 
-@pytest.mark.parametrize('model', ['skeleton', 'points'])
-def test_triangulator_publishes_the_person_and_the_solver_uses_it(context, model):
+def test_triangulator_publishes_the_person_and_the_solver_uses_it(context):
     from stereo_mocap.nodes.skeleton_solver import SkeletonSolver
     from stereo_mocap.nodes.triangulator import Triangulator
 
-    # The points model needs a world pose (the skeleton model derives one from the person).
-    world = [Parameter('world_from_left_rotation', value=[0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0,
-                                                          -1.0, 0.0]),
-             Parameter('world_from_left_translation', value=[3.0, -0.15, 1.1])]
     triangulator = Triangulator(context=context, parameter_overrides=[
-        Parameter('model', value=model), Parameter('skeleton.body_height_m', value=1.9),
-        Parameter('body_height_m', value=1.6)] + (world if model == 'points' else []))
+        Parameter('skeleton.body_height_m', value=1.9)])
     solver = SkeletonSolver(context=context,
                             parameter_overrides=[Parameter('body_height_m', value=1.75)])
     executor = make_executor(context)
@@ -237,9 +232,8 @@ def test_triangulator_publishes_the_person_and_the_solver_uses_it(context, model
         # Latched and reliable: the solver gets the prior as soon as the rig is known.
         assert _spin(executor, lambda: solver.person is not None, 10.0)
         person = solver.person
-        assert person.model == model and person.version == 0 and not person.calibrated
-        height = 1.9 if model == 'skeleton' else 1.6
-        expected = Skeleton.from_height(height)
+        assert person.version == 0 and not person.calibrated
+        expected = Skeleton.from_height(1.9)          # the person model's prior
         np.testing.assert_array_equal(person.skeleton.offsets, expected.offsets)
         np.testing.assert_array_equal(solver._solver.skeleton.offsets, expected.offsets)
     finally:
@@ -248,12 +242,9 @@ def test_triangulator_publishes_the_person_and_the_solver_uses_it(context, model
         solver.destroy_node()
 
 
-def test_triangulator_model_is_validated(context):
+def test_triangulator_skeleton_parameters_are_validated(context):
     from stereo_mocap.nodes.triangulator import Triangulator
 
-    with pytest.raises(StereoMocapError, match="model must be one of skeleton, points, got "
-                                               "'mesh'"):
-        Triangulator(context=context, parameter_overrides=[Parameter('model', value='mesh')])
     with pytest.raises(StereoMocapError, match='lost_min_joints'):
         Triangulator(context=context, parameter_overrides=[
             Parameter('skeleton.lost_min_joints', value=40)])
@@ -263,8 +254,8 @@ def test_triangulator_model_is_validated(context):
     try:
         assert node._skeleton_config.fit.iterations == 3
         assert node._skeleton_config.motion.max_speed == (2.0, 5.0)
-        descriptor = node.describe_parameter('model')
-        assert 'skeleton | points' in descriptor.description and descriptor.read_only
+        descriptor = node.describe_parameter('skeleton.fit.iterations')
+        assert 'Levenberg-Marquardt' in descriptor.description and descriptor.read_only
     finally:
         node.destroy_node()
 

@@ -12,10 +12,10 @@ from stereo_mocap.ros.graph import local_ros_environment
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def _start(tmp_path, *ros_args: str) -> tuple[int, str]:
+def _start(tmp_path, *ros_args: str, node: str = 'lk_tracker') -> tuple[int, str]:
     env = local_ros_environment(tmp_path, random.randrange(100, 200))
     result = subprocess.run(
-        [sys.executable, '-m', 'stereo_mocap.nodes.lk_tracker', '--ros-args', *ros_args],
+        [sys.executable, '-m', f'stereo_mocap.nodes.{node}', '--ros-args', *ros_args],
         cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=60)
     return result.returncode, result.stdout + result.stderr
 
@@ -25,6 +25,15 @@ def test_a_misspelled_parameter_names_the_nearest_one(tmp_path):
     assert code == 1, output
     assert ("[FATAL]" in output and "no parameter 'pyramid_level' (did you mean "
             "'pyramid_levels'?)" in output), output
+
+
+def test_the_removed_reconstruction_model_is_an_unknown_parameter(tmp_path):
+    # The triangulator had model:=skeleton|points until the per-joint reconstruction was
+    # removed: asking for it must stop the node, not run the skeleton tracker silently.
+    code, output = _start(tmp_path, '-p', 'model:=points', node='triangulator')
+    assert code == 1, output
+    assert '[FATAL]' in output and "triangulator has no parameter 'model'" in output, output
+    assert 'Traceback' not in output, output
 
 
 def test_a_misspelled_parameter_in_a_params_file_fails_too(tmp_path):

@@ -293,12 +293,14 @@ def test_parameters_out_of_range_are_refused_at_start_up(context):
                   parameter_overrides=[Parameter('pyramid_levels', value=20)])
     with pytest.raises(ParameterException, match='window_px'):   # the ROS range has step 2
         LkTracker(context=context, parameter_overrides=[Parameter('window_px', value=16)])
-    with pytest.raises(StereoMocapError, match='predictor'):
+    with pytest.raises(ParameterException, match='camera_timeout_s'):
         Triangulator(context=context,
-                     parameter_overrides=[Parameter('predictor', value='magic')])
-    with pytest.raises(StereoMocapError, match='max_depth_m'):
+                     parameter_overrides=[Parameter('camera_timeout_s', value=100.0)])
+    # A combination a tracker part's config refuses (``AssignmentConfig.__post_init__``).
+    with pytest.raises(StereoMocapError, match='max_gate_px must be at least min_gate_px'):
         Triangulator(context=context, parameter_overrides=[
-            Parameter('min_depth_m', value=5.0), Parameter('max_depth_m', value=2.0)])
+            Parameter('skeleton.assignment.min_gate_px', value=50.0),
+            Parameter('skeleton.assignment.max_gate_px', value=20.0)])
 
 
 def test_triangulator_pairs_by_stamp_and_counts_what_it_cannot_pair(context):

@@ -171,7 +171,7 @@ def test_the_readme_tables_are_the_metadata():
 def test_the_parameters_file_lists_every_parameter_with_its_default(node):
     text = (REPO_ROOT / 'config' / 'stereo_mocap.yaml').read_text()
     listed = _flat(yaml.safe_load(text)[f'/**/{node}']['ros__parameters'])
-    # The skeleton model's parameters are listed commented out (test_node_hints_person).
+    # The skeleton tracker's parameters are listed commented out (test_node_hints_person).
     items = {item.name: item for item in parameter_tables.node_parameters(node)
              if not item.name.startswith('skeleton.')}
     # A parameter without a default (the world pose) may be described in a comment instead.

@@ -29,8 +29,7 @@ def test_clean_walk_is_labelled_and_tracked_accurately(walk_scene):
 
 def test_nan_observations_and_blank_frames_never_reach_the_outputs(walk_scene):
     scene, frames = walk_scene
-    pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position),
-                              skeleton=scene.skeleton)
+    pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position))
     blank = np.zeros_like(frames[0].left_image)
     first = pipeline.process(0.0, blank, blank)
     assert not first.reconstruction.initialised
@@ -57,8 +56,7 @@ def test_inconsistent_calibration_is_reported():
     scene = SyntheticStereoScene(SceneConfig(motion='walk', duration_s=1.0))
     good = scene.rig
     wrong = StereoRig(good.left, good.right, good.rotation, good.translation + [0.0, 0.08, 0.0])
-    pipeline = StereoPipeline(wrong, (scene.world_from_left, scene.left_position),
-                              skeleton=scene.skeleton)
+    pipeline = StereoPipeline(wrong, (scene.world_from_left, scene.left_position))
     warnings = []
     for frame in render_frames(scene):
         result = pipeline.process(frame.truth.stamp_s, frame.left_image, frame.right_image)

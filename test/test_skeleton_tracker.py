@@ -47,7 +47,7 @@ def test_realistic_session_tracks_near_the_oracle():
     scene = SyntheticStereoScene(SceneConfig.realistic(
         CMU_DIR / '131_01_start_walk_stop_mj_style.bvh', duration_s=2.0))
     frames = render_frames(scene)
-    run = run_scene(scene, PipelineConfig(model='skeleton'), frames)
+    run = run_scene(scene, PipelineConfig(), frames)
     scores = score(run)
     oracle = np.stack([oracle_points(scene, frame) for frame in frames])
     truth = np.stack([frame.truth.joints_world for frame in frames])
@@ -60,16 +60,19 @@ def test_realistic_session_tracks_near_the_oracle():
     assert scores.mpjpe_mean_mm <= 4.0 * np.mean(oracle_error)
 
 
-def test_turn_beats_the_per_joint_reconstruction():
+def test_turn_tracks_at_the_oracles_accuracy():
+    # The 360 deg turn hides half the markers behind the body in turn; the per-joint
+    # reconstruction this tracker replaced was 7.8x the oracle's MPJPE here (accuracy.md at
+    # 087ad29), the tracker 1.01x (measured on these 6 s: 1.89 against 1.87 mm).
     scene = SyntheticStereoScene(SceneConfig(motion='turn', duration_s=6.0,
                                              render=RenderOptions(noise_sigma=5.0,
                                                                   blur_sigma_px=1.0)))
     frames = render_frames(scene)
-    skeleton = score(run_scene(scene, PipelineConfig(model='skeleton'), frames))
-    points = score(run_scene(scene, PipelineConfig(model='points'), frames))
+    skeleton = score(run_scene(scene, PipelineConfig(), frames))
+    oracle = score(run_oracle(scene, frames))
     assert skeleton.swaps == 0
-    assert skeleton.mpjpe_mean_mm < 0.6 * points.mpjpe_mean_mm
-    assert skeleton.coverage_pct >= score(run_oracle(scene, frames)).coverage_pct
+    assert skeleton.mpjpe_mean_mm <= 1.5 * oracle.mpjpe_mean_mm
+    assert skeleton.coverage_pct >= oracle.coverage_pct
 
 
 def test_a_stamp_going_back_resets_with_a_warning():
@@ -94,7 +97,7 @@ def test_after_a_gap_mid_turn_the_turned_body_is_found():
     # search's rival headings find the turned body within its 10 frames.
     scene = SyntheticStereoScene(SceneConfig.realistic('turn', 10.0))
     frames = render_frames(scene, [i for i in range(170) if not 100 <= i < 130])
-    run = run_scene(scene, PipelineConfig(model='skeleton'), frames)
+    run = run_scene(scene, PipelineConfig(), frames)
     assert any('switched to it' in text for _, text in run.warnings), run.warnings
     after = slice(-20, None)                       # frames 150-169
     tracked = run.states[after] == TrackState.TRACKED
@@ -118,7 +121,7 @@ def test_a_wrist_on_its_elbows_marker_is_undone_by_the_search_while_tracking():
     for name, search, hypotheses in (('off', SearchConfig(min_markers=10 ** 6), no_folds),
                                      ('on', SearchConfig(), no_folds),
                                      ('folds', SearchConfig(), HypothesesConfig())):
-        config = PipelineConfig(model='skeleton')
+        config = PipelineConfig()
         config = replace(config, skeleton=replace(config.skeleton, search=search,
                                                   hypotheses=hypotheses))
         run = run_scene(scene, config, frames)
@@ -173,7 +176,7 @@ def test_a_second_gap_during_the_rivalry_starts_it_again():
     scene = SyntheticStereoScene(SceneConfig.realistic('turn', 10.0))
     frames = render_frames(scene, [i for i in range(190)
                                    if not (100 <= i < 130 or 134 <= i < 150)])
-    run = run_scene(scene, PipelineConfig(model='skeleton'), frames)
+    run = run_scene(scene, PipelineConfig(), frames)
     gaps = [text for _, text in run.warnings if 'other headings followed' in text]
     assert len(gaps) == 2
     after = slice(-20, None)

@@ -1,4 +1,4 @@
-"""Epipolar matching, stereo triangulation and ray-sphere completion against synthetic truth."""
+"""Epipolar matching and stereo triangulation against synthetic truth."""
 
 import contextlib
 import time
@@ -15,22 +15,16 @@ from stereo_mocap.core.geometry.epipolar import (
     epipolar_lines,
     epipolar_residuals,
     match_candidates,
-    search_along_epipolar_line,
     undistorted_pixels,
 )
 from stereo_mocap.core.geometry.stereo import StereoRig
-from stereo_mocap.core.geometry.triangulation import (
-    Triangulation,
-    ray_sphere_point,
-    triangulate,
-)
+from stereo_mocap.core.geometry.triangulation import Triangulation, triangulate
 
 FOCAL_PX = 500.0
 BASELINE_M = 0.3
 SIGMA_PX = 0.5
 EXACT_M = 1e-6            # m, noiseless triangulation
 EXACT_PX = 1e-6           # px, noiseless reprojection and epipolar residuals
-RAY_SPHERE_M = 1e-9       # m, closed-form ray-sphere intersection
 
 
 def distorted_rig():
@@ -305,140 +299,6 @@ def test_match_candidates_timing_for_a_body():
     assert per_frame < 0.01, f'{per_frame * 1e3:.2f} ms for 16 markers'
 
 
-# --- search along an epipolar line ----------------------------------------------------------
-
-
-def on_line_distractors(rig, left_pixel, depths_m):
-    """Right pixels of points along the left ray through ``left_pixel``: all on its line."""
-    ray = np.append(rig.left.undistort_pixels(left_pixel[None])[0], 1.0)
-    return rig.right.project(rig.left_to_right(np.outer(depths_m, ray)))
-
-
-@pytest.mark.parametrize('rig_name', list(RIGS))
-def test_search_finds_the_blob_on_the_line_among_distractors(rig_name):
-    rig = RIGS[rig_name]()
-    _, left, right = rows_apart_points(rig)
-    joint = 7
-    rng = np.random.default_rng(40)
-    # Off-line distractors: the other markers' blobs, plus blobs 4-40 px above/below the truth.
-    others = np.delete(right, joint, axis=0)
-    shifted = right[joint] + np.stack([rng.uniform(-30, 30, 6),
-                                       rng.choice([-1, 1], 6) * rng.uniform(4, 40, 6)], axis=1)
-    candidates = np.vstack([others, shifted, right[joint] + [0.3, -0.2]])
-    truth = len(candidates) - 1
-    found = search_along_epipolar_line(rig, left[joint], 'left', candidates, 2.0)
-    assert found.index == truth and found.residual_px < 0.5
-    # And the other way round: a right marker's partner among the left blobs.
-    index, residual = search_along_epipolar_line(rig, right[joint], 'right', left, 2.0)
-    assert index == joint and residual < EXACT_PX
-    # Outside the tolerance: nothing.
-    assert search_along_epipolar_line(rig, left[joint], 'left', shifted, 2.0).index == -1
-
-
-def test_search_uses_the_prediction_among_blobs_on_the_line():
-    rig = RIGS['converged']()
-    _, left, right = rows_apart_points(rig)
-    joint = 4
-    # Three blobs on the joint's epipolar line (depths 1.8 m, the truth ~3.4 m, 8 m; > 20 px
-    # apart) plus one off it.
-    depths = [1.8, 8.0]
-    candidates = np.vstack([on_line_distractors(rig, left[joint], depths), right[joint],
-                            right[joint] + [3.0, 25.0]])
-    residuals = epipolar_residuals(rig, np.repeat(left[joint:joint + 1], 3, axis=0),
-                                   candidates[:3])
-    assert residuals.max() < EXACT_PX         # all on the line: only the prediction decides
-    predicted = right[joint] + [-5.0, 4.0]
-    found = search_along_epipolar_line(rig, left[joint], 'left', candidates, 2.0,
-                                       near_px=predicted, max_distance_px=12.0)
-    assert found.index == 2
-    # Predicted next to a distractor: the distractor wins, as asked.
-    found = search_along_epipolar_line(rig, left[joint], 'left', candidates, 2.0,
-                                       near_px=candidates[1] + [1.0, 1.0])
-    assert found.index == 1
-    # Nothing on the line within max_distance_px of the prediction.
-    far = search_along_epipolar_line(rig, left[joint], 'left', candidates, 2.0,
-                                     near_px=right[joint] + [0.0, 30.0], max_distance_px=8.0)
-    assert far.index == -1 and np.isnan(far.residual_px)
-    # A NaN prediction is no prediction: smallest residual (the truth ties at ~0, the
-    # distractors are exact too, so check only that a blob on the line is returned).
-    unsure = search_along_epipolar_line(rig, left[joint], 'left', candidates, 2.0,
-                                        near_px=[np.nan, np.nan], max_distance_px=8.0)
-    assert unsure.index in (0, 1, 2)
-
-
-def test_search_respects_the_depth_range():
-    rig = RIGS['parallel']()
-    left_pixel = np.array([369.5, 200.0])
-    # Same row: 30 m away, behind, and 3 m.
-    candidates = np.array([[364.5, 200.0], [409.5, 200.0], [319.5, 200.0]])
-    found = search_along_epipolar_line(rig, left_pixel, 'left', candidates, 2.0,
-                                       near_px=[366.0, 200.0])
-    assert found.index == 2
-    assert search_along_epipolar_line(rig, left_pixel, 'left', candidates[:2], 2.0).index == -1
-
-
-# --- ray-sphere completion ------------------------------------------------------------------
-
-
-@pytest.mark.parametrize('view', ['left', 'right'])
-@pytest.mark.parametrize('rig_name', list(RIGS))
-def test_ray_sphere_recovers_a_joint_seen_in_one_view(rig_name, view):
-    rig = RIGS[rig_name]()
-    rng = np.random.default_rng(50)
-    joints, left, right = visible_points(rig, rng, 40, (2.5, 3.5))
-    direction = rng.normal(size=(40, 3))
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    lengths = rng.uniform(0.2, 0.5, 40)
-    parents = joints + lengths[:, None] * direction
-    pixels = left if view == 'left' else right
-    # The prior: the truth with a 3 cm prediction error, far less than the gap between roots.
-    prior = joints + rng.normal(0.0, 0.03, size=joints.shape)
-    point, on_sphere = ray_sphere_point(rig, view, pixels, parents, lengths, prior)
-    assert point.shape == (40, 3) and on_sphere.all()
-    np.testing.assert_allclose(point, joints, rtol=0, atol=1e-6)
-    # Single-joint form: (2,) pixel, (3,) centre, scalar radius.
-    single = ray_sphere_point(rig, view, pixels[0], parents[0], lengths[0], prior[0])
-    assert single.point.shape == (3,) and single.on_sphere is True
-    np.testing.assert_allclose(single.point, joints[0], rtol=0, atol=1e-6)
-
-
-def test_ray_sphere_picks_the_intersection_nearer_the_prior():
-    rig = RIGS['parallel']()
-    parent = np.array([0.1, -0.2, 3.0])
-    ray = np.array([0.0, 0.0, 1.0])                  # the left principal ray
-    pixel = rig.left.project(ray[None])[0]
-    # Closest approach of the ray to the parent is at z = 3 (distance 0.2236 m); with a
-    # 0.3 m bone the two roots are at z = 3 -+ sqrt(0.09 - 0.05) = 3 -+ 0.2.
-    near, far = np.array([0.0, 0.0, 2.8]), np.array([0.0, 0.0, 3.2])
-    for prior, expected in [(None, near), ([0.0, 0.0, 2.7], near), ([0.05, 0.0, 3.15], far),
-                            ([np.nan] * 3, near)]:
-        point, on_sphere = ray_sphere_point(rig, 'left', pixel, parent, 0.3, prior)
-        assert on_sphere
-        np.testing.assert_allclose(point, expected, rtol=0, atol=RAY_SPHERE_M)
-    # The camera inside the sphere: only the root in front of the camera counts.
-    point, on_sphere = ray_sphere_point(rig, 'left', pixel, [0.0, 0.0, 0.5], 1.0, near)
-    assert on_sphere
-    np.testing.assert_allclose(point, [0.0, 0.0, 1.5], rtol=0, atol=RAY_SPHERE_M)
-
-
-def test_ray_sphere_miss_returns_the_closest_ray_point_and_says_so():
-    rig = RIGS['converged']()
-    parent = np.array([0.4, 0.1, 3.0])
-    pixel = np.array([300.0, 250.0])
-    point, on_sphere = ray_sphere_point(rig, 'right', pixel, parent, 0.05)
-    assert on_sphere is False
-    # On the right ray ...
-    np.testing.assert_allclose(rig.right.project(rig.left_to_right(point[None]))[0], pixel,
-                               rtol=0, atol=1e-6)
-    # ... where the offset to the centre is perpendicular to the ray (closest approach).
-    ray = point - rig.right_centre
-    assert abs(np.dot(ray / np.linalg.norm(ray), point - parent)) < 1e-9
-    assert np.linalg.norm(point - parent) > 0.05
-    # A sphere behind the camera has no point in front of it.
-    point, on_sphere = ray_sphere_point(rig, 'left', [320.0, 240.0], [0.0, 0.0, -3.0], 0.3)
-    assert not on_sphere and np.isnan(point).all()
-
-
 # --- missing values and malformed input -----------------------------------------------------
 
 
@@ -464,12 +324,6 @@ def test_nan_and_inf_rows_give_nan_rows_without_warnings():
         all_nan = triangulate(rig, np.full((3, 2), np.nan), np.full((3, 2), np.nan))
         assert np.isnan(all_nan.points).all()
         assert triangulate(rig, np.zeros((0, 2)), np.zeros((0, 2))).points.shape == (0, 3)
-        assert search_along_epipolar_line(rig, [np.nan, 1.0], 'left', right, 2.0).index == -1
-        point, on_sphere = ray_sphere_point(rig, 'left', left[[0, 1]],
-                                            [[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]], 0.3)
-        assert np.isnan(point[1]).all() and not on_sphere[1]
-        point, on_sphere = ray_sphere_point(rig, 'left', left[0], [np.nan, 0.0, 3.0], 0.3)
-        assert np.isnan(point).all() and not on_sphere
 
 
 @pytest.mark.parametrize('call', [
@@ -484,20 +338,6 @@ def test_nan_and_inf_rows_give_nan_rows_without_warnings():
     lambda rig: match_candidates(rig, np.zeros((2, 2)), np.zeros((2, 2)), -1.0),
     lambda rig: match_candidates(rig, np.zeros((2, 2)), np.zeros((2, 2)), np.nan),
     lambda rig: match_candidates(rig, np.zeros((2, 2)), np.zeros((2, 2)), 2.0, 5.0, 1.0),
-    lambda rig: search_along_epipolar_line(rig, np.zeros((1, 2)), 'left', np.zeros((3, 2)), 2.0),
-    lambda rig: search_along_epipolar_line(rig, np.zeros(2), 'up', np.zeros((3, 2)), 2.0),
-    lambda rig: search_along_epipolar_line(rig, np.zeros(2), 'left', np.zeros(3), 2.0),
-    lambda rig: search_along_epipolar_line(rig, np.zeros(2), 'left', np.zeros((3, 2)), 2.0,
-                                           max_distance_px=5.0),
-    lambda rig: search_along_epipolar_line(rig, np.zeros(2), 'left', np.zeros((3, 2)), 2.0,
-                                           near_px=np.zeros(3)),
-    lambda rig: ray_sphere_point(rig, 'middle', np.zeros(2), np.zeros(3), 0.3),
-    lambda rig: ray_sphere_point(rig, 'left', np.zeros(2), np.zeros(2), 0.3),
-    lambda rig: ray_sphere_point(rig, 'left', np.zeros((2, 2)), np.zeros((3, 3)), 0.3),
-    lambda rig: ray_sphere_point(rig, 'left', np.zeros(2), np.zeros(3), -0.3),
-    lambda rig: ray_sphere_point(rig, 'left', np.zeros(2), np.zeros(3), np.nan),
-    lambda rig: ray_sphere_point(rig, 'left', np.zeros((2, 2)), np.zeros((2, 3)), [0.3] * 3),
-    lambda rig: ray_sphere_point(rig, 'left', np.zeros(2), np.zeros(3), 0.3, np.zeros(2)),
 ])
 def test_malformed_input_raises(call):
     with pytest.raises(StereoMocapError) as info:

@@ -13,7 +13,7 @@ from stereo_mocap.core.errors import CalibrationError, StereoMocapError
 from stereo_mocap.core.geometry.camera_info_yaml import write_stereo_calibration
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.geometry.world_pose_yaml import read_world_pose, write_world_pose
-from stereo_mocap.core.pipeline import StereoPipeline, make_reconstructor
+from stereo_mocap.core.pipeline import StereoPipeline
 from stereo_mocap.core.scene.session import a_pose_rotations
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene, rig_pose_in_world
 from stereo_mocap.core.skeleton.world import body_axis_world, world_from_standing
@@ -94,11 +94,6 @@ def test_the_tracker_derives_the_rig_pose_from_a_rendered_a_pose():
     assert np.linalg.norm(position - scene.left_position) < POSITION_TOLERANCE_M
     assert np.mean(errors) < 0.01       # the joints in the true world frame, metres
     assert 'derived from the person\'s start pose' in derived.describe()
-
-
-def test_the_points_model_needs_a_world_pose():
-    with pytest.raises(StereoMocapError, match='model points needs the world pose'):
-        make_reconstructor(StereoRig.converged(640, 480, 500.0, 0.3, 0.0), None, 'points')
 
 
 @pytest.mark.parametrize('case', ['synthetic rig', 'pitched rig'])

@@ -25,7 +25,7 @@ import numpy as np
 from stereo_mocap.core.evaluation import (
     Scores,
     after_frame,
-    core_costs,
+    core_cost,
     render_frames,
     run_scene,
     score,
@@ -70,10 +70,10 @@ ORACLE = 'oracle'
 DEPTH_EDGES_M = np.array([2.0, 3.0, 4.0, 5.0, 5.5, 6.0, 6.5])
 DETECTION_FRAME_STEP = 3
 
-# Method variants: name -> how it changes the pipeline's configuration. A variant is one line.
+# Method variants: name -> how it changes the pipeline's configuration. A variant is one line;
+# the first is the method the targets are judged on (the skeleton tracker as configured).
 VARIANTS: dict[str, Callable[[PipelineConfig], PipelineConfig]] = {
-    'skeleton': lambda c: replace(c, model='skeleton'),
-    'points (previous)': lambda c: replace(c, model='points'),
+    'skeleton': lambda c: c,
 }
 
 
@@ -207,7 +207,7 @@ def _gap_row(name: str, scene: SyntheticStereoScene, frames: list, gap: tuple[in
     kept = [f for f in frames if not first <= f.truth.frame_index < last]
     cells, switched = [], False
     for search in (NO_SEARCH, base.skeleton.search):
-        config = replace(base, model='skeleton', skeleton=replace(base.skeleton, search=search))
+        config = replace(base, skeleton=replace(base.skeleton, search=search))
         run = after_frame(run_scene(scene, config, kept), last)
         s = score(run)
         cells.append(f'{_number(s.mpjpe_mean_mm)} / {_number(s.mpjpe_tracked_mm)} / '
@@ -366,13 +366,12 @@ def main(argv=None) -> int:
             rows.append(_row(name, variant, scores, result.scores[ORACLE]))
             print(rows[-1], flush=True)
         scene_rows.append(result.scene_row)
-    cost_rows = ['| scene | core | median ms/frame | p99 ms/frame |', '|---|---|---|---|']
+    cost_rows = ['| scene | median ms/frame | p99 ms/frame |', '|---|---|---|']
     for bench in benchmark_scenes(duration):
         if bench.name in COST_SCENES and (not args.only or args.only in bench.name):
             scene = SyntheticStereoScene(bench.config)
-            for cost in core_costs(scene, render_frames(scene), base):
-                cost_rows.append(f'| {bench.name} | {cost.name} | {cost.median_ms:.1f} | '
-                                 f'{cost.p99_ms:.1f} |')
+            cost = core_cost(scene, render_frames(scene), base)
+            cost_rows.append(f'| {bench.name} | {cost.median_ms:.1f} | {cost.p99_ms:.1f} |')
     elapsed = time.perf_counter() - started
     print('\n' + '\n'.join(cost_rows))
     print('\n' + '\n'.join(scene_rows))
@@ -412,10 +411,12 @@ def main(argv=None) -> int:
         '',
         '## Cost of the per-frame core',
         '',
-        'The skeleton tracker against the per-joint reconstruction it replaces, on the same '
-        'recorded tracker observations, one after the other in the same run '
-        '(`evaluation.core_costs`; the LK trackers\' own time is not included). Target: '
-        'median <= 5 ms, p99 <= 15 ms.',
+        'The skeleton tracker alone, replaying the LK trackers\' observations recorded in a '
+        'first pass (`evaluation.core_cost`; their own time is not included). Target: median '
+        '<= 5 ms, p99 <= 15 ms. Until the run at commit 087ad29 (this file as committed in '
+        '3947fcd) the table also timed the per-joint reconstruction the tracker replaced, on '
+        'the same observations; that reconstruction has since been removed '
+        '(`docs/architecture.md`, "Departures from the target design").',
         '',
         *cost_rows,
         '',

@@ -21,7 +21,6 @@ from stereo_mocap.core.metrics import (
     state_shares,
 )
 from stereo_mocap.core.pipeline import PipelineConfig, StereoPipeline
-from stereo_mocap.core.reconstruction import StereoReconstructor
 from stereo_mocap.core.scene.synthetic import GroundTruth, StereoFrame, SyntheticStereoScene
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker
 from stereo_mocap.core.states import TrackState
@@ -128,8 +127,7 @@ def fully_visible_in_both(truth: GroundTruth) -> np.ndarray:
 def run_scene(scene: SyntheticStereoScene, config: PipelineConfig | None = None,
               frames: list[StereoFrame] | None = None) -> SequenceRun:
     """Run a fresh pipeline over a scene (or over frames already rendered from it)."""
-    pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position), config,
-                              scene.skeleton)
+    pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position), config)
     truth_points, truth_rotations, truth_visible = [], [], []
     points, states, rotations, dofs, seconds, warnings = [], [], [], [], [], []
     frames = render_frames(scene) if frames is None else frames
@@ -203,43 +201,36 @@ def after_frame(run: SequenceRun, first: int) -> SequenceRun:
 
 @dataclass(frozen=True)
 class CoreCost:
-    """Time per stereo frame of the per-frame core alone (trackers' work excluded).
+    """Time per stereo frame of the skeleton tracker alone (the LK trackers' work excluded).
 
     Attributes:
-        name: which core.
         median_ms, p99_ms: median and 99th percentile, milliseconds.
     """
 
-    name: str
     median_ms: float
     p99_ms: float
 
 
-def core_costs(scene: SyntheticStereoScene, frames: list[StereoFrame],
-               config: PipelineConfig | None = None) -> list[CoreCost]:
-    """Time the skeleton tracker and the per-joint reconstruction on the same observations.
+def core_cost(scene: SyntheticStereoScene, frames: list[StereoFrame],
+              config: PipelineConfig | None = None) -> CoreCost:
+    """Time the skeleton tracker on recorded tracker observations.
 
-    The two LK trackers run once, driven by the skeleton tracker's hints; their observations
-    are recorded, then each core replays all of them in turn, in this process and run, so the
-    two figures compare like with like on whatever machine runs this.
+    The pipeline runs once to record the two LK trackers' observations (driven by the
+    tracker's hints); a fresh skeleton tracker then replays them alone, so the figure is the
+    per-frame core's own cost on whatever machine runs this.
     """
     config = config or PipelineConfig()
-    pipeline = StereoPipeline(scene.rig, (scene.world_from_left, scene.left_position),
-                              replace(config, model='skeleton'), scene.skeleton)
+    world = (scene.world_from_left, scene.left_position)
+    pipeline = StereoPipeline(scene.rig, world, config)
     observations = []
     for frame in frames:
         result = pipeline.process(frame.truth.stamp_s, frame.left_image, frame.right_image)
         observations.append((frame.truth.stamp_s, result.left, result.right))
-    out = []
-    for name, core in (('skeleton tracker', SkeletonTracker(
-            scene.rig, (scene.world_from_left, scene.left_position), config.skeleton)),
-                       ('per-joint reconstruction (previous)', StereoReconstructor(
-            scene.rig, (scene.world_from_left, scene.left_position), config.reconstruction))):
-        seconds = []
-        for stamp, left, right in observations:
-            started = time.perf_counter()
-            core.update(stamp, left, right)
-            seconds.append(time.perf_counter() - started)
-        ms = 1000.0 * np.asarray(seconds)
-        out.append(CoreCost(name, float(np.median(ms)), float(np.percentile(ms, 99))))
-    return out
+    tracker = SkeletonTracker(scene.rig, world, config.skeleton)
+    seconds = []
+    for stamp, left, right in observations:
+        started = time.perf_counter()
+        tracker.update(stamp, left, right)
+        seconds.append(time.perf_counter() - started)
+    ms = 1000.0 * np.asarray(seconds)
+    return CoreCost(float(np.median(ms)), float(np.percentile(ms, 99)))

@@ -1,7 +1,6 @@
-"""One stereo frame's 3D result, whichever per-frame core made it.
+"""One stereo frame's 3D result, as the per-frame core makes it.
 
-The skeleton tracker (``core/skeleton/tracker.py``) and the per-joint reconstruction
-(``core/reconstruction.py``, the previous method) both return it; the pipeline, the
+The skeleton tracker (``core/skeleton/tracker.py``) returns it; the pipeline, the
 triangulator node and the benchmarks read it.
 """
 

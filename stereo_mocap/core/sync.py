@@ -667,14 +667,12 @@ class PersonSkeleton:
         skeleton: the person's segment offsets and pelvis height.
         version: the person model's version (increments when the skeleton changes).
         calibrated: whether the calibration is done (the skeleton is held from now on).
-        model: the reconstruction model that owns it ('skeleton' or 'points').
         stamp_ns: the stamp of the pair after which it holds, None before the first pair.
     """
 
     skeleton: Skeleton
     version: int
     calibrated: bool
-    model: str = 'skeleton'
     stamp_ns: int | None = None
 
 
@@ -690,8 +688,7 @@ class PersonWatch:
 
     def changed(self, person: PersonSkeleton) -> bool:
         """Whether ``person`` differs from the one seen last (its stamp aside); notes it."""
-        key = (person.version, person.calibrated, person.model,
-               np.asarray(person.skeleton.offsets).tobytes(),
+        key = (person.version, person.calibrated, np.asarray(person.skeleton.offsets).tobytes(),
                float(person.skeleton.pelvis_height))
         if key == self._last:
             return False

@@ -8,10 +8,8 @@ against the nodes themselves); ``readme_tables()`` is the markdown between the R
 """
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 
-from stereo_mocap.core.reconstruction import ReconstructionConfig
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
 from stereo_mocap.core.sync import HintGateConfig
 from stereo_mocap.core.tracking.lk_tracker import TrackerConfig
@@ -29,13 +27,12 @@ NODE_CONFIGS = {
     'lk_tracker': ((LkTrackerSettings, ''), (HintGateConfig, ''), (TrackerConfig, ''),
                    (LogSettings, '')),
     'triangulator': ((TriangulatorSettings, ''), (LogSettings, ''),
-                     (ReconstructionConfig, ''), (SkeletonTrackerConfig, SKELETON_PREFIX)),
+                     (SkeletonTrackerConfig, SKELETON_PREFIX)),
     'skeleton_solver': ((SolverSettings, ''), (LogSettings, '')),
     'recorder': ((RecorderSettings, ''),),
 }
 BEGIN, END = '<!-- parameters: made by stereo_mocap.nodes.parameter_tables -->', \
     '<!-- parameters: end -->'
-_NOTES = {ReconstructionConfig: 'model points', SkeletonTrackerConfig: 'model skeleton'}
 
 
 def node_parameters(node: str) -> list[Tunable]:
@@ -68,30 +65,23 @@ def _table(items: list[Tunable]) -> list[str]:
 
 
 def readme_tables() -> str:
-    """The markdown of every node's parameter table (the skeleton model's folded away)."""
+    """The markdown of every node's parameter table (the skeleton tracker's folded away)."""
     out = [BEGIN]
     for node, configs in NODE_CONFIGS.items():
         out += ['', f'#### {node}', '']
         main, folded = [], []
         for config, prefix in configs:
             items = tunables(config, prefix)
-            note = _NOTES.get(config)
             if config is SkeletonTrackerConfig:
                 folded = items
                 continue
-            if note:
-                items = [_with_note(item, note) for item in items]
             main += items
         out += _table(main)
         if folded:
             out += ['', f'<details><summary>{len(folded)} <code>skeleton.*</code> parameters '
-                    f'(model skeleton): every <code>SkeletonTrackerConfig</code> field and '
-                    f'its parts\'</summary>', '', *_table(folded), '', '</details>']
+                    f'(the skeleton tracker): every <code>SkeletonTrackerConfig</code> field '
+                    f'and its parts\'</summary>', '', *_table(folded), '', '</details>']
     return '\n'.join(out + ['', END])
-
-
-def _with_note(item: Tunable, note: str) -> Tunable:
-    return replace(item, description=f'{item.description} ({note})')
 
 
 def rewrite(readme: Path) -> bool:

@@ -1,7 +1,7 @@
 """The nodes' one way to have parameters: declared, read and checked from config dataclasses.
 
 Every node parameter is a field of a config dataclass with tunable metadata
-(``core.tunables``): the core's configs (``TrackerConfig``, ``ReconstructionConfig``,
+(``core.tunables``): the core's configs (``TrackerConfig``, ``HintGateConfig``,
 ``SkeletonTrackerConfig``, ...) or a node's own settings dataclass for what only the node
 has (topics, frame ids, ``log_throttle_s``). ``declare_config`` declares each one read-only
 with its description, unit and range in the ROS descriptor (``ros2 param describe`` shows
@@ -49,15 +49,9 @@ class InvalidParameterError(ParameterException, StereoMocapError):
         Exception.__init__(self, message)
 
 
-def descriptor(item: Tunable, note: str = '') -> ParameterDescriptor:
-    """The read-only ROS descriptor of a tunable: its meaning, unit, range or choices.
-
-    Args:
-        item: the parameter.
-        note: appended to the description in parentheses (e.g. 'model points').
-    """
-    text = item.meaning() + (f' ({note})' if note else '')
-    out = ParameterDescriptor(description=text, read_only=True)
+def descriptor(item: Tunable) -> ParameterDescriptor:
+    """The read-only ROS descriptor of a tunable: its meaning, unit, range or choices."""
+    out = ParameterDescriptor(description=item.meaning(), read_only=True)
     if item.choices is not None:
         out.additional_constraints = f'one of: {", ".join(item.choices)}'
     elif item.low is not None:
@@ -70,14 +64,13 @@ def descriptor(item: Tunable, note: str = '') -> ParameterDescriptor:
     return out
 
 
-def declare_config(node, config: Any, prefix: str = '', note: str = '') -> Any:
+def declare_config(node, config: Any, prefix: str = '') -> Any:
     """Declare a config dataclass's tunables on ``node``, read them and build the config.
 
     Args:
         node: the rclpy node (before any other use of these names).
         config: the config dataclass, or an instance whose values are the defaults.
         prefix: put before every parameter name (``'skeleton.'``).
-        note: appended to every description (e.g. 'model points').
 
     Returns:
         The config with the values given (command line, params file) or the defaults.
@@ -88,18 +81,18 @@ def declare_config(node, config: Any, prefix: str = '', note: str = '') -> Any:
     """
     values = {}
     for item in tunables(config, prefix):
-        values[item.name] = declare(node, item, note)
+        values[item.name] = declare(node, item)
     return with_values(config, values, prefix)
 
 
-def declare(node, item: Tunable, note: str = '') -> Any:
+def declare(node, item: Tunable) -> Any:
     """Declare one tunable on ``node`` and return its checked value (tuples for arrays)."""
     default = list(item.default) if isinstance(item.default, tuple) else item.default
     if isinstance(default, list) and not default:
         # An empty array has no type of its own: declare the type; unset reads as empty.
         default = _ARRAY_TYPES[item.item_type or str]
     try:
-        node.declare_parameter(item.name, default, descriptor(item, note))
+        node.declare_parameter(item.name, default, descriptor(item))
         value = node.get_parameter(item.name).value
     except ParameterUninitializedException:
         return ()

@@ -189,8 +189,7 @@ class SkeletonSolver(Node):
             if person.calibrated and not _same_skeleton(person.skeleton, self._urdf_skeleton):
                 self._publish_urdf(person.skeleton)
                 self.get_logger().info(
-                    f'person calibrated (version {person.version}, model {person.model}): '
-                    f'robot_description updated')
+                    f'person calibrated (version {person.version}): robot_description updated')
 
     def destroy_node(self) -> None:
         """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""

@@ -25,8 +25,8 @@ Sources (``source`` parameter):
   goes back), so nodes run with ``use_sim_time:=true`` see the recorded time. With ``loop``
   the bag starts again after one frame period; the passes after the first are restamped on
   the replay clock (recorded stamp + loop x pass length, ``StereoPair.clock_ns``), so stamps
-  keep growing with ``/clock`` as in synthetic mode (the triangulator's predictors need time
-  to run forward). Image topics holding ``sensor_msgs/CompressedImage`` (a camera driver's
+  keep growing with ``/clock`` as in synthetic mode (the triangulator's motion model needs
+  time to run forward). Image topics holding ``sensor_msgs/CompressedImage`` (a camera driver's
   image_transport recording, or ``make demo ARGS="--record-images=jpeg"``) are replayed the
   same way, on ``stereo/{left,right}/image_raw/compressed`` instead of ``image_raw``. No
   ground truth is published in bag
@@ -553,7 +553,7 @@ class StereoSource(Node):
                 messages = (pair.left, pair.left_info, pair.right, pair.right_info)
                 if pair.loop:
                     # Later passes are stamped on the replay clock, so stamps keep growing
-                    # like /clock (the triangulator's predictors need time to run forward).
+                    # like /clock (the triangulator's motion model needs time to run forward).
                     messages = [cdr_with_header_stamp(data, pair.clock_ns) for data in messages]
                 # Each image, then its camera_info, as the synthetic source: with camera_info
                 # first, a recorder alongside the graph kept only the first camera_info of

@@ -1,9 +1,9 @@
 """triangulator: pairs the two trackers' joints by stamp and reconstructs the 3D skeleton.
 
-The only node that knows both cameras. It hosts the per-frame stereo core object of
-``core.pipeline`` (``make_reconstructor``; ``model``: the skeleton tracker, ``skeleton``, or
-the per-joint points reconstruction, ``points``), built once both camera_info messages have
-arrived (``conversions.stereo_rig_from_camera_infos``); until then it says, throttled, which
+The only node that knows both cameras. It hosts the per-frame stereo core object, the
+skeleton tracker (``core.skeleton.tracker.SkeletonTracker``, as ``core.pipeline`` runs it),
+built once both camera_info messages have arrived
+(``conversions.stereo_rig_from_camera_infos``); until then it says, throttled, which
 camera_info it waits for, and holds the joints_2d frames that arrive meanwhile
 (``sync_buffer_size`` per camera; the overflow is counted as dropped).
 
@@ -39,8 +39,6 @@ Topics (relative; in the default namespace they are the architecture's names):
 Parameters (read once at start-up, ranges checked by ROS, combinations by the core's config
 dataclasses):
 
-- ``model`` (default 'skeleton'): 'skeleton' (``core.skeleton.tracker.SkeletonTracker``) or
-  'points' (``core.reconstruction.StereoReconstructor``, kept for comparison).
 - ``sync_tolerance_s`` (0-1, default 0.001): largest stamp difference of a left/right pair.
 - ``sync_buffer_size`` (1-1000, default 10): unpaired frames kept per camera
   (``config/stereo_mocap.yaml`` sets 60, 0.5 s at 120 fps: one tracker may fall that far
@@ -60,17 +58,14 @@ dataclasses):
   (3 doubles, m): the left optical frame's pose in the world frame (z up), both or neither;
   ``calibrate --world`` writes them as a params file from a board on the floor, and the
   synthetic scene's graph passes its rig's (``config/calibration/synthetic_world.yaml``).
-  Unset (the default), model 'skeleton' derives the world from the person's start pose
+  Unset (the default), the tracker derives the world from the person's start pose
   (``core.skeleton.world``: up from the ankles to the head, origin on the floor under the
-  pelvis, x the facing direction) and logs each step; model 'points' refuses to start.
-- model 'skeleton': every ``SkeletonTrackerConfig`` field as ``skeleton.<field>``, its
-  parts' fields as ``skeleton.<part>.<field>`` (``skeleton.body_height_m``,
-  ``skeleton.fit.iterations``, ``skeleton.person.frames``, ...; see ``core.skeleton``),
-  declared from the dataclasses themselves, so a new field is a parameter at once; their
-  defaults are the code's (``config/stereo_mocap.yaml`` lists them commented out).
-- model 'points': every ``ReconstructionConfig`` field under its own name
-  (``epipolar_tolerance_px``, ``max_reprojection_px``, ``bone_tolerance``, ``predictor``,
-  ...; see ``core.reconstruction``).
+  pelvis, x the facing direction) and logs each step.
+- every ``SkeletonTrackerConfig`` field as ``skeleton.<field>``, its parts' fields as
+  ``skeleton.<part>.<field>`` (``skeleton.body_height_m``, ``skeleton.fit.iterations``,
+  ``skeleton.person.frames``, ...; see ``core.skeleton``), declared from the dataclasses
+  themselves, so a new field is a parameter at once; their defaults are the code's
+  (``config/stereo_mocap.yaml`` lists them commented out).
 - ``log_throttle_s`` (s): at most one log line per condition per this period.
 
 Single-threaded: one callback runs at a time, so the buffers and the reconstructor need no lock.
@@ -86,17 +81,9 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_msgs.msg import String
 
-from stereo_mocap.core.body.skeleton import Skeleton
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.health import ERROR, WARN, Health, HealthWatch
-from stereo_mocap.core.pipeline import (
-    MODELS,
-    check_model,
-    check_world,
-    make_reconstructor,
-    person_of,
-)
-from stereo_mocap.core.reconstruction import ReconstructionConfig
+from stereo_mocap.core.pipeline import person_of
 from stereo_mocap.core.skeleton.config import SkeletonTrackerConfig
 from stereo_mocap.core.skeleton.tracker import SkeletonTracker
 from stereo_mocap.core.skeleton.world import describe_world
@@ -118,12 +105,8 @@ from stereo_mocap.ros import conversions
 
 @dataclass(frozen=True)
 class TriangulatorSettings:
-    """The triangulator's own parameters (the models' are their config dataclasses')."""
+    """The triangulator's own parameters (the tracker's are its config dataclasses')."""
 
-    # No ``choices``: check_model's message is the one the pipeline gives too.
-    model: str = tunable(
-        'skeleton', f'reconstruction model: {" | ".join(MODELS)} (the skeleton tracker, or the '
-        f'per-joint points reconstruction)')
     sync_tolerance_s: float = tunable(
         0.001, 'largest stamp difference of a left/right joints_2d pair', 's', 0.0, 1.0)
     sync_buffer_size: int = tunable(10, 'unpaired joints_2d frames kept per camera', '', 1,
@@ -136,12 +119,12 @@ class TriangulatorSettings:
         'a new sequence (reconstruction reset); one less far back, or equal, is late: '
         'dropped', 's', 1e-6, 1e6)
     world_frame: str = tunable('world', 'frame_id of skeleton/points (z up)')
-    # No default: unset, the skeleton model derives the world from the person.
+    # No default: unset, the tracker derives the world from the person.
     world_from_left_rotation: tuple[float, ...] = tunable(
         (), 'world-from-left-optical rotation (z up), 9 numbers, row-major; both world_from_'
         'left_* or neither (calibrate --world writes them; the synthetic graph passes '
-        'config/calibration/synthetic_world.yaml); unset: model skeleton derives the world '
-        'from the person (logged), model points stops at start-up', item_type=float)
+        'config/calibration/synthetic_world.yaml); unset: derived from the person (logged)',
+        item_type=float)
     world_from_left_translation: tuple[float, ...] = tunable(
         (), 'left optical centre in the world frame, 3 numbers (unset: as the rotation)', 'm',
         item_type=float)
@@ -153,7 +136,7 @@ SKELETON_PREFIX = 'skeleton.'
 def _world_from_left(settings: TriangulatorSettings) -> tuple[np.ndarray, np.ndarray] | None:
     """The left optical frame's (3, 3) rotation and (3,) position (m) in the world frame.
 
-    None when neither parameter is set (the skeleton model then derives the world).
+    None when neither parameter is set (the tracker then derives the world).
     """
     values = {name: value for name, value in (
         ('world_from_left_rotation', settings.world_from_left_rotation),
@@ -198,11 +181,7 @@ class Triangulator(Node):
         super().__init__(node_name, **kwargs)
         settings = declare_config(self, TriangulatorSettings)
         self._throttle_s = declare_config(self, LogSettings).log_throttle_s
-        self._model = check_model(settings.model)
-        self._points_config = declare_config(self, ReconstructionConfig, note='model points')
-        self._skeleton_config = declare_config(self, SkeletonTrackerConfig, SKELETON_PREFIX,
-                                               note='model skeleton')
-        self._default_skeleton = Skeleton.from_height(self._points_config.body_height_m)
+        self._skeleton_config = declare_config(self, SkeletonTrackerConfig, SKELETON_PREFIX)
 
         self._buffer_size = settings.sync_buffer_size
         self._reset_jump_s = settings.reset_jump_s
@@ -215,7 +194,6 @@ class Triangulator(Node):
         self._drops_seen = {'late': 0, 'duplicate': 0}
         self._world_frame = settings.world_frame
         self._world_from_left = _world_from_left(settings)
-        check_world(self._world_from_left, self._model)
         self._world_version = 0
 
         self._reconstructor = None
@@ -331,8 +309,8 @@ class Triangulator(Node):
             self.get_logger().error(f'camera_info pair rejected, still waiting: {error}',
                                     throttle_duration_sec=self._throttle_s)
             return
-        self._reconstructor = make_reconstructor(rig, self._world_from_left, self._model,
-                                                 self._skeleton_config, self._points_config)
+        self._reconstructor = SkeletonTracker(rig, self._world_from_left,
+                                              self._skeleton_config)
         self._publish_person_if_changed(None)
         world = (f'world frame from world_from_left_*: {describe_world(self._world_from_left)}'
                  if self._world_from_left is not None else
@@ -341,7 +319,7 @@ class Triangulator(Node):
                  'images)')
         self.get_logger().info(
             f'stereo rig from camera_info: {rig.left.width}x{rig.left.height}, baseline '
-            f'{rig.baseline_m:.3f} m; model {self._model}, triangulating into '
+            f'{rig.baseline_m:.3f} m; skeleton tracker, triangulating into '
             f'{self._points_pub.topic_name} ({self.dropped_no_calibration} joints_2d frames '
             f'dropped while waiting); {world}')
         # Pair and reconstruct, oldest first, the frames that waited for the calibration.
@@ -454,8 +432,7 @@ class Triangulator(Node):
     def _report_world(self) -> None:
         """Log each change of a world frame derived from the person (never throttled)."""
         tracker = self._reconstructor
-        if (isinstance(tracker, SkeletonTracker) and tracker.derived_world is not None
-                and tracker.world_version != self._world_version):
+        if tracker.derived_world is not None and tracker.world_version != self._world_version:
             self._world_version = tracker.world_version
             if tracker.derived_world.known:
                 self.get_logger().info(f'world frame {tracker.derived_world.describe()}')
@@ -473,7 +450,7 @@ class Triangulator(Node):
         self._silent = missing
 
     def _publish_person_if_changed(self, stamp_ns: int | None) -> None:
-        person = person_of(self._reconstructor, self._default_skeleton, stamp_ns)
+        person = person_of(self._reconstructor, stamp_ns)
         if not self._person_watch.changed(person):
             return
         self._person_pub.publish(conversions.person_to_msg(person))

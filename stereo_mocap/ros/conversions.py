@@ -75,7 +75,9 @@ The person (``/skeleton/person``, ``std_msgs/String``, latched)
 A JSON object: ``joint_names`` (``JOINT_NAMES``), ``offsets`` (16 x 3 metres, each joint's
 rest offset from its parent in the parent's frame, ``Skeleton.offsets``), ``pelvis_height``
 (m), ``version`` (the person model's, increments when the skeleton changes), ``calibrated``
-(the calibration is done and the skeleton held), ``model`` ('skeleton' or 'points') and
+(the calibration is done and the skeleton held), ``model`` (``PERSON_MODEL``, always
+'skeleton': the skeleton tracker's person model; the key is kept so the layout stays that of
+earlier recordings, when a second model could own the skeleton; it is not read back) and
 ``stamp_ns`` (the pair after which it holds; null before the first). Floats are written with
 Python's shortest round-trip repr, so the receiver gets the same float64 values.
 """
@@ -1040,6 +1042,10 @@ def cloud_to_joints(msg: PointCloud2) -> JointCloud:
                       joints['epipolar_residual'].astype(np.float64))
 
 
+#: The person message's ``model``: the skeleton tracker's, the one owner of the skeleton.
+PERSON_MODEL = 'skeleton'
+
+
 def person_to_msg(person: PersonSkeleton) -> String:
     """The person's skeleton as a ``/skeleton/person`` message (JSON; module docstring)."""
     return String(data=json.dumps({
@@ -1048,7 +1054,7 @@ def person_to_msg(person: PersonSkeleton) -> String:
         'pelvis_height': float(person.skeleton.pelvis_height),
         'version': int(person.version),
         'calibrated': bool(person.calibrated),
-        'model': str(person.model),
+        'model': PERSON_MODEL,
         'stamp_ns': None if person.stamp_ns is None else int(person.stamp_ns),
     }))
 
@@ -1086,8 +1092,7 @@ def person_from_msg(msg: String) -> PersonSkeleton:
                             pelvis_height=float(data['pelvis_height']))
     except (TypeError, ValueError) as error:
         raise PersonConversionError(f'person message: {error}') from None
-    return PersonSkeleton(skeleton, data['version'], data['calibrated'],
-                          str(data.get('model', 'skeleton')), stamp)
+    return PersonSkeleton(skeleton, data['version'], data['calibrated'], stamp)
 
 
 def _shaped(name: str, values, shape: tuple[int, ...]) -> np.ndarray:

@@ -1,8 +1,8 @@
-"""Epipolar geometry on a calibrated stereo rig: lines, residuals, matching and 1D search.
+"""Epipolar geometry on a calibrated stereo rig: lines, residuals and matching.
 
 Method section 4 (the paper's section 1.3): a marker at pixel m in one image has its partner on
 the epipolar line l' = F m in the other image. We use that to validate a left/right pair (its
-distance to the line, in pixels) and to search for a marker seen in only one view.
+distance to the line, in pixels) and to match the blobs of the two views one-to-one.
 
 Conventions:
     * Inputs are the cameras' raw (distorted) pixels, (u, v) with (0, 0) the centre of the
@@ -19,7 +19,6 @@ Conventions:
 """
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 
@@ -33,17 +32,15 @@ VIEWS = ('left', 'right')
 _MIN_SIN2_RAY_ANGLE = 1e-12
 
 
-def checked_pixels(name: str, pixels, single: bool = False) -> np.ndarray:
+def checked_pixels(name: str, pixels) -> np.ndarray:
     """Validate a pixel array and turn non-finite rows into NaN rows.
 
     Args:
         name: argument name, for the error message.
-        pixels: (N, 2) pixels, or (2,) when ``single``.
-        single: expect one pixel.
+        pixels: (N, 2) pixels.
 
     Returns:
-        (N, 2) float64 copy (or (2,) when ``single``); rows with any non-finite value are
-        all-NaN.
+        (N, 2) float64 copy; rows with any non-finite value are all-NaN.
 
     Raises:
         StereoMocapError: not numeric, or the wrong shape.
@@ -52,12 +49,10 @@ def checked_pixels(name: str, pixels, single: bool = False) -> np.ndarray:
         out = np.array(pixels, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise StereoMocapError(f'{name} must be a numeric array of pixels: {err}') from None
-    expected = '(2,)' if single else '(N, 2)'
-    if (single and out.shape != (2,)) or (not single and (out.ndim != 2 or out.shape[1] != 2)):
-        raise StereoMocapError(f'{name} must have shape {expected} (u, v pixels), '
+    if out.ndim != 2 or out.shape[1] != 2:
+        raise StereoMocapError(f'{name} must have shape (N, 2) (u, v pixels), '
                                f'got {out.shape}')
-    view = out.reshape(-1, 2)
-    view[~np.all(np.isfinite(view), axis=1)] = np.nan
+    out[~np.all(np.isfinite(out), axis=1)] = np.nan
     return out
 
 
@@ -292,90 +287,3 @@ def match_candidates(rig: StereoRig, left_px: np.ndarray, right_px: np.ndarray,
     order = np.lexsort((j, i, res))
     return CandidatePairs(i[order].astype(np.int64), j[order].astype(np.int64), res[order],
                           depth[order])
-
-
-class EpipolarMatch(NamedTuple):
-    """The result of a search along an epipolar line.
-
-    Attributes:
-        index: row of the chosen candidate, or -1 when none qualifies.
-        residual_px: its symmetric epipolar distance, pixels (NaN when ``index`` is -1).
-    """
-
-    index: int
-    residual_px: float
-
-
-def search_along_epipolar_line(rig: StereoRig, point_px: np.ndarray, view: str,
-                               candidates_px: np.ndarray, max_residual_px: float,
-                               near_px: np.ndarray | None = None,
-                               max_distance_px: float | None = None,
-                               min_depth_m: float = 0.3,
-                               max_depth_m: float = 20.0) -> EpipolarMatch:
-    """Find the partner, in the other view, of a marker seen in one view.
-
-    For a joint tracked in ``view`` but missing in the other image, look among that image's
-    unclaimed blobs for one on the epipolar line (symmetric distance <= ``max_residual_px``)
-    that triangulates to a depth in range. With ``near_px`` (the joint's predicted position in
-    the other image) the blob closest to it wins, and blobs farther than ``max_distance_px``
-    from it are refused; without it the smallest residual wins.
-
-    Args:
-        rig: the calibrated stereo pair.
-        point_px: (2,) raw pixel of the marker in ``view``. NaN gives no match.
-        view: 'left' or 'right', the view ``point_px`` is in; candidates are in the other.
-        candidates_px: (M, 2) raw pixels of the blobs in the other view (NaN rows ignored).
-        max_residual_px: epipolar tolerance, pixels (> 0).
-        near_px: optional (2,) raw pixel in the other view, the predicted position. A NaN
-            prediction counts as none (then ``max_distance_px`` is not applied).
-        max_distance_px: optional radius around ``near_px``, raw pixels (> 0); requires
-            ``near_px``.
-        min_depth_m: nearest accepted depth along both optical axes, metres.
-        max_depth_m: farthest accepted depth, metres.
-
-    Returns:
-        The chosen candidate's index and residual, or ``EpipolarMatch(-1, nan)``.
-
-    Raises:
-        StereoMocapError: wrong shapes, bad view or tolerances, or ``max_distance_px``
-            without ``near_px``.
-    """
-    point_px = checked_pixels('point_px', point_px, single=True)
-    check_view(view)
-    candidates_px = checked_pixels('candidates_px', candidates_px)
-    tolerance = _positive('max_residual_px', max_residual_px)
-    low, high = _depth_range(min_depth_m, max_depth_m)
-    if near_px is not None:
-        near_px = checked_pixels('near_px', near_px, single=True)
-        if np.isnan(near_px[0]):
-            near_px = None
-    elif max_distance_px is not None:
-        raise StereoMocapError('max_distance_px needs near_px, the position to measure from')
-    if max_distance_px is not None:
-        max_distance_px = _positive('max_distance_px', max_distance_px)
-    none = EpipolarMatch(-1, float('nan'))
-    if candidates_px.shape[0] == 0 or np.isnan(point_px[0]):
-        return none
-
-    points = np.broadcast_to(point_px, candidates_px.shape)
-    left_px, right_px = (points, candidates_px) if view == 'left' else (candidates_px, points)
-    left_norm = rig.left.undistort_pixels(left_px)
-    right_norm = rig.right.undistort_pixels(right_px)
-    k_left, k_right = rig.left.camera_matrix, rig.right.camera_matrix
-    residual = symmetric_epipolar_distance(rig.fundamental_matrix,
-                                           _homogeneous(left_norm) @ k_left[:2].T,
-                                           _homogeneous(right_norm) @ k_right[:2].T)
-    with np.errstate(invalid='ignore'):
-        ok = (residual <= tolerance) & _depth_ok(_ray_depths(rig, left_norm, right_norm),
-                                                 low, high)
-    if near_px is None:
-        score = residual
-    else:
-        score = np.linalg.norm(candidates_px - near_px, axis=1)
-        if max_distance_px is not None:
-            with np.errstate(invalid='ignore'):
-                ok &= score <= max_distance_px
-    if not np.any(ok):
-        return none
-    best = int(np.flatnonzero(ok)[np.argmin(score[ok])])
-    return EpipolarMatch(best, float(residual[best]))

@@ -1,4 +1,4 @@
-"""Stereo triangulation, and completion of a joint seen in one view from its bone length.
+"""Stereo triangulation: optimal correction, then linear triangulation, with its errors.
 
 All 3D points are metres in the LEFT camera's optical frame (z forward, x right, y down); all
 input pixels are the cameras' raw (distorted) pixels. Missing observations are NaN rows (inf
@@ -6,14 +6,12 @@ is treated the same) and come out as NaN rows; malformed input raises ``StereoMo
 """
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import cv2
 import numpy as np
 
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.geometry.epipolar import (
-    check_view,
     checked_pixels,
     symmetric_epipolar_distance,
     undistorted_pixels,
@@ -166,115 +164,3 @@ def triangulate(rig: StereoRig, left_px: np.ndarray, right_px: np.ndarray,
     for array in (points, reprojection, residual, behind):
         array.setflags(write=False)
     return Triangulation(points, reprojection, residual, behind)
-
-
-class RaySphereIntersection(NamedTuple):
-    """Where a viewing ray meets a sphere.
-
-    Attributes:
-        point: (3,) or (N, 3) float64 metres, left optical frame.
-        on_sphere: bool or (N,) bool, True when ``point`` is a true intersection; False when
-            the ray misses the sphere (then ``point`` is the ray point nearest the sphere) or
-            when there is no point at all (NaN input, or the sphere lies behind the camera).
-    """
-
-    point: np.ndarray
-    on_sphere: np.ndarray | bool
-
-
-def _checked_vectors(name: str, array, count: int, single: bool) -> np.ndarray:
-    try:
-        out = np.array(array, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise StereoMocapError(f'{name} must be a numeric array: {err}') from None
-    expected = (3,) if single else (count, 3)
-    if out.shape != expected:
-        raise StereoMocapError(f'{name} must have shape {expected} (metres, left optical '
-                               f'frame), got {out.shape}')
-    out = out.reshape(-1, 3)
-    out[~np.all(np.isfinite(out), axis=1)] = np.nan
-    return out
-
-
-def ray_sphere_point(rig: StereoRig, view: str, pixel_px: np.ndarray,
-                     centre_left: np.ndarray, radius_m, prefer_left: np.ndarray | None = None
-                     ) -> RaySphereIntersection:
-    """Place a joint seen in one view only, from its bone length to a triangulated parent.
-
-    The joint lies on the viewing ray of ``pixel_px`` and at ``radius_m`` (the bone length)
-    from its parent at ``centre_left``. A ray through a sphere meets it twice (the bone
-    pointing towards or away from the camera): the intersection nearer ``prefer_left``
-    (e.g. the joint's predicted position) is chosen, or the one nearer the camera when there
-    is no preference. Only intersections in front of the camera count.
-
-    If the ray misses the sphere (noise, or a wrong bone length), the result is the point on
-    the ray closest to the sphere surface, which is also the ray point closest to its centre,
-    with ``on_sphere`` False. If the whole sphere lies behind the camera, or an input row is
-    NaN, the point is NaN and ``on_sphere`` False.
-
-    Vectorised: pass (N, 2) pixels, (N, 3) centres, (N,) or scalar radii and optionally
-    (N, 3) preferences (NaN rows: no preference) to get (N, 3) points and (N,) flags.
-
-    Args:
-        rig: the calibrated stereo pair.
-        view: 'left' or 'right', the image the joint is seen in.
-        pixel_px: (2,) or (N, 2) raw pixels in ``view``.
-        centre_left: (3,) or (N, 3) parent joint position, metres, left optical frame.
-        radius_m: bone length(s), metres, finite and > 0.
-        prefer_left: optional (3,) or (N, 3) prior position, metres, left optical frame.
-
-    Returns:
-        The chosen point(s) and whether each lies on its sphere.
-
-    Raises:
-        StereoMocapError: bad view, shapes or radii.
-    """
-    check_view(view)
-    single = np.ndim(pixel_px) == 1
-    pixels = checked_pixels('pixel_px', pixel_px, single=single).reshape(-1, 2)
-    count = pixels.shape[0]
-    centres = _checked_vectors('centre_left', centre_left, count, single)
-    try:
-        radii = np.broadcast_to(np.asarray(radius_m, dtype=np.float64), (count,))
-    except (TypeError, ValueError):
-        raise StereoMocapError(f'radius_m must be a scalar or ({count},) array of metres, got '
-                               f'{np.shape(radius_m)}') from None
-    if not np.all(np.isfinite(radii) & (radii > 0.0)):
-        raise StereoMocapError(f'radius_m must be finite and positive (metres), got {radius_m}')
-    prefer = (np.full((count, 3), np.nan) if prefer_left is None
-              else _checked_vectors('prefer_left', prefer_left, count, single))
-
-    camera = rig.left if view == 'left' else rig.right
-    rays = np.concatenate([camera.undistort_pixels(pixels), np.ones((count, 1))], axis=1)
-    if view == 'right':
-        rays = rays @ rig.rotation     # R^T d, row-wise: right-frame rays into the left frame
-        origin = rig.right_centre
-    else:
-        origin = np.zeros(3)
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    # |o + t d - c|^2 = r^2 with unit d: t^2 + 2 b t + q = 0, b = d.(o - c), q = |o - c|^2 - r^2.
-    offset = origin - centres
-    b = np.sum(rays * offset, axis=1)
-    q = np.sum(offset * offset, axis=1) - radii ** 2
-    disc = b * b - q
-    with np.errstate(invalid='ignore'):
-        hit = disc >= 0.0
-        root = np.sqrt(np.where(hit, disc, 0.0))
-        near_t, far_t = -b - root, -b + root
-        near_ok, far_ok = hit & (near_t > 0.0), hit & (far_t > 0.0)
-        near_point = origin + near_t[:, None] * rays
-        far_point = origin + far_t[:, None] * rays
-        # Prefer the far root only when it is closer to the prior (NaN prior: never).
-        far_closer = (np.linalg.norm(far_point - prefer, axis=1)
-                      < np.linalg.norm(near_point - prefer, axis=1))
-        use_far = far_ok & (~near_ok | far_closer)
-        on_sphere = near_ok | far_ok
-        # A miss: closest approach of the ray to the centre, if it is in front of the camera.
-        miss_t = np.where(~hit & (-b > 0.0), -b, np.nan)
-    points = np.where(use_far[:, None], far_point,
-                      np.where(near_ok[:, None], near_point,
-                               origin + miss_t[:, None] * rays))
-    points[~on_sphere & hit] = np.nan   # both roots behind the camera
-    if single:
-        return RaySphereIntersection(points[0], bool(on_sphere[0]))
-    return RaySphereIntersection(points, on_sphere)
