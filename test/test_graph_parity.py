@@ -255,8 +255,11 @@ def one_host(session, tmp_path_factory) -> _Outputs:
                     pytest.fail('the replay did not finish:\n' + '\n'.join(
                         f'--- {spec.label}\n{graph.log(spec.label)[-2000:]}' for spec in specs
                         if spec.label != 'source'))
-                watcher.spin_until([graph], lambda: len(watcher.joint_states) >= len(
-                    session.stamps), 20.0, 'the last joint states')
+                # Both topics: the last frame's points may come after its joint state (two
+                # writers), and stopping at the joint states alone lost them now and then.
+                watcher.spin_until([graph], lambda: min(
+                    len(watcher.joint_states), len(watcher.points)) >= len(session.stamps),
+                    20.0, 'the last joint states and points')
                 print(f'\none host: {len(watcher.joint_states)} joint states in '
                       f'{time.monotonic() - started:.1f} s')
                 codes.update(source.stop())
