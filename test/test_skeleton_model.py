@@ -458,7 +458,7 @@ def test_joint_sigmas_grow_as_the_views_fix_a_joint_less():
         fit = fit_pose(kinematics, views, np.where(used[..., None], pixels, np.nan),
                        used.astype(float), pose, pose, sigma, default_joint_limits(),
                        FitConfig())
-        return joint_sigmas_m(fit, used, 1.0, sigma)
+        return joint_sigmas_m(fit, 1.0, sigma)
 
     everywhere = sigmas(every)
     assert np.all(everywhere < 0.06)

@@ -194,7 +194,7 @@ class PoseTracker:
         # With a camera silent (no blob at all in its view) every joint's depth rests on the
         # body's size in one image, 3-12 cm off: they stay PREDICTED, the degraded output
         # the triangulator names the camera for, rather than all LOST.
-        sigma_m = (joint_sigmas_m(fit, seen, config.fit.pixel_sigma_px, sigma)
+        sigma_m = (joint_sigmas_m(fit, config.fit.pixel_sigma_px, sigma)
                    if all(len(view.ideal) for view in data) else np.zeros(NUM_JOINTS))
         states = self._visibility.states(stamp_s, seen, self.person.measured, sigma_m)
 

@@ -18,17 +18,17 @@ from stereo_mocap.core.skeleton.fit import FitResult
 from stereo_mocap.core.skeleton.kinematics import NUM_PARAMS
 
 
-def joint_sigmas_m(fit: FitResult, used: np.ndarray, pixel_sigma_px: float,
-                   prior_sigma: np.ndarray) -> np.ndarray:
+def joint_sigmas_m(fit: FitResult, pixel_sigma_px: float, prior_sigma: np.ndarray
+                   ) -> np.ndarray:
     """(16,) each joint's largest position standard deviation after the fit, metres.
 
     Args:
-        fit: the fit (its Jacobians at the solution).
-        used: (V, 16) bool, the markers the fit used (markers behind a camera never are).
+        fit: the fit: its Jacobians at the solution, and the markers it used (those with a
+            residual).
         pixel_sigma_px: standard deviation of a marker centroid, pixels.
         prior_sigma: (27,) the prior's standard deviation of each parameter.
     """
-    rows = fit.pixel_jacobian[used & np.isfinite(fit.residuals_px)].reshape(-1, NUM_PARAMS)
+    rows = fit.pixel_jacobian[np.isfinite(fit.residuals_px)].reshape(-1, NUM_PARAMS)
     information = rows.T @ rows / pixel_sigma_px ** 2
     information[np.diag_indices(NUM_PARAMS)] += 1.0 / np.square(prior_sigma)
     covariance = np.linalg.inv(information)

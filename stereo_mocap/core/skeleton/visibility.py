@@ -13,7 +13,7 @@ A PREDICTED joint is also LOST while the frame fixes it worse than ``max_sigma_m
 whose depth the chain does not fix (a knee and an ankle both in one view swing about the hip
 in depth) was 40-180 mm off on the CMU sessions; one whose neighbours are triangulated, or one
 hidden for a frame with its limb held, is fixed to a few centimetres and kept. (With a camera
-silent the tracker passes no deviations: then every joint rests on one view and stays
+silent the tracker passes zero deviations: then every joint rests on one view and stays
 PREDICTED.)
 """
 
