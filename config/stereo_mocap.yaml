@@ -86,20 +86,24 @@
     # with the graph's Fast DDS profile, config/dds/fastdds_profiles.xml).
     start_delay_s: 0.5
     log_throttle_s: 2.0
-    # Keep as many images for a slow subscriber as it keeps (see lk_tracker below).
+    # Images each image writer keeps for a reader that has not acknowledged them yet (reliable,
+    # keep last). The writer's memory grows to hold them the first time a reader lags and
+    # stays at that mark: with both trackers stopped, measured +4.7 MB at 10 (+16.7 MB at 30;
+    # benchmarks/results/soak.md). 10 lost no frame more than 30 did in make bench-graph at
+    # 60 and 120 fps: a slow tracker's own queue (depth 30, below) takes them from the writer.
     qos_overrides:
       /stereo/left/image_raw:
         publisher:
-          depth: 30
+          depth: 10
       /stereo/right/image_raw:
         publisher:
-          depth: 30
+          depth: 10
       /stereo/left/image_raw/compressed:
         publisher:
-          depth: 30
+          depth: 10
       /stereo/right/image_raw/compressed:
         publisher:
-          depth: 30
+          depth: 10
 
 /**/lk_tracker:
   ros__parameters:

@@ -325,7 +325,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     node_env = dict(item.split('=', 1) for item in args.env)
-    work_dir = Path('runs') / f'bench-graph-{time.strftime("%Y%m%d-%H%M%S")}'
+    work_dir = Path('runs').resolve() / f'bench-graph-{time.strftime("%Y%m%d-%H%M%S")}'
     scene = SyntheticStereoScene(SceneConfig(motion='walk', duration_s=args.duration,
                                              fps=args.render_fps))
     frames = render_frames(scene)

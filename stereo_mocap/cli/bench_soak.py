@@ -25,6 +25,15 @@ stay strictly increasing (checked here). What each loop does test is the person 
 the clip's last pose to its first between two frames: the time from each seam until all 16
 joints are TRACKED again is reported.
 
+Stalls (``--stall-at``, none by default). At each time given both trackers are stopped
+(SIGSTOP) for ``--stall-s`` (3) seconds and let go on (SIGCONT): the source's reliable image
+writers then keep every image they may for the readers that stopped acknowledging (keep last
+10 per topic). Stalls after the first minute make the memory that takes count in the growth,
+instead of the target depending on whether the machine's load happens to make the trackers lag
+as much. The frames a stall costs are lost at the trackers (in "never reached it" below). Not
+the default: about one stall in 30 leaves the stopped tracker deaf for good (Fast DDS's
+shared-memory transport; soak.md, "Reading it").
+
 Targets (issue 10): after the first minute, RSS growth <= 10 MB per process; no crash (every
 process running until stopped, exit status 0); no unexplained drop. Writes
 ``benchmarks/results/soak.md``; a "## Reading it" section already in that file is kept.
@@ -72,6 +81,8 @@ DRAIN_QUIET_S = 2.0
 DRAIN_LIMIT_S = 60.0
 #: The memory baseline: the first sample at least this long after frames began, s.
 WARM_UP_S = 60.0
+#: The processes a stall stops: the readers of the images.
+STALLED = ('tracker_left', 'tracker_right')
 #: Each node's totals, from the lines it logs at shutdown: (label, name, pattern).
 TOTALS = (
     ('source', 'pairs published', r'(\d+) stereo pairs published'),
@@ -222,8 +233,52 @@ def _sample(watcher: _Watcher, graph: GraphProcesses) -> _Sample:
                    _machine_cpu_seconds())
 
 
+class _Stalls:
+    """Stops the trackers at the given times of the run and lets them go on ``stall_s`` later.
+
+    A context manager: leaving it lets a stopped tracker go on, so that it can take the SIGINT
+    that stops the graph.
+    """
+
+    def __init__(self, graph: GraphProcesses, at_s: list[float], stall_s: float):
+        self.graph, self.pending, self.stall_s = graph, sorted(at_s), stall_s
+        self.done: list[tuple[float, float]] = []     # (start, end) s into the run
+        self._since: float | None = None
+        self._elapsed_s = 0.0
+
+    def __enter__(self) -> '_Stalls':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def _signal(self, signum: int) -> None:
+        for label in STALLED:
+            if self.graph.processes[label].poll() is None:
+                self.graph.processes[label].send_signal(signum)
+
+    def update(self, elapsed_s: float) -> None:
+        """Start or end a stall, as ``elapsed_s`` (since the first pair) calls for."""
+        self._elapsed_s = elapsed_s
+        if self._since is None and self.pending and elapsed_s >= self.pending[0]:
+            self.pending.pop(0)
+            self._signal(signal.SIGSTOP)
+            self._since = elapsed_s
+            print(f'{elapsed_s:7.0f} s: trackers stopped for {self.stall_s:g} s', flush=True)
+        elif self._since is not None and elapsed_s >= self._since + self.stall_s:
+            self.release()
+
+    def release(self) -> None:
+        """End the stall in progress, if any."""
+        if self._since is not None:
+            self._signal(signal.SIGCONT)
+            self.done.append((self._since, self._elapsed_s))
+            self._since = None
+
+
 def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
-             work_dir: Path, record: bool, startup_timeout_s: float = 120.0) -> dict:
+             work_dir: Path, record: bool, stall_at_s: list[float] = (), stall_s: float = 3.0,
+             startup_timeout_s: float = 120.0) -> dict:
     """Run the graph on the looping bag for ``duration_s`` of frames; samples and counts.
 
     Args:
@@ -233,6 +288,8 @@ def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
         sample_s: the sampling period, s.
         work_dir: logs go to ``work_dir/logs``, the recorder's bag to ``work_dir/bag``.
         record: run the recorder of ``RECORD_TOPICS``.
+        stall_at_s: when to stop the trackers, s after the first pair (module docstring).
+        stall_s: how long each stall lasts, s.
         startup_timeout_s: longest wait for the first pair, s.
     """
     import rclpy
@@ -253,18 +310,23 @@ def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
     executor = make_executor(context, 'events')
     executor.add_node(watcher.node)
     samples: list[_Sample] = []
-    crashed, codes, load = {}, {}, [os.getloadavg()[0]]
+    crashed, codes, load, stalled = {}, {}, [os.getloadavg()[0]], []
     try:
-        with GraphProcesses(specs, work_dir / 'logs', env) as graph:
+        with (GraphProcesses(specs, work_dir / 'logs', env) as graph,
+              _Stalls(graph, list(stall_at_s), stall_s) as stalls):
             started = time.monotonic()
             while watcher.first_s is None and not graph.exited():
                 executor.spin_once(timeout_sec=0.05)
                 if time.monotonic() - started > startup_timeout_s:
                     raise SystemExit(f'no pair within {startup_timeout_s:g} s; logs in '
                                      f'{work_dir / "logs"}')
+            if watcher.first_s is None:
+                raise SystemExit(f'the graph stopped before the first pair (exit codes '
+                                 f'{graph.exited()}); logs in {work_dir / "logs"}')
             next_sample = watcher.first_s
             while not graph.exited():
                 now = time.monotonic()
+                stalls.update(now - watcher.first_s)
                 if now >= next_sample:
                     samples.append(_sample(watcher, graph))
                     print(_progress(samples[-1]), flush=True)
@@ -272,6 +334,8 @@ def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
                     if samples[-1].elapsed_s >= duration_s:
                         break
                 executor.spin_once(timeout_sec=min(0.05, max(0.0, next_sample - now)))
+            stalls.release()
+            stalled = stalls.done
             crashed = graph.exited()
             load.append(os.getloadavg()[0])
             # The source first, then the rest once what it sent has gone through (no joint
@@ -290,7 +354,7 @@ def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
         watcher.node.destroy_node()
         rclpy.try_shutdown(context=context)
     return {'samples': samples, 'watcher': watcher, 'logs': logs, 'crashed': crashed,
-            'codes': codes, 'load': load, 'domain': domain}
+            'codes': codes, 'load': load, 'domain': domain, 'stalls': stalled}
 
 
 def _progress(sample: _Sample) -> str:
@@ -345,8 +409,10 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
         refused = counter(label, 'bad images') + counter(label, 'late or duplicate images')
         rows.append(f'| {label}: images tracked | {tracked} | {published - tracked} | '
                     f'{refused} refused (bad, late or duplicate); '
-                    f'{published - tracked - refused} never reached it: its image queue '
-                    f'(keep last 30, reliable) overflowed while it was behind |')
+                    f'{published - tracked - refused} never reached it: dropped from its '
+                    f'image queue (keep last 30) while it was behind, or from the source\'s '
+                    f'image writer (keep last 10) while it was stopped '
+                    f'({len(result["stalls"])} stalls) |')
     pairs = total('triangulator', 'pairs reconstructed')
     solved = total('solver', 'frames solved')
     late = counter('solver', 'late or duplicate points')
@@ -379,6 +445,22 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
     received = result['watcher'].received
     rows.append(f'| this watcher: joint states received | {received} | {solved - received} | '
                 f'a reader in the benchmark\'s own process, not part of the graph |')
+    return rows
+
+
+def stall_rows(samples: list[_Sample], stalls: list[tuple[float, float]]) -> list[str]:
+    """Per stall, each process's RSS from the last sample before it to the first after it."""
+    rows = []
+    for start_s, end_s in stalls:
+        before = [s for s in samples if s.elapsed_s <= start_s]
+        after = [s for s in samples if s.elapsed_s >= end_s]
+        if not before or not after:
+            continue
+        change = ', '.join(
+            f'{label} {after[0].rss_mb[label] - mb:+.1f}'
+            for label, mb in before[-1].rss_mb.items() if label in after[0].rss_mb)
+        rows.append(f'| {start_s:.0f}-{end_s:.0f} | {before[-1].elapsed_s:.0f} -> '
+                    f'{after[0].elapsed_s:.0f} | {change} |')
     return rows
 
 
@@ -466,6 +548,11 @@ def report(result: dict, args, clip_frames: int) -> str:
         f'least squares over those samples, MB per 10 min.', '',
         '| process | after 1 min | end | max | growth | peak growth | slope | <= 10 MB |',
         '|---|---|---|---|---|---|---|---|', *memory_rows, '',
+        '### Stalls', '',
+        f'Both trackers stopped for {args.stall_s:g} s at each time below (`--stall-at`): RSS '
+        'change per process (MB) from the sample before the stall to the sample after it.', '',
+        '| stall (s) | samples (s) | RSS change |', '|---|---|---|',
+        *(stall_rows(samples, result['stalls']) or ['| none | | |']), '',
         '## Where the frames went', '',
         'Counts from the nodes\' shutdown lines; "lost" is the stage before it minus this one.',
         '', '| stage | count | lost | the node\'s own account |', '|---|---|---|---|',
@@ -492,13 +579,23 @@ def main(argv=None) -> int:
                         help='seconds of scene in the bag, one pass of the loop (10)')
     parser.add_argument('--sample-s', type=float, default=10.0,
                         help='seconds between samples of memory and counts (10)')
+    parser.add_argument('--stall-at', default='',
+                        help='comma-separated times (s into the run) to stop both trackers '
+                             'for --stall-s, e.g. 600,1200 (none)')
+    parser.add_argument('--stall-s', type=float, default=3.0,
+                        help='how long each stall lasts, s (3)')
     parser.add_argument('--no-record', dest='record', action='store_false',
                         help='run the graph without its recorder')
     parser.add_argument('--out', type=Path,
                         default=REPO_ROOT / 'benchmarks' / 'results' / 'soak.md')
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        stall_at = [float(t) for t in args.stall_at.split(',') if t.strip()]
+    except ValueError:
+        parser.error(f'--stall-at {args.stall_at!r} is not comma-separated seconds, e.g. 600,1200')
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    work_dir = Path('runs') / f'bench-soak-{time.strftime("%Y%m%d-%H%M%S")}'
+    # Absolute: the nodes run in the repository's root, not here.
+    work_dir = Path('runs').resolve() / f'bench-soak-{time.strftime("%Y%m%d-%H%M%S")}'
     scene = SyntheticStereoScene(SceneConfig(motion='walk', duration_s=args.clip_s,
                                              fps=args.fps))
     print(f'rendering {scene.num_frames} pairs ...', flush=True)
@@ -510,7 +607,7 @@ def main(argv=None) -> int:
     loop_period_ns = round(count * 1e9 / args.fps)
     try:
         result = run_soak(bag, loop_period_ns, args.duration, args.sample_s, work_dir,
-                          args.record)
+                          args.record, stall_at, args.stall_s)
     finally:
         shutil.rmtree(bag, ignore_errors=True)
         shutil.rmtree(work_dir / 'bag', ignore_errors=True)   # its counts are in the log
