@@ -89,6 +89,7 @@ TOTALS = (
     ('tracker_left', 'images tracked', r'(\d+) images: \d+ waited'),
     ('tracker_right', 'images tracked', r'(\d+) images: \d+ waited'),
     ('triangulator', 'pairs reconstructed', r'ms per frame over (\d+) frames'),
+    ('triangulator', 'joints_2d waiting at the stop', r'(\d+) joints_2d still waiting'),
     ('solver', 'frames solved', r'ms per frame over (\d+) frames'),
     ('recorder', 'joint states recorded', r'/skeleton/joint_states: (\d+)'),
     ('recorder', 'points recorded', r'/skeleton/points: (\d+)'),
@@ -424,17 +425,18 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
     given_up = counter('triangulator', 'joints_2d left unpaired')
     late_joints = counter('triangulator', 'late or duplicate joints_2d')
     stale = counter('triangulator', 'stale joints_2d')
-    unreached = not_paired - given_up - late_joints - stale
+    waiting = total('triangulator', 'joints_2d waiting at the stop')
+    unreached = not_paired - given_up - late_joints - stale - waiting
     rows.append(f'| triangulator: frames reconstructed | {points} ({pairs} pairs, {one_view} '
                 f'one view) | {published - points} | '
                 f'{counter("triangulator", "frames skipped between pairs")} frames skipped '
                 f'between pairs; of the {tracked} joints_2d tracked, {not_paired} made no pair: '
                 f'{given_up} given up by the pairer (their partner lost at the other tracker), '
                 f'{late_joints} late or duplicate, {stale} stale (a lagging tracker\'s, '
-                f'behind the other view\'s one-view frames), the other {unreached} never '
-                f'reached it (its joints_2d queue overflowed while it was behind), were still '
-                f'buffered at the stop (up to 60 a side), or were given up after the last '
-                f'logged count; one-view frames while a camera was silent '
+                f'behind the other view\'s one-view frames), {waiting} still waiting for '
+                f'their partner at the stop, the other {unreached} never reached it (its '
+                f'joints_2d queue overflowed while it was behind) or were given up after the '
+                f'last logged count; one-view frames while a camera was silent '
                 f'({counter("triangulator", "camera silent")} times) |')
     rows.append(f'| solver: frames solved | {solved} | {points - solved} | {late} late or '
                 f'duplicate points dropped |')

@@ -336,8 +336,16 @@ class Triangulator(Node):
     # -- pairing ------------------------------------------------------------------------------
 
     def destroy_node(self) -> None:
-        """Log the callbacks' CPU per frame (``make bench-graph`` reads it), then destroy."""
+        """Log the callbacks' CPU per frame and what still waits for a partner, then destroy.
+
+        ``make bench-graph`` reads the CPU line; ``make bench-soak`` the waiting count, so that
+        no frame goes unaccounted.
+        """
         self._cpu.log(self, self.pairs)
+        waiting = {side: self._pairer.buffered(side) + len(self._held[side]) for side in SIDES}
+        self.get_logger().info(
+            f'{sum(waiting.values())} joints_2d still waiting for a partner at the stop, not '
+            f'reconstructed (left {waiting["left"]}, right {waiting["right"]})')
         self._diagnostics.log_summary()
         super().destroy_node()
 
