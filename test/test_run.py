@@ -1,11 +1,21 @@
-"""nodes/run.py: the executor the nodes spin in."""
+"""nodes/run.py: the executor the nodes spin in, and a shutdown that cannot hang."""
+
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
 from stereo_mocap.core.errors import StereoMocapError
-from stereo_mocap.nodes.run import make_executor
+from stereo_mocap.nodes.run import SHUTDOWN_LIMIT_S, make_executor
+from stereo_mocap.ros.graph import local_ros_environment
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_executor_choice(monkeypatch):
@@ -25,3 +35,42 @@ def test_executor_choice(monkeypatch):
             make_executor(context, 'threads')
     finally:
         rclpy.try_shutdown(context=context)
+
+
+# A node whose destroy_node never returns (the hang the limit is for), run by run_node.
+_HANGING_NODE = '''
+import sys, time
+from rclpy.node import Node
+from stereo_mocap.nodes.run import run_node
+
+class Hanging(Node):
+    def __init__(self):
+        super().__init__('hanging_node')
+        print('spinning', flush=True)
+
+    def destroy_node(self):
+        time.sleep(120.0)
+
+sys.exit(run_node(Hanging, 'hanging_node'))
+'''
+
+
+def test_a_shutdown_that_hangs_ends_with_the_stacks_and_status_1(tmp_path):
+    env = local_ros_environment(tmp_path, random.randrange(100, 200))
+    process = subprocess.Popen([sys.executable, '-c', _HANGING_NODE], cwd=REPO_ROOT, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert process.stdout.readline().strip() == 'spinning'
+        started = time.monotonic()
+        process.send_signal(signal.SIGINT)
+        code = process.wait(timeout=SHUTDOWN_LIMIT_S + 20.0)
+        took = time.monotonic() - started
+        output = process.stdout.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=10.0)
+    assert code == 1, output
+    assert SHUTDOWN_LIMIT_S - 0.5 < took < SHUTDOWN_LIMIT_S + 15.0, took
+    # faulthandler's dump: every thread's stack, the hanging call in it.
+    assert 'Timeout' in output and 'in destroy_node' in output, output

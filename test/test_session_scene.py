@@ -95,7 +95,7 @@ def a_pose_checks(joints, heading):
     for side in ('l', 'r'):
         upper = joints[J[f'{side}_elbow']] - joints[J[f'{side}_shoulder']]
         fore = joints[J[f'{side}_wrist']] - joints[J[f'{side}_elbow']]
-        angle = np.degrees(np.arccos(upper @ down / np.linalg.norm(upper)))
+        angle = np.degrees(np.arccos(np.clip(upper @ down / np.linalg.norm(upper), -1.0, 1.0)))
         assert angle == pytest.approx(A_POSE_ARM_FROM_BODY_DEG, abs=1e-6)
         assert np.allclose(np.cross(upper, fore), 0.0, atol=1e-9)          # elbow straight
         leg = joints[[J[f'{side}_hip'], J[f'{side}_knee'], J[f'{side}_ankle']]]

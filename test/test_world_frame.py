@@ -63,7 +63,8 @@ def test_the_body_axis_is_up_whatever_the_camera_pitch():
     for pitch in (0.0, 30.0):
         rotation, position = _tilted_rig_pose(pitch, 8.0, 1.5)
         provisional, _ = body_axis_world((joints - position) @ rotation)
-        up_error = np.degrees(np.arccos(provisional[2] @ rotation[2]))
+        # Clipped: two unit vectors a rounding apart can have a dot product just above 1.
+        up_error = np.degrees(np.arccos(np.clip(provisional[2] @ rotation[2], -1.0, 1.0)))
         assert up_error < 3.0, (pitch, up_error)
 
 

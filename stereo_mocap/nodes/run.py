@@ -9,6 +9,7 @@ the default executor (for comparison measurements).
 """
 
 import difflib
+import faulthandler
 import os
 import re
 import signal
@@ -28,6 +29,9 @@ EXECUTORS = ('events', 'single')
 _SPIN_TIMEOUT_S = 0.25   # how often the spin loop checks for shutdown, s
 #: Longest wait at shutdown for the subscribers to acknowledge what a node published, s.
 ACK_WAIT_S = 2.0
+#: Longest a shutdown may take once the spin has ended, s: then every thread's stack is
+#: written to stderr (the node's log) and the process exits with status 1.
+SHUTDOWN_LIMIT_S = ACK_WAIT_S + 6.0
 
 
 def make_executor(context=None, kind: str | None = None):
@@ -103,6 +107,9 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # A stop that hangs is ended, and says where: seen once in a full test run, a
+        # solver that had logged its shutdown summary never exited.
+        faulthandler.dump_traceback_later(SHUTDOWN_LIMIT_S, exit=True)
         executor.shutdown()
         if hasattr(node, 'stop_publishing'):   # a source's own thread: nothing new meanwhile
             node.stop_publishing()
