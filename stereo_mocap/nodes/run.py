@@ -69,6 +69,9 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
         name: the logger name for a start-up failure (the node's default name).
         args: command-line arguments for ``rclpy.init`` (None: ``sys.argv``).
 
+    A shutdown that takes longer than ``SHUTDOWN_LIMIT_S`` after the spin has ended is cut
+    short: every thread's stack goes to stderr and the process exits with status 1.
+
     Returns:
         0 on a normal shutdown, 1 when the parameters are invalid.
     """
