@@ -94,8 +94,8 @@ TOTALS = (
     ('recorder', 'joint states recorded', r'/skeleton/joint_states: (\d+)'),
     ('recorder', 'points recorded', r'/skeleton/points: (\d+)'),
 )
-#: The counters the nodes log as they go ("... so far"), the last value of each: (label,
-#: name, pattern). A count that never appears in the log is 0.
+#: The counters the nodes log as they go ("... so far") or at shutdown, the last value of
+#: each: (label, name, pattern). A count that never appears in the log is 0.
 COUNTERS = tuple(
     (f'tracker_{side}', name, pattern) for side in ('left', 'right') for name, pattern in (
         ('bad images', r'bad image dropped \((\d+) so far'),
@@ -103,14 +103,15 @@ COUNTERS = tuple(
         ('resets', r'tracker reset \((\d+) so far'),
         ('hints too old', r'(\d+) hints older than'),
         ('images without their hint', r'(\d+) went on without'))) + (
-    ('triangulator', 'joints_2d left unpaired', r'(\d+) joints_2d frames left unpaired'),
-    ('triangulator', 'frames skipped between pairs', r'(\d+) frames skipped between pairs'),
-    ('triangulator', 'late or duplicate joints_2d', r'late or duplicate, dropped \((\d+) so'),
-    ('triangulator', 'stale joints_2d', r'stale, dropped \((\d+) so far'),
-    ('triangulator', 'resets', r'start again \((\d+) so far'),
+    # The triangulator's and the solver's from their counters line at shutdown: exact, where
+    # a throttled "... so far" line can be up to log_throttle_s behind.
+    *(('triangulator', name, rf'triangulator\.counters\]: .*?\b{key} (\d+)') for name, key in (
+        ('joints_2d left unpaired', 'unpaired'), ('frames skipped between pairs', 'skipped'),
+        ('late joints_2d', 'late'), ('duplicate joints_2d', 'duplicate'),
+        ('stale joints_2d', 'stale'), ('resets', 'reset'))),
     ('triangulator', 'camera silent', r'(camera silent)'),
-    ('solver', 'late or duplicate points', r'late or duplicate, dropped \((\d+) so far'),
-    ('solver', 'resets', r'solver reset \((\d+) so far'),
+    *(('solver', name, rf'skeleton_solver\.counters\]: .*?\b{key} (\d+)') for name, key in (
+        ('late points', 'late'), ('duplicate points', 'duplicate'), ('resets', 'reset'))),
     ('recorder', 'dropped', r'messages \(.*\), (\d+) dropped'),
 )
 
@@ -416,14 +417,15 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
                     f'({len(result["stalls"])} stalls) |')
     pairs = total('triangulator', 'pairs reconstructed')
     solved = total('solver', 'frames solved')
-    late = counter('solver', 'late or duplicate points')
+    late = counter('solver', 'late points') + counter('solver', 'duplicate points')
     # Points published: what the recorder got, or what the solver took.
     points = total('recorder', 'points recorded') or solved + late
     one_view = points - pairs
     tracked = total('tracker_left', 'images tracked') + total('tracker_right', 'images tracked')
     not_paired = tracked - 2 * pairs - one_view
     given_up = counter('triangulator', 'joints_2d left unpaired')
-    late_joints = counter('triangulator', 'late or duplicate joints_2d')
+    late_joints = (counter('triangulator', 'late joints_2d')
+                   + counter('triangulator', 'duplicate joints_2d'))
     stale = counter('triangulator', 'stale joints_2d')
     waiting = total('triangulator', 'joints_2d waiting at the stop')
     unreached = not_paired - given_up - late_joints - stale - waiting
@@ -435,8 +437,8 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
                 f'{late_joints} late or duplicate, {stale} stale (a lagging tracker\'s, '
                 f'behind the other view\'s one-view frames), {waiting} still waiting for '
                 f'their partner at the stop, the other {unreached} never reached it (its '
-                f'joints_2d queue overflowed while it was behind) or were given up after the '
-                f'last logged count; one-view frames while a camera was silent '
+                f'joints_2d queue overflowed while it was behind); one-view frames while a '
+                f'camera was silent '
                 f'({counter("triangulator", "camera silent")} times) |')
     rows.append(f'| solver: frames solved | {solved} | {points - solved} | {late} late or '
                 f'duplicate points dropped |')
