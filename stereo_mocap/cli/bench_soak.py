@@ -435,10 +435,10 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
                 f'between pairs; of the {tracked} joints_2d tracked, {not_paired} made no pair: '
                 f'{given_up} given up by the pairer (their partner lost at the other tracker), '
                 f'{late_joints} late or duplicate, {stale} stale (a lagging tracker\'s, '
-                f'behind the other view\'s one-view frames), {waiting} still waiting for '
-                f'their partner at the stop, the other {unreached} never reached it (its '
-                f'joints_2d queue overflowed while it was behind); one-view frames while a '
-                f'camera was silent '
+                f'behind the other view\'s one-view frames), {waiting} still waiting at the '
+                f'stop (for a partner or for camera_info), the other {unreached} never '
+                f'reached it (its joints_2d queue overflowed while it was behind); one-view '
+                f'frames while a camera was silent '
                 f'({counter("triangulator", "camera silent")} times) |')
     rows.append(f'| solver: frames solved | {solved} | {points - solved} | {late} late or '
                 f'duplicate points dropped |')

@@ -336,16 +336,19 @@ class Triangulator(Node):
     # -- pairing ------------------------------------------------------------------------------
 
     def destroy_node(self) -> None:
-        """Log the callbacks' CPU per frame and what still waits for a partner, then destroy.
+        """Log the callbacks' CPU per frame and the joints_2d still waiting, then destroy.
 
         ``make bench-graph`` reads the CPU line; ``make bench-soak`` the waiting count, so that
-        no frame goes unaccounted.
+        no frame goes unaccounted. Waiting: in the pairer for a partner, or held until both
+        camera_info have come.
         """
         self._cpu.log(self, self.pairs)
-        waiting = {side: self._pairer.buffered(side) + len(self._held[side]) for side in SIDES}
+        partner = {side: self._pairer.buffered(side) for side in SIDES}
+        held = sum(len(msgs) for msgs in self._held.values())
         self.get_logger().info(
-            f'{sum(waiting.values())} joints_2d still waiting for a partner at the stop, not '
-            f'reconstructed (left {waiting["left"]}, right {waiting["right"]})')
+            f'{sum(partner.values()) + held} joints_2d still waiting at the stop, not '
+            f'reconstructed: for a partner (left {partner["left"]}, right {partner["right"]}), '
+            f'for camera_info ({held})')
         self._diagnostics.log_summary()
         super().destroy_node()
 
