@@ -46,7 +46,14 @@ from stereo_mocap.nodes.run import run_node
 class Hanging(Node):
     def __init__(self):
         super().__init__('hanging_node')
-        print('spinning', flush=True)
+        # Said from the spin, so the test's SIGINT finds run_node's handler in place.
+        self._said = False
+        self.create_timer(0.05, self._say_spinning)
+
+    def _say_spinning(self):
+        if not self._said:
+            self._said = True
+            print('spinning', flush=True)
 
     def destroy_node(self):
         time.sleep(120.0)
