@@ -90,7 +90,8 @@
     # keep last). The writer's memory grows to hold them the first time a reader lags and
     # stays at that mark: with both trackers stopped, measured +4.7 MB at 10 (+16.7 MB at 30;
     # benchmarks/results/soak.md). 10 lost no frame more than 30 did in make bench-graph at
-    # 60 and 120 fps: a slow tracker's own queue (depth 30, below) takes them from the writer.
+    # 60 and 120 fps: a slow tracker's own reader queue (depth 10, below) takes them from the
+    # writer.
     qos_overrides:
       /stereo/left/image_raw:
         publisher:
@@ -142,24 +143,26 @@
     # REP 2003 makes the image subscription sensor-data QoS (best effort, depth 5) by default.
     # On one host, best effort loses about 10 % of the 300 KB frames between processes, so the
     # graph subscribes reliably; the source publishes reliably (the default profile) either
-    # way. Depth 30 (1 s at 30 fps) absorbs the slow first frames (labelling) without loss.
+    # way. Depth 10, as the source's writers: each queued image is a 300 KB buffer that the
+    # process keeps once a stall has filled the queue (a 1 s stall at 60 fps: +7.4 MB RSS for
+    # good at depth 30, +0.6 MB at 10), and the first frames (labelling) lose none at 10.
     qos_overrides:
       /stereo/left/image_raw:
         subscription:
           reliability: reliable
-          depth: 30
+          depth: 10
       /stereo/right/image_raw:
         subscription:
           reliability: reliable
-          depth: 30
+          depth: 10
       /stereo/left/image_raw/compressed:     # the same with image_transport: compressed
         subscription:
           reliability: reliable
-          depth: 30
+          depth: 10
       /stereo/right/image_raw/compressed:
         subscription:
           reliability: reliable
-          depth: 30
+          depth: 10
 
 /**/triangulator:
   ros__parameters:
