@@ -81,3 +81,37 @@ def test_a_shutdown_that_hangs_ends_with_the_stacks_and_status_1(tmp_path):
     assert SHUTDOWN_LIMIT_S - 0.5 < took < SHUTDOWN_LIMIT_S + 15.0, took
     # faulthandler's dump: every thread's stack, the hanging call in it.
     assert 'Timeout' in output and 'in destroy_node' in output, output
+
+
+# A node still being built when Ctrl-C comes (a source opening a large bag, say).
+_SLOW_STARTING_NODE = '''
+import sys, time
+from rclpy.node import Node
+from stereo_mocap.nodes.run import run_node
+
+class SlowStart(Node):
+    def __init__(self):
+        super().__init__('slow_start_node')
+        print('constructing', flush=True)
+        time.sleep(60.0)
+
+sys.exit(run_node(SlowStart, 'slow_start_node'))
+'''
+
+
+def test_ctrl_c_during_start_up_is_a_stop_without_a_traceback(tmp_path):
+    env = local_ros_environment(tmp_path, random.randrange(100, 200))
+    process = subprocess.Popen([sys.executable, '-c', _SLOW_STARTING_NODE], cwd=REPO_ROOT,
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    try:
+        assert process.stdout.readline().strip() == 'constructing'
+        process.send_signal(signal.SIGINT)
+        code = process.wait(timeout=20.0)
+        output = process.stdout.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=10.0)
+    assert code == 0, output
+    assert 'stopped during start-up' in output and 'Traceback' not in output, output

@@ -73,7 +73,8 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
     short: every thread's stack goes to stderr and the process exits with status 1.
 
     Returns:
-        0 on a normal shutdown, 1 when the parameters are invalid.
+        0 on a normal shutdown (also Ctrl-C during start-up), 1 when the parameters are
+        invalid.
     """
     if not init_ros(args, name):
         return 1
@@ -92,6 +93,13 @@ def run_node(node_class, name: str, args: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
         return 1
+    except KeyboardInterrupt:
+        # Ctrl-C while the node is being built (a bag opened, a scene rendered): a stop.
+        rclpy.logging.get_logger(name).info('stopped during start-up')
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        return 0
     stop_requested = _remember_sigint()
     try:
         executor.add_node(node)
