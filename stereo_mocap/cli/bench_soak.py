@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from stereo_mocap.cli.bench_accuracy import _commit
 from stereo_mocap.cli.bench_graph import (
@@ -64,6 +65,7 @@ from stereo_mocap.core.evaluation import render_frames
 from stereo_mocap.core.scene.synthetic import SceneConfig, SyntheticStereoScene
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.ros.graph import (
+    DEFAULT_PARAMS_FILE,
     SYNTHETIC_WORLD_FILE,
     GraphProcesses,
     local_ros_environment,
@@ -395,8 +397,20 @@ def node_counts(logs: dict[str, str]) -> tuple[dict, dict]:
     return totals, counters
 
 
+def _image_queue_depths(params_file: Path = DEFAULT_PARAMS_FILE) -> tuple[int, int]:
+    """(tracker's reader, source's writer) keep-last depth of the left image topic."""
+    params = yaml.safe_load(params_file.read_text())
+    topic = '/stereo/left/image_raw'
+
+    def depth(node: str, side: str) -> int:
+        return params[node]['ros__parameters']['qos_overrides'][topic][side]['depth']
+
+    return depth('/**/lk_tracker', 'subscription'), depth('/**/stereo_source', 'publisher')
+
+
 def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
     """The frames' way from the source to the watcher, as table rows: count, lost, account."""
+    reader_depth, writer_depth = _image_queue_depths()
     def total(label: str, name: str) -> int:
         return totals.get((label, name), 0)
 
@@ -412,8 +426,8 @@ def _drop_chain(result: dict, totals: dict, counters: dict) -> list[str]:
         rows.append(f'| {label}: images tracked | {tracked} | {published - tracked} | '
                     f'{refused} refused (bad, late or duplicate); '
                     f'{published - tracked - refused} never reached it: dropped from its '
-                    f'image queue (keep last 30) while it was behind, or from the source\'s '
-                    f'image writer (keep last 10) while it was stopped '
+                    f'image queue (keep last {reader_depth}) while it was behind, or from '
+                    f'the source\'s image writer (keep last {writer_depth}) while it was stopped '
                     f'({len(result["stalls"])} stalls) |')
     pairs = total('triangulator', 'pairs reconstructed')
     solved = total('solver', 'frames solved')
