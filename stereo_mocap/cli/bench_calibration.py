@@ -3,12 +3,12 @@
 Cases: parallel and converged (6 deg toe-in) rigs, 640 x 480, f = 600 px, B = 0.3 m, plumb_bob
 distortion at two levels, chessboard and ChArUco boards, 25 poses each; rendered with the
 supersampled renderer of ``core/calibration/synthetic.py`` (1 grey level of noise). Writes
-``benchmarks/results/calibration.md``.
+``benchmarks/results/calibration.md``; the hand-written sections already in that file (from its
+first ``## `` heading on) are kept.
 """
 
 import argparse
 import platform
-import subprocess
 import sys
 import time
 from datetime import date
@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stereo_mocap.cli.bench_accuracy import _commit
+from stereo_mocap.cli.bench_graph import write_results
 from stereo_mocap.core.calibration.board import Board
 from stereo_mocap.core.calibration.stereo_calibration import calibrate_stereo, detect_views
 from stereo_mocap.core.calibration.synthetic import (
@@ -49,12 +51,15 @@ def _case(rig_name, vergence, distortion_name, board_name, poses_count, seed):
     f_error = max(abs(c.camera_matrix[i, i] / FOCAL_PX - 1)
                   for c in (calibration.rig.left, calibration.rig.right) for i in (0, 1))
     epipolar = calibration.held_out_epipolar_px
+    # Too few views to hold any out (a short --poses run): no held-out figure.
+    held_out = (f'{np.median(epipolar):.3f} / {np.percentile(epipolar, 95):.3f}'
+                if epipolar.size else 'none held out')
     return (f'| {rig_name} | {distortion_name} | {board_name} | {len(images)} / '
             f'{len(views.both)} / {len(calibration.selection.fit)} + '
             f'{len(calibration.selection.held_out)} | {calibration.rms_left:.3f} / '
             f'{calibration.rms_right:.3f} / {calibration.rms_stereo:.3f} | '
             f'{100 * f_error:.3f} | {100 * (calibration.rig.baseline_m / BASELINE_M - 1):+.3f} | '
-            f'{np.median(epipolar):.3f} / {np.percentile(epipolar, 95):.3f} | {seconds:.1f} |')
+            f'{held_out} | {seconds:.1f} |')
 
 
 def main(argv=None) -> int:
@@ -63,8 +68,7 @@ def main(argv=None) -> int:
     parser.add_argument('--poses', type=int, default=25, help='board poses per case')
     parser.add_argument('--out', type=Path, default=Path('benchmarks/results/calibration.md'))
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True,
-                            text=True).stdout.strip() or 'unknown'
+    commit = _commit()
     rows = []
     seed = 0
     for rig_name, vergence in RIGS.items():
@@ -93,8 +97,7 @@ def main(argv=None) -> int:
         '|---|---|---|---|---|---|---|---|---|',
         *rows, '',
         'Targets (issue 9): f within 0.5 %, baseline within 1 %, RMS < 0.3 px.', ''])
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text, encoding='utf-8')
+    write_results(args.out, text, kept='\n## ')
     print(f'written {args.out}')
     return 0
 

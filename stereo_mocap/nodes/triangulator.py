@@ -342,7 +342,8 @@ class Triangulator(Node):
         no frame goes unaccounted. Waiting: in the pairer for a partner, or held until both
         camera_info have come.
         """
-        self._cpu.log(self, self.pairs)
+        # Per frame reconstructed: two views or one (a silent camera's frames cost as much).
+        self._cpu.log(self, self._pairer.pairs + self._pairer.alone)
         partner = {side: self._pairer.buffered(side) for side in SIDES}
         held = sum(len(msgs) for msgs in self._held.values())
         self.get_logger().info(
