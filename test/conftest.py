@@ -2,7 +2,6 @@
 
 import array
 import os
-import random
 import tempfile
 import time
 from pathlib import Path
@@ -10,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereo_mocap.ros.graph import use_graph_dds_profile
+from stereo_mocap.ros.graph import pick_domain_id, use_graph_dds_profile
 
 # rclpy writes logs under ~/.ros/log unless told otherwise; DDS stays on loopback.
 os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='stereo_mocap_ros_log_'))
@@ -50,7 +49,7 @@ def context():
     import rclpy
 
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=random.randrange(100, 230))
+    rclpy.init(context=context, domain_id=pick_domain_id())
     try:
         yield context
     finally:

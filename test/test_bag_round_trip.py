@@ -17,7 +17,6 @@ and through the executable's exit status, and the raw replay checked byte for by
 
 import dataclasses
 import os
-import random
 import subprocess
 import sys
 import time
@@ -47,6 +46,7 @@ from stereo_mocap.ros.graph import (
     GraphProcesses,
     NodeSpec,
     local_ros_environment,
+    pick_domain_id,
     stereo_graph,
 )
 
@@ -106,7 +106,7 @@ def _run(specs, log_dir: Path, finished: str, expected: int) -> tuple[dict, dict
     Returns:
         The joint states by stamp, and every node's log by label.
     """
-    domain = random.randrange(100, 200)
+    domain = pick_domain_id()
     env = local_ros_environment(log_dir, domain)
     env['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'
     collector = _Collector(domain)
@@ -272,7 +272,7 @@ def test_bag_without_camera_info_is_refused_at_start_up(context, tmp_path):
 
 
 def test_bag_mode_error_is_a_fatal_line_and_exit_status_1(tmp_path):
-    env = local_ros_environment(tmp_path, random.randrange(100, 200))
+    env = local_ros_environment(tmp_path, pick_domain_id())
     result = subprocess.run(
         [sys.executable, '-m', 'stereo_mocap.nodes.stereo_source', '--ros-args', '-p',
          'source:=bag', '-p', f'bag_path:={tmp_path / "missing"}'],

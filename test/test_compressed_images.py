@@ -6,7 +6,6 @@ replay of a compressed bag (core, and ``stereo_source source:=bag`` as a real pr
 DDS) and the synthetic source's compressed topics.
 """
 
-import random
 import time
 
 import numpy as np
@@ -254,13 +253,18 @@ def test_stereo_source_replays_a_compressed_bag_on_the_compressed_topics(tmp_pat
     from rclpy.serialization import deserialize_message
 
     from stereo_mocap.ros.bag_io import BagReader
-    from stereo_mocap.ros.graph import GraphProcesses, NodeSpec, local_ros_environment
+    from stereo_mocap.ros.graph import (
+        GraphProcesses,
+        NodeSpec,
+        local_ros_environment,
+        pick_domain_id,
+    )
 
     bag = _compressed_bag(tmp_path / 'bag', scene)
     with BagReader(bag) as reader:
         recorded = {topic: [bytes(data) for _, _, data in reader.raw_messages(topic)]
                     for topic in (BAG_LEFT, BAG_RIGHT)}
-    domain = random.randrange(130, 230)
+    domain = pick_domain_id()
     env = local_ros_environment(tmp_path / 'log', domain)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)

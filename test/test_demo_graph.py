@@ -3,8 +3,10 @@
 import ast
 import itertools
 import os
+import random
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -12,7 +14,13 @@ from pathlib import Path
 
 from stereo_mocap.cli import bench_demo_loop, demo
 from stereo_mocap.ros.bag_io import BagReader
-from stereo_mocap.ros.graph import REPO_ROOT, node_command, stereo_graph
+from stereo_mocap.ros.graph import (
+    ISOLATED_DOMAIN_IDS,
+    REPO_ROOT,
+    node_command,
+    pick_domain_id,
+    stereo_graph,
+)
 
 
 def test_graph_description_and_command_lines():
@@ -32,6 +40,18 @@ def test_graph_description_and_command_lines():
     recorded = stereo_graph(record_topics=info)
     assert recorded[-1].parameters['min_camera_info_subscribers'] == 3   # + the recorder
     assert stereo_graph()[-1].parameters['min_camera_info_subscribers'] == 2
+
+
+def test_a_domain_picked_is_isolated_and_skips_one_a_participant_holds():
+    assert all(0 < d < 102 or 215 <= d <= 232 for d in ISOLATED_DOMAIN_IDS)
+    # The ID this seed draws first, then the same draw with that ID's second participant
+    # port held (as a DDS participant of this host would hold it).
+    first = pick_domain_id(random.Random(7))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.bind(('127.0.0.1', 7410 + 250 * first + 2))
+        second = pick_domain_id(random.Random(7))
+    assert first in ISOLATED_DOMAIN_IDS and second in ISOLATED_DOMAIN_IDS
+    assert second != first
 
 
 def test_two_demo_runs_lose_nothing_and_stop_without_a_traceback(tmp_path, monkeypatch,

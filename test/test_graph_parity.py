@@ -44,7 +44,6 @@ waits; every process is stopped (SIGINT, then kill).
 
 import dataclasses
 import os
-import random
 import re
 import signal
 import subprocess
@@ -76,6 +75,7 @@ from stereo_mocap.ros.graph import (
     REPO_ROOT,
     GraphProcesses,
     local_ros_environment,
+    pick_domain_id,
     stereo_graph,
     use_graph_dds_profile,
 )
@@ -232,7 +232,7 @@ def _check_exit_codes(codes: dict, logs: dict[str, str]) -> None:
 def one_host(session, tmp_path_factory) -> _Outputs:
     """The graph on this host, its outputs received by a watcher in this process."""
     log_dir = tmp_path_factory.mktemp('one_host') / 'logs'
-    domain = random.randrange(100, 200)
+    domain = pick_domain_id()
     env = local_ros_environment(log_dir, domain)
     env['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'
     specs = _graph_specs(session)
@@ -399,7 +399,7 @@ def _recorded(bag: Path) -> tuple[_Outputs, dict[str, int], int]:
 def test_two_hosts_give_the_one_host_joint_states(session, one_host, two_hosts, tmp_path):
     log_dir = tmp_path / 'logs'
     bag = tmp_path / 'bag'
-    env = _two_host_environment(log_dir, random.randrange(100, 200))
+    env = _two_host_environment(log_dir, pick_domain_id())
     specs = _graph_specs(session, TWO_HOST_RECORD, bag)
     cameras = GraphProcesses([s for s in specs if s.label in CAMERA_HOST_NODES], log_dir, env,
                              command_prefix=two_hosts.command_prefix('cameras'))

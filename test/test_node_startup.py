@@ -1,19 +1,18 @@
 """Bad static configuration stops a node at start-up with one clear line and exit status 1."""
 
-import random
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from stereo_mocap.ros.graph import local_ros_environment
+from stereo_mocap.ros.graph import local_ros_environment, pick_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def _start(tmp_path, *ros_args: str, node: str = 'lk_tracker') -> tuple[int, str]:
-    env = local_ros_environment(tmp_path, random.randrange(100, 200))
+    env = local_ros_environment(tmp_path, pick_domain_id())
     result = subprocess.run(
         [sys.executable, '-m', f'stereo_mocap.nodes.{node}', '--ros-args', *ros_args],
         cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=60)

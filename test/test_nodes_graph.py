@@ -8,7 +8,6 @@ process is stopped in a ``finally`` (SIGINT, then kill) and checked to have exit
 
 import math
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -31,6 +30,7 @@ from stereo_mocap.core.geometry.camera_info_yaml import stereo_camera_infos
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.tracking.observation import ViewObservation
 from stereo_mocap.ros import conversions
+from stereo_mocap.ros.graph import pick_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PARAMS_FILE = REPO_ROOT / 'config' / 'stereo_mocap.yaml'
@@ -44,7 +44,7 @@ class Graph:
 
     def __init__(self, tmp_path: Path):
         self.tmp_path = tmp_path
-        self.domain_id = 100 + random.randrange(100)
+        self.domain_id = pick_domain_id()
         self.env = dict(os.environ)
         self.env.update({
             'ROS_DOMAIN_ID': str(self.domain_id),

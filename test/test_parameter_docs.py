@@ -6,7 +6,6 @@ The README's tables, the nodes' declarations and ``config/stereo_mocap.yaml`` al
 
 import importlib
 import math
-import random
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ from stereo_mocap.core.tracking.lk_tracker import TrackerConfig
 from stereo_mocap.core.tunables import tunable, tunables, with_values
 from stereo_mocap.nodes import parameter_tables
 from stereo_mocap.nodes.parameters import InvalidParameterError, declare_config
-from stereo_mocap.ros.graph import local_ros_environment
+from stereo_mocap.ros.graph import local_ros_environment, pick_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 NODE_CLASSES = {'stereo_source': 'StereoSource', 'lk_tracker': 'LkTracker',
@@ -192,7 +191,7 @@ def test_the_parameters_file_lists_every_parameter_with_its_default(node):
 
 
 def test_an_out_of_range_value_is_one_fatal_line_and_exit_1(tmp_path):
-    env = local_ros_environment(tmp_path, random.randrange(100, 200))
+    env = local_ros_environment(tmp_path, pick_domain_id())
     result = subprocess.run(
         [sys.executable, '-m', 'stereo_mocap.nodes.lk_tracker', '--ros-args',
          '-p', 'detector.threshold:=300.0'],

@@ -2,7 +2,6 @@
 
 import errno
 import os
-import random
 import re
 import signal
 import subprocess
@@ -43,6 +42,7 @@ from stereo_mocap.nodes.recorder import (
 from stereo_mocap.ros import bag_io
 from stereo_mocap.ros.bag_io import BagReader
 from stereo_mocap.ros.bag_replay import StereoBagReplay
+from stereo_mocap.ros.graph import pick_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 N_MESSAGES = 6
@@ -89,7 +89,7 @@ def _wait_subscribed(executor, publisher) -> None:
 
 @pytest.fixture
 def domain_id():
-    return random.SystemRandom().randint(20, 200)
+    return pick_domain_id()
 
 
 @pytest.fixture

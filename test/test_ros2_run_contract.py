@@ -4,7 +4,6 @@ they run with --ros-args (params file, namespace, remaps) and deliver JointState
 """
 
 import os
-import random
 import shutil
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from stereo_mocap.core.body.joint_angles import DOF_NAMES
+from stereo_mocap.ros.graph import pick_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = ('stereo_source', 'lk_tracker', 'triangulator', 'skeleton_solver', 'recorder',
@@ -69,7 +69,7 @@ def test_install_tree_has_executables_and_shared_files(install_tree):
 
 def test_installed_executables_run_the_graph_with_ros_args(install_tree, tmp_path):
     prefix, env = install_tree
-    domain = 200 + random.randrange(30)
+    domain = pick_domain_id()
     env = dict(env, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                ROS_LOG_DIR=str(tmp_path / 'log'), PYTHONUNBUFFERED='1')
     params = prefix / 'share' / 'stereo_mocap' / 'config' / 'stereo_mocap.yaml'

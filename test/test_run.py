@@ -1,6 +1,5 @@
 """nodes/run.py: the executor the nodes spin in, and a shutdown that cannot hang."""
 
-import random
 import signal
 import subprocess
 import sys
@@ -13,7 +12,7 @@ from rclpy.executors import SingleThreadedExecutor
 
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.nodes.run import SHUTDOWN_LIMIT_S, make_executor
-from stereo_mocap.ros.graph import local_ros_environment
+from stereo_mocap.ros.graph import local_ros_environment, pick_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -63,7 +62,7 @@ sys.exit(run_node(Hanging, 'hanging_node'))
 
 
 def test_a_shutdown_that_hangs_ends_with_the_stacks_and_status_1(tmp_path):
-    env = local_ros_environment(tmp_path, random.randrange(100, 200))
+    env = local_ros_environment(tmp_path, pick_domain_id())
     process = subprocess.Popen([sys.executable, '-c', _HANGING_NODE], cwd=REPO_ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -100,7 +99,7 @@ sys.exit(run_node(SlowStart, 'slow_start_node'))
 
 
 def test_ctrl_c_during_start_up_is_a_stop_without_a_traceback(tmp_path):
-    env = local_ros_environment(tmp_path, random.randrange(100, 200))
+    env = local_ros_environment(tmp_path, pick_domain_id())
     process = subprocess.Popen([sys.executable, '-c', _SLOW_STARTING_NODE], cwd=REPO_ROOT,
                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                text=True)

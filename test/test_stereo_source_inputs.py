@@ -13,7 +13,6 @@ context, bound every wait and always stop the process.
 """
 
 import dataclasses
-import random
 import subprocess
 import sys
 import time
@@ -34,7 +33,13 @@ from stereo_mocap.core.geometry.camera_info_yaml import read_camera_info, write_
 from stereo_mocap.core.geometry.stereo import StereoRig
 from stereo_mocap.core.io import capture
 from stereo_mocap.ros import conversions
-from stereo_mocap.ros.graph import REPO_ROOT, GraphProcesses, NodeSpec, local_ros_environment
+from stereo_mocap.ros.graph import (
+    REPO_ROOT,
+    GraphProcesses,
+    NodeSpec,
+    local_ros_environment,
+    pick_domain_id,
+)
 
 WIDTH, HEIGHT, FPS = 64, 48, 20.0
 LEVEL_STEP = 10          # grey levels between consecutive frames' flat images
@@ -307,7 +312,7 @@ class _Watcher:
 def _run_source(tmp_path: Path, parameters: dict, expected: int, finished: str) -> dict:
     """Run stereo_source with ``parameters`` until ``expected`` pairs came and it logged
     ``finished``; returns what the watcher received."""
-    domain = random.randrange(130, 230)
+    domain = pick_domain_id()
     env = local_ros_environment(tmp_path / 'log', domain)
     watcher = _Watcher(domain)
     spec = NodeSpec('source', 'stereo_source', parameters={
@@ -472,7 +477,7 @@ def test_start_up_error_is_a_fatal_line_and_exit_status_1(tmp_path, case):
         parameters += [f'left_camera_info_url:=file://{left_yaml}',
                        f'right_camera_info_url:=file://{right_yaml}']
         expected = 'cannot be opened'
-    env = local_ros_environment(tmp_path / 'log', random.randrange(130, 230))
+    env = local_ros_environment(tmp_path / 'log', pick_domain_id())
     result = subprocess.run(
         [sys.executable, '-m', 'stereo_mocap.nodes.stereo_source', '--ros-args',
          *[arg for p in parameters for arg in ('-p', p)]],

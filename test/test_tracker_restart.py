@@ -12,7 +12,6 @@ figure to read, not a pass/fail line: on this 2-core machine the same run measur
 mostly process start-up and DDS discovery under the load of the other tests).
 """
 
-import random
 import time
 import warnings
 
@@ -26,7 +25,12 @@ from sensor_msgs.msg import JointState, PointCloud2
 
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.ros import conversions
-from stereo_mocap.ros.graph import GraphProcesses, local_ros_environment, stereo_graph
+from stereo_mocap.ros.graph import (
+    GraphProcesses,
+    local_ros_environment,
+    pick_domain_id,
+    stereo_graph,
+)
 
 STARTUP_TIMEOUT_S = 60.0
 RESUME_TARGET_S = 2.0      # the issue's target, printed beside the measured time
@@ -59,7 +63,7 @@ class _Output:
 
 
 def test_killed_tracker_restarted_resumes_joint_states(tmp_path):
-    domain = 100 + random.randrange(100)
+    domain = pick_domain_id()
     env = local_ros_environment(tmp_path / 'logs', domain)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)

@@ -32,7 +32,6 @@ Writes ``benchmarks/results/graph.md``.
 
 import argparse
 import os
-import random
 import re
 import shutil
 import sys
@@ -49,6 +48,7 @@ from stereo_mocap.ros.graph import (
     GraphProcesses,
     local_ros_environment,
     logged_losses,
+    pick_domain_id,
     stereo_graph,
     use_graph_dds_profile,
 )
@@ -196,7 +196,7 @@ def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: fl
     specs = stereo_graph({'source': 'bag', 'bag_path': str(bag), 'bag_rate': bag_rate,
                           'min_camera_info_subscribers': 3})
     # Above the 100-199 the tests draw from, so a test running meanwhile cannot cross-talk.
-    domain = random.randrange(200, 233)
+    domain = pick_domain_id()
     log_dir = work_dir / f'logs_{fps:g}'
     env = local_ros_environment(log_dir, domain)
     env.update(node_env)

@@ -41,7 +41,6 @@ process running until stopped, exit status 0); no unexplained drop. Writes
 
 import argparse
 import os
-import random
 import re
 import shutil
 import signal
@@ -69,6 +68,7 @@ from stereo_mocap.ros.graph import (
     SYNTHETIC_WORLD_FILE,
     GraphProcesses,
     local_ros_environment,
+    pick_domain_id,
     stereo_graph,
     use_graph_dds_profile,
 )
@@ -305,7 +305,7 @@ def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
                          record_topics=RECORD_TOPICS if record else (),
                          record_output=str(work_dir / 'bag'), world_file=SYNTHETIC_WORLD_FILE)
     # Above the 100-199 the tests draw from, so a test running meanwhile cannot cross-talk.
-    domain = random.randrange(200, 233)
+    domain = pick_domain_id()
     env = local_ros_environment(work_dir / 'logs', domain)
     use_graph_dds_profile()       # the watcher is matched as fast as the nodes
     context = rclpy.Context()

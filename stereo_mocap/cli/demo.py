@@ -41,7 +41,6 @@ the person's start pose, except for the synthetic scene, whose rig's pose is pas
 
 import argparse
 import os
-import random
 import re
 import sys
 import time
@@ -57,6 +56,7 @@ from stereo_mocap.ros.graph import (
     GraphProcesses,
     local_ros_environment,
     logged_losses,
+    pick_domain_id,
     stereo_graph,
     use_graph_dds_profile,
 )
@@ -407,7 +407,7 @@ def run(args) -> DemoRun:
         # The watcher's camera_info subscription is one more the start barrier must count.
         specs[-1].parameters['min_camera_info_subscribers'] += 1
     # A domain of its own unless the user chose one, so two demos never cross-talk.
-    domain = None if 'ROS_DOMAIN_ID' in os.environ else random.randrange(100, 200)
+    domain = None if 'ROS_DOMAIN_ID' in os.environ else pick_domain_id()
     env = local_ros_environment(run_dir / 'logs', domain)
     use_graph_dds_profile()       # the watcher is matched as fast as the nodes
     context = rclpy.Context()

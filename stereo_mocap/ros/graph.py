@@ -7,8 +7,10 @@ DDS here, where no ``ros2 launch`` exists.
 """
 
 import os
+import random
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -178,6 +180,39 @@ def use_graph_dds_profile() -> None:
     A profile the user chose (``FASTRTPS_DEFAULT_PROFILES_FILE``) is kept.
     """
     os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(FASTDDS_PROFILES_FILE))
+
+
+# Domain IDs whose DDS ports (7400 + 250 x ID + ..., RTPS's default port mapping) stay out of
+# Linux's default ephemeral range, 32768-60999, where the kernel may give one to any outgoing
+# socket: 0-101 and 215-232 (ROS 2's "The ROS_DOMAIN_ID" guidance), here without 0, the
+# domain a user's own graph runs on by default.
+ISOLATED_DOMAIN_IDS = tuple(range(1, 102)) + tuple(range(215, 233))
+
+
+def _participants_on(domain_id: int, slots: int = 4) -> bool:
+    """Whether a DDS participant of this host holds one of the domain's first discovery ports.
+
+    Those are 7410 + 250 x ID + 2 x participant, for participants 0 to ``slots`` - 1; a
+    participant binds its own exclusively (unlike the multicast port), so a bind fails.
+    """
+    for participant in range(slots):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(('127.0.0.1', 7410 + 250 * domain_id + 2 * participant))
+            except OSError:
+                return True
+    return False
+
+
+def pick_domain_id(rng: random.Random | None = None) -> int:
+    """A ``ROS_DOMAIN_ID`` for a run of our own (a test, the demo, a benchmark).
+
+    Random among ``ISOLATED_DOMAIN_IDS``, and one no participant of this host uses yet, so
+    that runs side by side (or another program's DDS traffic) never cross-talk.
+    """
+    candidates = list(ISOLATED_DOMAIN_IDS)
+    (rng or random).shuffle(candidates)
+    return next((d for d in candidates if not _participants_on(d)), candidates[0])
 
 
 def local_ros_environment(log_dir: Path, domain_id: int | None = None) -> dict:
