@@ -61,21 +61,25 @@ sys.exit(run_node(Hanging, 'hanging_node'))
 '''
 
 
-def test_a_shutdown_that_hangs_ends_with_the_stacks_and_status_1(tmp_path):
+def _interrupt(tmp_path, script: str, ready: str, timeout_s: float) -> tuple[int, float, str]:
+    """Run a node script, SIGINT it once it prints ``ready``: (exit status, s to exit, output)."""
     env = local_ros_environment(tmp_path, pick_domain_id())
-    process = subprocess.Popen([sys.executable, '-c', _HANGING_NODE], cwd=REPO_ROOT, env=env,
+    process = subprocess.Popen([sys.executable, '-c', script], cwd=REPO_ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        assert process.stdout.readline().strip() == 'spinning'
+        assert process.stdout.readline().strip() == ready
         started = time.monotonic()
         process.send_signal(signal.SIGINT)
-        code = process.wait(timeout=SHUTDOWN_LIMIT_S + 20.0)
-        took = time.monotonic() - started
-        output = process.stdout.read()
+        code = process.wait(timeout=timeout_s)
+        return code, time.monotonic() - started, process.stdout.read()
     finally:
         if process.poll() is None:
             process.kill()
             process.wait(timeout=10.0)
+
+
+def test_a_shutdown_that_hangs_ends_with_the_stacks_and_status_1(tmp_path):
+    code, took, output = _interrupt(tmp_path, _HANGING_NODE, 'spinning', SHUTDOWN_LIMIT_S + 20.0)
     assert code == 1, output
     assert SHUTDOWN_LIMIT_S - 0.5 < took < SHUTDOWN_LIMIT_S + 15.0, took
     # faulthandler's dump: every thread's stack, the hanging call in it.
@@ -99,18 +103,6 @@ sys.exit(run_node(SlowStart, 'slow_start_node'))
 
 
 def test_ctrl_c_during_start_up_is_a_stop_without_a_traceback(tmp_path):
-    env = local_ros_environment(tmp_path, pick_domain_id())
-    process = subprocess.Popen([sys.executable, '-c', _SLOW_STARTING_NODE], cwd=REPO_ROOT,
-                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True)
-    try:
-        assert process.stdout.readline().strip() == 'constructing'
-        process.send_signal(signal.SIGINT)
-        code = process.wait(timeout=20.0)
-        output = process.stdout.read()
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait(timeout=10.0)
+    code, _, output = _interrupt(tmp_path, _SLOW_STARTING_NODE, 'constructing', 20.0)
     assert code == 0, output
     assert 'stopped during start-up' in output and 'Traceback' not in output, output
