@@ -23,6 +23,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from stereo_mocap.cli.progress_line import ProgressLine
 from stereo_mocap.core.calibration.board import BOARD_KINDS, CHARUCO, Board
 from stereo_mocap.core.calibration.inputs import FolderPairs, VideoPairs
 from stereo_mocap.core.calibration.report import summary_rows, write_report
@@ -50,11 +51,11 @@ _BAR_WIDTH = 30
 
 
 class TextProgress:
-    """A one-line text progress bar on stderr, redrawn in place."""
+    """A one-line text progress bar on stderr (in place on a terminal: ``ProgressLine``)."""
 
-    def __init__(self, title: str, stream=sys.stderr):
+    def __init__(self, title: str, stream=None):
         self.title = title
-        self.stream = stream
+        self.line = ProgressLine(stream if stream is not None else sys.stderr)
         self.started = time.perf_counter()
 
     def __call__(self, done: int, total: int | None) -> None:
@@ -63,16 +64,14 @@ class TextProgress:
         if total:
             filled = int(_BAR_WIDTH * min(done, total) / total)
             bar = '#' * filled + '-' * (_BAR_WIDTH - filled)
-            text = f'\r{self.title} [{bar}] {done}/{total} {elapsed:.0f} s'
+            text = f'{self.title} [{bar}] {done}/{total} {elapsed:.0f} s'
         else:
-            text = f'\r{self.title} {done} {elapsed:.0f} s'
-        self.stream.write(text)
-        self.stream.flush()
+            text = f'{self.title} {done} {elapsed:.0f} s'
+        self.line.update(text)
 
     def finish(self) -> None:
         """End the bar's line."""
-        self.stream.write('\n')
-        self.stream.flush()
+        self.line.finish()
 
 
 def _parse_args(argv):

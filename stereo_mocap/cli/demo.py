@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stereo_mocap.cli.progress_line import ProgressLine
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.states import TrackState
 from stereo_mocap.ros.graph import (
@@ -326,13 +327,16 @@ def _render_scene_ahead(source_parameters: dict, cache: str) -> None:
 
     scene = SyntheticStereoScene(synthetic_scene_config(source_parameters))
     started = time.monotonic()
+    line = ProgressLine()
 
     def show(done: int, total: int) -> None:
-        print(f'\rRendering the scene ahead {progress_bar(done, total, started)}', end='',
-              flush=True)
+        line.update(f'Rendering the scene ahead {progress_bar(done, total, started)}')
 
-    frames, cached = rendered_frames(scene, Path(cache) if cache else None, progress=show)
-    print(('Scene read from the cache ' if cached else '\nScene cached in ')
+    try:
+        frames, cached = rendered_frames(scene, Path(cache) if cache else None, progress=show)
+    finally:
+        line.finish()
+    print(('Scene read from the cache ' if cached else 'Scene cached in ')
           + f'{frames.entry} ({len(frames)} frames, {time.monotonic() - started:.1f} s)')
 
 
@@ -381,7 +385,7 @@ def run(args) -> DemoRun:
             try:
                 _render_scene_ahead(source_parameters, args.cache)
             except StereoMocapError as error:   # the source renders into memory instead
-                print(f'\nScene cache: {error}')
+                print(f'Scene cache: {error}')
     run_dir = (args.out / f'{datetime.now():%Y%m%d-%H%M%S}-{name}').resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     images = ()
@@ -425,10 +429,11 @@ def run(args) -> DemoRun:
     startup_timeout_s = STARTUP_TIMEOUT_S + (
         PRERENDER_S_PER_FRAME * expected_frames if source_parameters.get('prerender') else 0.0)
     graph = GraphProcesses(specs, run_dir / 'logs', env)
+    status = ProgressLine()
     try:
         with graph:
             try:
-                _watch(graph, watcher, executor, expected_frames, startup_timeout_s,
+                _watch(graph, watcher, status, executor, expected_frames, startup_timeout_s,
                        args.duration if args.bag is None and args.video is None else 0.0)
             except KeyboardInterrupt:
                 # Ctrl-C reaches this process alone (the nodes have a process group of
@@ -442,7 +447,7 @@ def run(args) -> DemoRun:
         executor.shutdown()
         watcher.node.destroy_node()
         rclpy.try_shutdown(context=context)
-    print('\r' + watcher.status())
+    status.finish(watcher.status())
     delivered = 100.0 * watcher.joint_states / max(expected_frames, 1)
     latency = tuple(np.percentile(watcher.latencies_ms, [50, 95])) if watcher.latencies_ms \
         else (float('nan'),) * 2
@@ -469,7 +474,7 @@ def run(args) -> DemoRun:
                    logged_losses(graph), codes, interrupted)
 
 
-def _watch(graph, watcher: _Watcher, executor, expected_frames: int,
+def _watch(graph, watcher: _Watcher, status: ProgressLine, executor, expected_frames: int,
            startup_timeout_s: float, scene_s: float) -> None:
     """Print the status line until the scene is delivered, idle, or a node stopped early.
 
@@ -482,11 +487,13 @@ def _watch(graph, watcher: _Watcher, executor, expected_frames: int,
         executor.spin_once(timeout_sec=0.05)
         now = time.monotonic()
         if graph.exited():
-            print(f'\nA node stopped early: {graph.exited()} (see its log in '
+            status.finish()
+            print(f'A node stopped early: {graph.exited()} (see its log in '
                   f'{graph.log_dir})')
             return
         if watcher.joint_states == 0 and now - started > startup_timeout_s:
-            print(f'\nNo joint states after {startup_timeout_s:.0f} s; see the logs in '
+            status.finish()
+            print(f'No joint states after {startup_timeout_s:.0f} s; see the logs in '
                   f'{graph.log_dir}')
             return
         if watcher.joint_states >= expected_frames or (
@@ -494,7 +501,7 @@ def _watch(graph, watcher: _Watcher, executor, expected_frames: int,
                 and now - watcher.first_receive > scene_s):
             return
         if now >= next_print:
-            print('\r' + watcher.status(), end='', flush=True)
+            status.update(watcher.status())
             next_print = now + 0.5
 
 
