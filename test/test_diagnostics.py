@@ -96,6 +96,40 @@ def test_silence_watch_needs_a_clock_when_both_cameras_stop():
     assert watch.episodes == 2
 
 
+def test_tracker_warns_while_its_images_have_stopped(context, monkeypatch):
+    # A camera (or its driver, or the bag) that stops sending: the tracker itself says so on
+    # /diagnostics, with the topic and its publisher count, and counts the episode.
+    import rclpy
+
+    from stereo_mocap.nodes import lk_tracker
+
+    monkeypatch.setattr(lk_tracker, 'IMAGES_TIMEOUT_S', 0.2)
+    node = lk_tracker.LkTracker(context=context, namespace='/stereo/left')
+    camera = rclpy.create_node('camera', context=context)
+    try:
+        info = _camera_info_msgs(0)[0]
+        node._on_camera_info(info)
+        blank = np.full((info.height, info.width), 16, np.uint8)
+        assert node._report().level == OK          # no image yet: not started, not silent
+        node._on_image(conversions.array_to_image(blank, 'mono8', 1_000 * MS, 'left'))
+        time.sleep(0.3)
+        health = node._report()
+        assert health.level == WARN and health.counters['images_silent'] == 1
+        assert 'no image on /stereo/left/image_raw for 0.' in health.message
+        assert '(no publisher)' in health.message, health.message
+        camera.create_publisher(Image, '/stereo/left/image_raw', 10)
+        end = time.monotonic() + 5.0
+        while node.count_publishers('/stereo/left/image_raw') < 1 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert '(1 publisher(s) up: the camera stopped sending' in node._report().message
+        node._on_image(conversions.array_to_image(blank, 'mono8', 1_050 * MS, 'left'))
+        health = node._report()
+        assert health.level == OK and health.counters['images_silent'] == 1, health.message
+    finally:
+        camera.destroy_node()
+        node.destroy_node()
+
+
 # ------------------------------------------------------------------------------ over DDS
 
 

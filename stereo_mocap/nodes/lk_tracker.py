@@ -27,6 +27,9 @@ A bad image (unsupported or unexpected encoding, a size differing from camera_in
 stream, truncated data; compressed: an unsupported format, data that does not decode) is
 dropped with one throttled error naming the topic and the mismatch; the node stays alive.
 Every dropped frame is counted in that error.
+No image for more than ``IMAGES_TIMEOUT_S`` (5 s, steady clock) after the first (the camera,
+its driver or a bag stopped, or this node stopped receiving) is a WARN on ``/diagnostics``
+naming the topic and its publisher count; ``images_silent`` counts it.
 
 Hints and images meet in a core ``sync.HintGate`` (the same one ``core.pipeline`` uses), so
 the loop closes as in the pipeline: each image is tracked with the hints computed from the
@@ -66,7 +69,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from stereo_mocap.core.errors import StereoMocapError
 from stereo_mocap.core.health import WARN, CauseCounts, Health, HealthWatch
-from stereo_mocap.core.sync import HintGate, HintGateConfig, ReleasedImage
+from stereo_mocap.core.sync import HintGate, HintGateConfig, ReleasedImage, SilenceWatch
 from stereo_mocap.core.tracking.lk_tracker import MarkerTracker, TrackerConfig
 from stereo_mocap.core.tunables import tunable
 from stereo_mocap.nodes.diagnostics import NodeDiagnostics, log_event
@@ -76,6 +79,8 @@ from stereo_mocap.ros import conversions
 
 #: image_transport transports the tracker can subscribe with (the suffix of the topic).
 TRANSPORTS = ('raw', 'compressed')
+#: No image for longer than this (steady clock, s) after the first is a WARN on /diagnostics.
+IMAGES_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,7 @@ class LkTracker(Node):
         self._decode_s = 0.0   # time in compressed_to_array, for the shutdown summary
         self._decoded = 0
         self._cpu = CallbackCpu()
+        self._silence = SilenceWatch(IMAGES_TIMEOUT_S, names=('images',))
         # Releases a waiting image when its wait ends: one timer, re-armed for each wait
         # (steady clock, not the node's: use_sim_time must not stretch a wait). A timer
         # created and destroyed per wait leaked: Jazzy's rclpy keeps a weak reference to
@@ -152,11 +158,28 @@ class LkTracker(Node):
             f'{self._pub.topic_name}')
 
     def _report(self) -> Health:
-        """Counters: images tracked, bad images by cause, the gate's and the hints'."""
+        """The counters and what is wrong now, for ``/diagnostics``.
+
+        Images tracked, bad images by cause, the gate's and the hints', and the times the
+        images stopped (``images_silent``); WARN while they have stopped, or before any
+        camera_info.
+        """
+        now = time.monotonic()
+        conditions = []
+        if self._silence.silent(now):
+            # Said from this end: a camera (or its driver, or a bag) that stopped sending
+            # looks the same as a node that stopped receiving; the publisher count and the
+            # other camera's tracker tell them apart.
+            topic = self._image_sub.topic_name
+            publishers = self.count_publishers(topic)
+            conditions.append((WARN, f'no image on {topic} for '
+                                     f'{self._silence.quiet_for("images", now):.1f} s ('
+                                     + (f'{publishers} publisher(s) up: the camera stopped '
+                                        f'sending, or this node stopped receiving' if publishers
+                                        else 'no publisher') + ')'))
         counters = {'images': self._processed, **self._bad_images.counters(),
                     **self._gate.counters(), 'stale_hints': self._stale_hints,
-                    'bad_hints': self._bad_hints}
-        conditions = []
+                    'bad_hints': self._bad_hints, 'images_silent': self._silence.episodes}
         if self._camera_size is None:
             conditions.append((WARN, f'no camera_info yet on {self._info_sub.topic_name}: '
                                      f'image sizes are not checked'))
@@ -198,6 +221,7 @@ class LkTracker(Node):
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
         with self._cpu:
+            self._silence.heard('images', time.monotonic())
             try:
                 image = self._pixels(msg)
             except StereoMocapError as error:
