@@ -195,7 +195,7 @@ def run_rate(fps: float, bag: Path, frames: int, bag_rate: float, render_fps: fl
     # Three camera_info subscribers: the tracker, the triangulator and this watcher.
     specs = stereo_graph({'source': 'bag', 'bag_path': str(bag), 'bag_rate': bag_rate,
                           'min_camera_info_subscribers': 3})
-    # Above the 100-199 the tests draw from, so a test running meanwhile cannot cross-talk.
+    # One no participant of this host is on, so a test running meanwhile cannot cross-talk.
     domain = pick_domain_id()
     log_dir = work_dir / f'logs_{fps:g}'
     env = local_ros_environment(log_dir, domain)

@@ -304,7 +304,7 @@ def run_soak(bag: Path, loop_period_ns: int, duration_s: float, sample_s: float,
     specs = stereo_graph({'source': 'bag', 'bag_path': str(bag), 'loop': True},
                          record_topics=RECORD_TOPICS if record else (),
                          record_output=str(work_dir / 'bag'), world_file=SYNTHETIC_WORLD_FILE)
-    # Above the 100-199 the tests draw from, so a test running meanwhile cannot cross-talk.
+    # One no participant of this host is on, so a test running meanwhile cannot cross-talk.
     domain = pick_domain_id()
     env = local_ros_environment(work_dir / 'logs', domain)
     use_graph_dds_profile()       # the watcher is matched as fast as the nodes
