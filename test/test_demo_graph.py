@@ -61,6 +61,7 @@ def test_two_demo_runs_lose_nothing_and_stop_without_a_traceback(tmp_path, monke
     # reads the scene the first rendered from the cache.
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)   # the demo picks a private domain
     results_file = tmp_path / 'demo_loop.md'
+    results_file.write_text('# an older report\n\n## Notes (written after the run)\n\n- kept\n')
     code = bench_demo_loop.main(['--runs', '2', '--out', str(tmp_path / 'runs'),
                                  '--results', str(results_file), '--duration', '2',
                                  '--fps', '10', '--cache', str(tmp_path / 'cache')])
@@ -68,6 +69,9 @@ def test_two_demo_runs_lose_nothing_and_stop_without_a_traceback(tmp_path, monke
     assert code == 0, out + results_file.read_text()
     assert '**2 of 2 runs without shortfall** (0 short topics in all); 0 runs with a ' \
         'traceback' in results_file.read_text()
+    # The tables are remade, the hand-written notes kept.
+    assert 'an older report' not in results_file.read_text()
+    assert results_file.read_text().endswith('\n\n## Notes (written after the run)\n\n- kept\n')
     first, second = ((tmp_path / 'runs' / f'run-{n:02d}.txt').read_text() for n in (1, 2))
     assert 'Scene cached in' in first and 'Scene read from the cache' in second, second
     assert 'frames delivered (100 %)' in second or 'frames delivered (9' in second, second

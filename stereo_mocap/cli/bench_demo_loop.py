@@ -7,7 +7,8 @@ recorded topic's count against what was sent, every shortfall with its cause (fr
 recorder's publication sequence numbers and the source's pair count: published before the
 recorder was matched, lost in between, sent after the recorder stopped), the nodes whose logs
 hold a traceback, and exit codes other than 0. Writes a Markdown report (default
-``benchmarks/results/demo_loop.md``); each run's own output goes to ``<out>/run-NN.txt``.
+``benchmarks/results/demo_loop.md``; its "## Notes" section, written by hand after a run, is
+kept); each run's own output goes to ``<out>/run-NN.txt``.
 Exit status 1 when any run failed its checks.
 """
 
@@ -25,8 +26,11 @@ import numpy as np
 
 from stereo_mocap.cli import demo
 from stereo_mocap.cli.bench_accuracy import _commit
+from stereo_mocap.cli.bench_graph import write_results
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+#: Where the hand-written part of the report begins; it is kept when the tables are remade.
+NOTES_HEADING = '\n## Notes'
 
 
 def run_loop(runs: int, demo_argv: list[str], out: Path) -> list[demo.DemoRun]:
@@ -119,8 +123,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f'{args.runs} demo runs ({" ".join(demo_argv) or "defaults"}) in {out}', flush=True)
     results = run_loop(args.runs, demo_argv, out)
-    args.results.parent.mkdir(parents=True, exist_ok=True)
-    args.results.write_text(report(results, demo_argv, _commit()))
+    write_results(args.results, report(results, demo_argv, _commit()), kept=NOTES_HEADING)
     print(f'written to {args.results}')
     return 1 if any(r.code for r in results) else 0
 
