@@ -90,7 +90,8 @@ TOTALS = (
     ('source', 'pairs published', r'(\d+) stereo pairs published'),
     ('tracker_left', 'images tracked', r'(\d+) images: \d+ waited'),
     ('tracker_right', 'images tracked', r'(\d+) images: \d+ waited'),
-    ('triangulator', 'pairs reconstructed', r'ms per frame over (\d+) frames'),
+    # Two-view pairs only, from its counters line (its CPU line counts one-view frames too).
+    ('triangulator', 'pairs reconstructed', r'triangulator\.counters\]: \w+: pairs (\d+)'),
     ('triangulator', 'joints_2d waiting at the stop', r'(\d+) joints_2d still waiting'),
     ('solver', 'frames solved', r'ms per frame over (\d+) frames'),
     ('recorder', 'joint states recorded', r'/skeleton/joint_states: (\d+)'),
