@@ -31,7 +31,7 @@ writers then keep every image they may for the readers that stopped acknowledgin
 10 per topic). Stalls after the first minute make the memory that takes count in the growth,
 instead of the target depending on whether the machine's load happens to make the trackers lag
 as much. The frames a stall costs are lost at the trackers (in "never reached it" below). Not
-the default: 1 stall in 34 left the stopped tracker deaf for good (likely Fast DDS's
+the default: 2 stalls in 36 left the stopped tracker deaf for good (likely Fast DDS's
 shared-memory transport; soak.md, "Reading it").
 
 Targets (issue 10): after the first minute, RSS growth <= 10 MB per process; no crash (every
