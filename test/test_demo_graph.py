@@ -69,6 +69,8 @@ def test_two_demo_runs_lose_nothing_and_stop_without_a_traceback(tmp_path, monke
     assert code == 0, out + results_file.read_text()
     assert '**2 of 2 runs without shortfall** (0 short topics in all); 0 runs with a ' \
         'traceback' in results_file.read_text()
+    assert re.search(r'load average \d+\.\d at the start, \d+\.\d at the end',
+                     results_file.read_text())
     # The tables are remade, the hand-written notes kept.
     assert 'an older report' not in results_file.read_text()
     assert results_file.read_text().endswith('\n\n## Notes (written after the run)\n\n- kept\n')

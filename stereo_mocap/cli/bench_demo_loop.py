@@ -74,8 +74,9 @@ def _verdict(result: demo.DemoRun) -> str:
     return '; '.join(problems) or 'ok'
 
 
-def report(results: list[demo.DemoRun], demo_argv: list[str], commit: str) -> str:
-    """The Markdown report of a loop."""
+def report(results: list[demo.DemoRun], demo_argv: list[str], commit: str,
+           load: tuple[float, float]) -> str:
+    """The Markdown report of a loop (``load``: the 1-minute load average before, after)."""
     clean = sum(1 for r in results if not r.shortfalls)
     topics = list(results[0].recorded) if results else []
     p95 = [r.latency_ms[1] for r in results]
@@ -85,8 +86,8 @@ def report(results: list[demo.DemoRun], demo_argv: list[str], commit: str) -> st
         f'{" ".join([f"--runs {len(results)}", *demo_argv])}"` '
         f'(`python -m stereo_mocap.cli.bench_demo_loop`): the whole '
         f'`make demo` {len(results)} times in a row, each on its own ROS domain. Commit '
-        f'{commit}. Machine: {os.cpu_count()} cores ({platform.machine()}), shared: other '
-        f'engineers\' test suites ran on it at the same time.', '',
+        f'{commit}. Machine: {os.cpu_count()} cores ({platform.machine()}), shared with other '
+        f'work (load average {load[0]:.1f} at the start, {load[1]:.1f} at the end).', '',
         f'**{clean} of {len(results)} runs without shortfall** '
         f'({sum(len(r.shortfalls) for r in results)} short topics in all); '
         f'{sum(1 for r in results if r.tracebacks)} runs with a traceback in a node log; '
@@ -122,8 +123,10 @@ def main(argv=None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix='stereo_mocap_demo_loop_'))
     out.mkdir(parents=True, exist_ok=True)
     print(f'{args.runs} demo runs ({" ".join(demo_argv) or "defaults"}) in {out}', flush=True)
+    load_before = os.getloadavg()[0]
     results = run_loop(args.runs, demo_argv, out)
-    write_results(args.results, report(results, demo_argv, _commit()), kept=NOTES_HEADING)
+    load = (load_before, os.getloadavg()[0])
+    write_results(args.results, report(results, demo_argv, _commit(), load), kept=NOTES_HEADING)
     print(f'written to {args.results}')
     return 1 if any(r.code for r in results) else 0
 
